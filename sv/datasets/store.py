@@ -62,6 +62,9 @@ def content_hash(meta_without_hash: dict) -> str:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; datasets are meant to be shared
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)

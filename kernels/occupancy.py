@@ -1,0 +1,95 @@
+"""Mark the occupancy grid of each trajectory (one thread per time step x moving link).
+
+A voxel of the world grid is occupied when its centre lies inside a link's
+solid at some time step: the centre is mapped into the link frame and the
+link's inside-fraction grid is sampled trilinearly (inside where >= 1/2).
+Grids are bit-packed (one uint32 holds 32 voxels), one grid per trajectory of
+the chunk; the first time a bit is set the trajectory's voxel count goes up,
+so the swept volume is count * h^3 with no second pass.
+"""
+
+import warp as wp
+
+
+@wp.func
+def frac_at(frac: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, i: int, j: int, k: int) -> float:
+    if i < 0 or j < 0 or k < 0 or i >= n[0] or j >= n[1] or k >= n[2]:
+        return 0.0
+    return frac[base + (i * n[1] + j) * n[2] + k]
+
+
+@wp.func
+def sample_trilinear(frac: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, u: wp.vec3) -> float:
+    # u is in voxel units with voxel centres at integers.
+    i0 = int(wp.floor(u[0]))
+    j0 = int(wp.floor(u[1]))
+    k0 = int(wp.floor(u[2]))
+    fx = u[0] - float(i0)
+    fy = u[1] - float(j0)
+    fz = u[2] - float(k0)
+    c00 = frac_at(frac, base, n, i0, j0, k0) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0, k0) * fx
+    c10 = frac_at(frac, base, n, i0, j0 + 1, k0) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0 + 1, k0) * fx
+    c01 = frac_at(frac, base, n, i0, j0, k0 + 1) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0, k0 + 1) * fx
+    c11 = frac_at(frac, base, n, i0, j0 + 1, k0 + 1) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0 + 1, k0 + 1) * fx
+    c0 = c00 * (1.0 - fy) + c10 * fy
+    c1 = c01 * (1.0 - fy) + c11 * fy
+    return c0 * (1.0 - fz) + c1 * fz
+
+
+@wp.kernel
+def mark_sweep(
+    poses: wp.array2d(dtype=wp.transformd),  # (S, L) link frames in the world (root) frame
+    step_traj: wp.array(dtype=wp.int32),  # (S,) chunk-local trajectory of each step
+    frac: wp.array(dtype=wp.float32),  # all links' inside-fraction grids, flattened
+    link_base: wp.array(dtype=wp.int32),  # (L,) offset of each link's grid in frac
+    link_dims: wp.array(dtype=wp.vec3i),  # (L,) grid shape of each link
+    link_origin: wp.array(dtype=wp.vec3),  # (L,) min corner of each link's grid, link frame
+    link_pitch: wp.array(dtype=wp.float32),  # (L,)
+    grid_origin: wp.vec3,  # world min corner of the occupancy grid
+    h: float,  # voxel size
+    dims: wp.vec3i,  # occupancy grid shape
+    words: int,  # uint32 words per trajectory grid
+    bits: wp.array(dtype=wp.uint32),  # (B * words,) bit-packed grids
+    counts: wp.array(dtype=wp.int32),  # (B,) occupied voxels per trajectory
+):
+    s, l = wp.tid()
+    b = step_traj[s]
+    Td = poses[s, l]
+    pd = wp.transform_get_translation(Td)
+    qd = wp.transform_get_rotation(Td)
+    T = wp.transform(wp.vec3(float(pd[0]), float(pd[1]), float(pd[2])), wp.quat(float(qd[0]), float(qd[1]), float(qd[2]), float(qd[3])))
+    Tinv = wp.transform_inverse(T)
+    n = link_dims[l]
+    lo_l = link_origin[l]
+    pitch = link_pitch[l]
+    ext = wp.vec3(float(n[0]), float(n[1]), float(n[2])) * pitch
+
+    # World AABB of the link grid's 8 corners.
+    lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+    hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+    for c in range(8):
+        corner = lo_l + wp.vec3(ext[0] * float(c & 1), ext[1] * float((c >> 1) & 1), ext[2] * float((c >> 2) & 1))
+        w = wp.transform_point(T, corner)
+        lo = wp.min(lo, w)
+        hi = wp.max(hi, w)
+    i0 = wp.max(int(wp.floor((lo[0] - grid_origin[0]) / h - 0.5)), 0)
+    j0 = wp.max(int(wp.floor((lo[1] - grid_origin[1]) / h - 0.5)), 0)
+    k0 = wp.max(int(wp.floor((lo[2] - grid_origin[2]) / h - 0.5)), 0)
+    i1 = wp.min(int(wp.ceil((hi[0] - grid_origin[0]) / h - 0.5)), dims[0] - 1)
+    j1 = wp.min(int(wp.ceil((hi[1] - grid_origin[1]) / h - 0.5)), dims[1] - 1)
+    k1 = wp.min(int(wp.ceil((hi[2] - grid_origin[2]) / h - 0.5)), dims[2] - 1)
+
+    base = link_base[l]
+    word0 = b * words
+    for i in range(i0, i1 + 1):
+        for j in range(j0, j1 + 1):
+            for k in range(k0, k1 + 1):
+                centre = grid_origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, (float(k) + 0.5) * h)
+                p = wp.transform_point(Tinv, centre)
+                u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
+                if sample_trilinear(frac, base, n, u) >= 0.5:
+                    idx = (i * dims[1] + j) * dims[2] + k
+                    bit = wp.uint32(1) << wp.uint32(idx & 31)
+                    old = wp.atomic_or(bits, word0 + (idx >> 5), bit)
+                    if (old & bit) == wp.uint32(0):
+                        wp.atomic_add(counts, b, 1)

@@ -1,0 +1,122 @@
+"""SV networks (paper Sec. III and IV): baseline net, multitask MT-Net, transfer init.
+
+Layer numbering follows Eq. (3): layer i = 0 is the input x0 = (c1, c2), hidden
+layers HL1..HL3 are i = 1, 2, 3 and the output is i = 4. ``layers()[i]`` is the
+``nn.Linear`` holding W^{i,i+1} and b^{i,i+1}; ``activations(x)[k - 1]`` is the
+output of HL k, Phi_k(...). Analysis code should read weights through these.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from .errors import ConfigError
+
+N_INPUT = 14  # (c1, c2) for a 7-DOF arm
+HIDDEN = (1024, 512, 256)  # bottom-heavy, as in the paper
+N_HIDDEN = len(HIDDEN)
+
+
+def _linears(widths: Sequence[int]) -> nn.ModuleList:
+    return nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
+
+
+class SVNet(nn.Module):
+    """Baseline and transfer net: 14 -> 1024 -> 512 -> 256 -> 1, ReLU hidden, identity output."""
+
+    def __init__(self, hidden: Sequence[int] = HIDDEN, n_input: int = N_INPUT):
+        super().__init__()
+        self.hidden = _linears([n_input, *hidden])  # hidden[k - 1] is HL k
+        self.out = nn.Linear(hidden[-1], 1)
+
+    def layers(self) -> list[nn.Linear]:
+        """[W^{0,1}, W^{1,2}, W^{2,3}, W^{3,4}] as Linear modules."""
+        return [*self.hidden, self.out]
+
+    def activations(self, x: torch.Tensor) -> list[torch.Tensor]:
+        acts = []
+        for layer in self.hidden:
+            x = torch.relu(layer(x))
+            acts.append(x)
+        return acts
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(n, 14) -> (n,) SV prediction (in normalised units when trained by sv.train)."""
+        return self.out(self.activations(x)[-1]).squeeze(-1)
+
+
+class _Head(nn.Module):
+    """The task-specific part of an MT-Net: the unshared hidden layers and the output."""
+
+    def __init__(self, widths: Sequence[int]):
+        super().__init__()
+        self.hidden = _linears(widths)  # may be empty (SL = 3)
+        self.out = nn.Linear(widths[-1], 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.hidden:
+            x = torch.relu(layer(x))
+        return self.out(x).squeeze(-1)
+
+
+class MTNet(nn.Module):
+    """Multitask net: the first ``sl`` hidden layers are shared, the rest is one head per robot.
+
+    Heads are kept in a ModuleList in ``robots`` order (robot names may hold
+    characters a ModuleDict key cannot), so ``heads[j]`` belongs to ``robots[j]``.
+    """
+
+    def __init__(self, robots: Sequence[str], sl: int, hidden: Sequence[int] = HIDDEN, n_input: int = N_INPUT):
+        super().__init__()
+        robots = tuple(robots)
+        if len(robots) < 2 or len(set(robots)) != len(robots):
+            raise ConfigError(f"an MT-Net needs at least 2 distinct robots, got robots={','.join(robots)!r}")
+        if sl not in range(1, len(hidden) + 1):
+            raise ConfigError(f"sl must be in 1..{len(hidden)}, got sl={sl}")
+        self.robots = robots
+        self.sl = sl
+        widths = [n_input, *hidden]
+        self.shared = _linears(widths[: sl + 1])  # shared[k - 1] is HL k, k <= sl
+        self.heads = nn.ModuleList(_Head(widths[sl:]) for _ in robots)
+
+    def last_shared(self) -> nn.Linear:
+        """The layer whose weight gradients GradNorm balances."""
+        return self.shared[-1]
+
+    def layers(self, robot: str) -> list[nn.Linear]:
+        """The four Linear layers on ``robot``'s path (shared ones first)."""
+        head = self.heads[self.robots.index(robot)]
+        return [*self.shared, *head.hidden, head.out]
+
+    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.shared:
+            x = torch.relu(layer(x))
+        return x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(n, 14) -> (n, n_robots), column j is the prediction for ``robots[j]``."""
+        z = self.trunk(x)
+        return torch.stack([head(z) for head in self.heads], dim=-1)
+
+
+def transfer_init(target: SVNet, source: MTNet, hl: int) -> SVNet:
+    """Copy HL ``hl`` (weight and bias) of the MT-Net's trunk into a freshly built ``target``.
+
+    Every other parameter of ``target`` is left as initialised, so build it just
+    before calling this (sv.train seeds the build, so a transfer and the baseline
+    with the same seed differ only in the copied layer).
+    """
+    if hl not in range(1, N_HIDDEN + 1):
+        raise ConfigError(f"hl must be in 1..{N_HIDDEN}, got hl={hl}")
+    if hl > source.sl:
+        raise ConfigError(f"hl={hl} is not a shared layer of the source MT-Net (sl={source.sl}); need hl <= sl")
+    src, dst = source.shared[hl - 1], target.hidden[hl - 1]
+    if src.weight.shape != dst.weight.shape:
+        raise ConfigError(f"HL{hl} shapes differ: source {tuple(src.weight.shape)}, target {tuple(dst.weight.shape)}")
+    with torch.no_grad():
+        dst.weight.copy_(src.weight)
+        dst.bias.copy_(src.bias)
+    return target

@@ -1,0 +1,250 @@
+"""All MLflow access, behind one small interface (like Optuna's storage).
+
+``Tracker(uri, experiment)`` opens (or creates) an experiment; ``start_run`` gives a
+``TrackedRun`` that logs params, per-epoch metrics (step = epoch), the curve fit,
+the state_dict and a curves PNG, and ends FINISHED or FAILED (tag
+``failure_reason``). Lookups (``find_run`` by task key, ``load_mt_net`` from a run
+id) return plain objects, so callers never import mlflow.
+
+Conventions: params are strings, 'none' for unset; ``robots`` is comma-joined.
+Tags: task_key, code_version, source_run_id (transfers), status
+(running/finished/failed), failure_reason. Nested runs use MLflow's own
+``mlflow.parentRunId`` tag, so the UI shows children under their parent.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from mlflow.entities import Metric, Param, RunStatus, RunTag, ViewType
+from mlflow.exceptions import MlflowException
+from mlflow.tracking import MlflowClient
+
+from . import __version__
+from .errors import ConfigError
+from .settings import tracking_uri
+
+DEFAULT_EXPERIMENT = "sv-bench"
+MODEL_ARTIFACT = "model.pt"
+CURVES_ARTIFACT = "curves.png"
+PARENT_TAG = "mlflow.parentRunId"
+
+# Schema-migration chatter and download progress bars are noise on a CLI's stderr.
+for _name in ("alembic", "mlflow.store.db.utils"):
+    logging.getLogger(_name).setLevel(logging.WARNING)
+os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A run as read back: params/tags as strings, metrics as their latest values."""
+
+    run_id: str
+    status: str  # MLflow: RUNNING, FINISHED, FAILED, KILLED
+    params: dict[str, str]
+    tags: dict[str, str]
+    metrics: dict[str, float]
+    start_time: int | None
+    end_time: int | None
+
+    @property
+    def parent_run_id(self) -> str | None:
+        return self.tags.get(PARENT_TAG)
+
+
+def _record(run) -> RunRecord:
+    return RunRecord(run.info.run_id, run.info.status, dict(run.data.params), dict(run.data.tags),
+                     dict(run.data.metrics), run.info.start_time, run.info.end_time)
+
+
+def _quote(value: str) -> str:
+    value = str(value)
+    if "'" not in value:
+        return f"'{value}'"
+    if '"' not in value:
+        return f'"{value}"'
+    raise ConfigError(f"tag value {value!r} holds both quote characters; MLflow search cannot match it")
+
+
+def _now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+class TrackedRun:
+    """One MLflow run. Use as a context manager: an exception ends it FAILED with the reason."""
+
+    def __init__(self, client: MlflowClient, run_id: str):
+        self.client = client
+        self.run_id = run_id
+        self.ended = False
+
+    def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
+        """One batch per epoch; non-finite values are logged as is (MLflow stores NaN)."""
+        ts = _now_ms()
+        self.client.log_batch(self.run_id, metrics=[Metric(k, float(v), ts, int(step)) for k, v in metrics.items()])
+
+    def set_tags(self, tags: dict[str, str | None]) -> None:
+        tags = [RunTag(k, str(v)) for k, v in tags.items() if v is not None]
+        if tags:
+            self.client.log_batch(self.run_id, tags=tags)
+
+    def log_fit(self, fit, suffix: str = "") -> None:
+        """Fitted a, b, c as metrics fit_a<suffix>..., or a fit_failed<suffix> tag with the reason."""
+        if fit.ok:
+            ts = _now_ms()
+            self.client.log_batch(self.run_id, metrics=[
+                Metric(f"fit_{k}{suffix}", float(getattr(fit, k)), ts, 0) for k in ("a", "b", "c")])
+        else:
+            self.set_tags({f"fit_failed{suffix}": "true", f"fit_failure_reason{suffix}": fit.reason})
+
+    def log_state_dict(self, state_dict: dict, name: str = MODEL_ARTIFACT) -> None:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name
+            torch.save({k: v.detach().cpu() for k, v in state_dict.items()}, path)
+            self.client.log_artifact(self.run_id, str(path))
+
+    def log_curves_png(self, epochs: list[int], curves: dict[str, list[float]], name: str = CURVES_ARTIFACT) -> None:
+        """Losses (log scale) left, accuracies right; made with the Agg canvas, no pyplot state."""
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(10, 4), layout="constrained")
+        ax_loss, ax_acc = fig.subplots(1, 2)
+        for key, values in curves.items():
+            if "loss" in key:
+                ax_loss.plot(epochs, values, label=key)
+            elif key.startswith("eval_acc_"):
+                ax_acc.plot(epochs, values, label=key)
+        ax_loss.set(xlabel="epoch", ylabel="MSE (litres$^2$)", yscale="log", title="loss")
+        ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="eval accuracy")
+        for ax in (ax_loss, ax_acc):
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize="small")
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / name
+            fig.savefig(path, dpi=100)
+            self.client.log_artifact(self.run_id, str(path))
+
+    def end(self, status: str = "finished", reason: str | None = None) -> None:
+        """status: finished | failed | killed (MLflow FINISHED/FAILED/KILLED)."""
+        if self.ended:
+            return
+        self.set_tags({"status": status, "failure_reason": reason})
+        self.client.set_terminated(self.run_id, status=status.upper())
+        self.ended = True
+
+    def __enter__(self) -> TrackedRun:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.end("finished")
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self.end("killed", "interrupted")
+        else:
+            self.end("failed", f"{exc_type.__name__}: {exc}"[:5000])
+
+
+class Tracker:
+    """An MLflow experiment at a tracking URI (default: sv.settings.tracking_uri()).
+
+    For a local ``sqlite:///path/mlflow.db`` a new experiment's artifacts go to
+    ``path/mlartifacts/<run id>`` (next to the database, not the current folder).
+    """
+
+    def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT):
+        self.uri = tracking_uri(uri)
+        self.client = MlflowClient(tracking_uri=self.uri)
+        self.experiment = experiment
+        self.experiment_id = self._experiment_id(experiment)
+
+    def _experiment_id(self, name: str) -> str:
+        exp = self.client.get_experiment_by_name(name)
+        if exp is not None:
+            return exp.experiment_id
+        location = None
+        if self.uri.startswith("sqlite:///") and self.uri != "sqlite:///:memory:":
+            location = (Path(self.uri[len("sqlite:///"):]).expanduser().resolve().parent / "mlartifacts").as_uri()
+        try:
+            return self.client.create_experiment(name, artifact_location=location)
+        except MlflowException:  # created concurrently by another worker
+            exp = self.client.get_experiment_by_name(name)
+            if exp is None:
+                raise
+            return exp.experiment_id
+
+    # ------------------------------------------------------------------ writing
+    def start_run(self, params: dict[str, str], tags: dict[str, str | None] | None = None,
+                  parent_run_id: str | None = None, run_name: str | None = None) -> TrackedRun:
+        """Start a run (a child of ``parent_run_id`` if given) with ``params`` logged up front."""
+        all_tags = {"code_version": __version__, "status": "running", **(tags or {})}
+        if parent_run_id:
+            self.get_run(parent_run_id)  # fail early on a wrong id
+            all_tags[PARENT_TAG] = parent_run_id
+        run = self.client.create_run(self.experiment_id, run_name=run_name,
+                                     tags={k: str(v) for k, v in all_tags.items() if v is not None})
+        self.client.log_batch(run.info.run_id, params=[Param(k, str(v)) for k, v in params.items()])
+        return TrackedRun(self.client, run.info.run_id)
+
+    # ------------------------------------------------------------------ reading
+    def get_run(self, run_id: str) -> RunRecord:
+        try:
+            return _record(self.client.get_run(run_id))
+        except MlflowException:
+            raise ConfigError(f"no MLflow run with id {run_id!r} at {self.uri}") from None
+
+    def find_runs(self, tags: dict[str, str] | None = None, status: str | None = "FINISHED") -> list[RunRecord]:
+        """Runs of this experiment whose tags equal ``tags`` (and with this MLflow status), newest first."""
+        clauses = [f"tags.`{k}` = {_quote(v)}" for k, v in (tags or {}).items()]
+        if status:
+            clauses.append(f"attributes.status = '{status}'")
+        out, token = [], None
+        while True:
+            page = self.client.search_runs([self.experiment_id], filter_string=" and ".join(clauses),
+                                           run_view_type=ViewType.ACTIVE_ONLY, max_results=1000,
+                                           order_by=["attributes.start_time DESC"], page_token=token)
+            out.extend(_record(r) for r in page)
+            token = page.token
+            if not token:
+                return out
+
+    def find_run(self, task_key: str, status: str | None = "FINISHED") -> RunRecord | None:
+        """The newest run tagged ``task_key`` (finished ones only by default), or None."""
+        runs = self.find_runs({"task_key": task_key}, status=status)
+        return runs[0] if runs else None
+
+    def children(self, parent_run_id: str, status: str | None = None) -> list[RunRecord]:
+        return self.find_runs({PARENT_TAG: parent_run_id}, status=status)
+
+    def metric_history(self, run_id: str, key: str) -> tuple[list[int], list[float]]:
+        """(steps, values) of one metric, in step order (e.g. eval_acc_kuka per epoch)."""
+        hist = sorted(self.client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp))
+        return [m.step for m in hist], [float(m.value) for m in hist]
+
+    def load_state_dict(self, run_id: str, name: str = MODEL_ARTIFACT) -> dict:
+        with tempfile.TemporaryDirectory() as tmp:
+            try:
+                path = self.client.download_artifacts(run_id, name, tmp)
+            except (MlflowException, OSError):
+                raise ConfigError(f"run {run_id} has no {name} artifact") from None
+            return torch.load(path, map_location="cpu", weights_only=True)
+
+    def load_mt_net(self, run_id: str):
+        """Rebuild a trained MT-Net (robots and sl from the run's params) on the CPU."""
+        from .models import MTNet
+
+        run = self.get_run(run_id)
+        kind = run.params.get("kind")
+        if kind != "mt":
+            raise ConfigError(f"source run {run_id} is not an MT-Net run (kind={kind})")
+        if run.status != "FINISHED":
+            reason = run.tags.get("failure_reason", "")
+            raise ConfigError(f"source run {run_id} did not finish (status {run.status}{': ' + reason if reason else ''})")
+        net = MTNet(run.params["robots"].split(","), int(run.params["sl"]))
+        net.load_state_dict(self.load_state_dict(run_id))
+        return net

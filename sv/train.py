@@ -1,0 +1,330 @@
+"""Train one network: a baseline, an MT-Net (with GradNorm) or a transfer net.
+
+Definitions used everywhere in sv-bench:
+
+* **Accuracy** (percent, per robot, on the eval split, in litres)::
+
+      accuracy = 100 * (1 - mean(|pred - true| / true))
+
+  100 is perfect; a poor predictor can score below 0.
+* **Label normalisation**: every robot's labels are divided by ONE number, the
+  largest Kuka SV of the dataset's whole training split (the paper: "normalized
+  to Kuka's maximum volume of 311.17 litres"). A dataset without Kuka uses the
+  largest SV of its first robot (``dataset.robots[0]``, alphabetical) instead;
+  the robot and value are logged as params ``normaliser_robot``/``normaliser_litres``.
+  Using the whole split (not the first ``datasize`` rows) keeps the scale the same
+  for every data size, so transferred weights see the labels they were trained on.
+* **Losses**: training minimises MSE on normalised labels (Adagrad, lr 0.1);
+  reported losses (``train_loss``, ``eval_loss_<robot>``) are MSE in litres^2.
+  ``train_loss`` is the mean over the epoch's batches (and over robots for an MT-Net).
+* **Batch size** default: ``max(1, datasize // 100)``, so an epoch is always ~100
+  steps (paper: batch 1, 10, 1000 for 100, 1000, 100k samples).
+* **Divergence**: a non-finite loss or weight stops the run with status
+  ``failed`` and a reason; failed runs carry no curve fit and must not be averaged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import random
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+from torch import nn
+
+from .datasets.store import Dataset
+from .errors import ConfigError, DatasetError
+from .gains import CurveFit, fit_curve
+from .gradnorm import GradNorm
+from .models import N_HIDDEN, MTNet, SVNet, transfer_init
+
+KINDS = ("baseline", "mt", "transfer")
+STEPS_PER_EPOCH = 100
+NORMALISER_ROBOT = "kuka"
+
+
+def default_batch_size(datasize: int) -> int:
+    return max(1, datasize // STEPS_PER_EPOCH)
+
+
+def pick_device(name: str = "auto") -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device={name!r} requested but no CUDA device is available (use cpu or auto)")
+    try:
+        torch.device(name)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device={name!r} is not a torch device; use auto, cpu, cuda or cuda:N") from None
+    return name
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``robots``: MT source robots (for a transfer: the source's,
+    filled in from the source net). ``target``: the robot a baseline/transfer learns.
+    ``sl``: shared layers of the MT-Net (transfer: the source's). ``hl``: hidden layer
+    copied by a transfer. ``datasize``/``batch_size`` None: whole split / default rule."""
+
+    kind: str
+    robots: tuple[str, ...] = ()
+    target: str | None = None
+    sl: int | None = None
+    hl: int | None = None
+    datasize: int | None = None
+    epochs: int = 100
+    lr: float = 0.1
+    batch_size: int | None = None
+    seed: int = 0
+    device: str = "auto"
+    gradnorm_lr: float = 0.025
+
+    def __post_init__(self):
+        object.__setattr__(self, "robots", tuple(self.robots))
+        if self.kind not in KINDS:
+            raise ConfigError(f"kind must be one of {', '.join(KINDS)}, got kind={self.kind!r}")
+        for name in (*self.robots, *([self.target] if self.target else [])):
+            if not name or "," in name:
+                raise ConfigError(f"robot names must be non-empty and contain no comma, got {name!r}")
+        layers = f"1..{N_HIDDEN}"
+        if self.kind == "mt":
+            if len(self.robots) < 2 or len(set(self.robots)) != len(self.robots):
+                raise ConfigError(f"an MT-Net needs at least 2 distinct robots, got robots={','.join(self.robots)!r}")
+            if self.sl not in range(1, N_HIDDEN + 1):
+                raise ConfigError(f"sl must be in {layers}, got sl={self.sl}")
+            if self.target is not None or self.hl is not None:
+                raise ConfigError("an MT-Net takes no target or hl")
+        else:
+            if not self.target:
+                raise ConfigError(f"a {self.kind} run needs a target robot")
+        if self.kind == "baseline" and (self.robots or self.sl is not None or self.hl is not None):
+            raise ConfigError("a baseline takes only a target robot (no robots, sl or hl)")
+        if self.kind == "transfer":
+            if self.hl not in range(1, N_HIDDEN + 1):
+                raise ConfigError(f"hl must be in {layers}, got hl={self.hl}")
+            if self.sl is not None and self.hl > self.sl:
+                raise ConfigError(f"hl={self.hl} > sl={self.sl}: only shared layers of the MT-Net can be transferred")
+            if self.target in self.robots:
+                raise ConfigError(f"target={self.target!r} is one of the source robots ({','.join(self.robots)}); "
+                                  "transfer targets must be unseen")
+        for name, low in (("epochs", 1), ("datasize", 1), ("batch_size", 1)):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < low):
+                raise ConfigError(f"{name} must be an integer >= {low}, got {name}={value!r}")
+        for name in ("lr", "gradnorm_lr"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {name}={getattr(self, name)!r}")
+
+    @property
+    def train_robots(self) -> tuple[str, ...]:
+        """The robots whose labels this network fits (its outputs, in order)."""
+        return self.robots if self.kind == "mt" else (self.target,)
+
+    def resolve(self, dataset: Dataset, source: MTNet | None = None) -> TrainConfig:
+        """Check against the dataset (and transfer source); fill datasize, batch_size, device."""
+        cfg = self
+        if self.kind == "transfer":
+            if source is None:
+                raise ConfigError("a transfer run needs a source MT-Net")
+            if self.robots and (self.robots, self.sl) != (source.robots, source.sl):
+                raise ConfigError(f"config robots/sl ({','.join(self.robots)}, sl={self.sl}) disagree with the "
+                                  f"source MT-Net ({','.join(source.robots)}, sl={source.sl})")
+            cfg = replace(self, robots=source.robots, sl=source.sl)  # re-validates hl <= sl, unseen target
+        for robot in cfg.train_robots:
+            if robot not in dataset.robots:
+                raise ConfigError(f"robot {robot!r} is not in dataset {dataset.path} (has {', '.join(dataset.robots)})")
+        n_train = dataset.size("train")
+        datasize = cfg.datasize or n_train
+        if datasize > n_train:
+            raise DatasetError(f"datasize={datasize} is larger than the training split of {dataset.path} ({n_train} rows)")
+        batch_size = cfg.batch_size or default_batch_size(datasize)
+        if batch_size > datasize:
+            raise ConfigError(f"batch_size={batch_size} is larger than datasize={datasize}")
+        return replace(cfg, datasize=datasize, batch_size=batch_size, device=pick_device(cfg.device))
+
+    def label(self) -> str:
+        """Short human name, e.g. transfer-baxter-hl1-from-kuka,wam-sl1-n100-s0 (MLflow run name)."""
+        parts = {"baseline": [self.target], "mt": [",".join(self.robots), f"sl{self.sl}"],
+                 "transfer": [self.target, f"hl{self.hl}", "from", ",".join(self.robots), f"sl{self.sl}"]}
+        return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}"])
+
+    def params(self) -> dict[str, str]:
+        """MLflow params (strings; 'none' for unset). Call on a resolved config."""
+        keys = ("kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "batch_size", "epochs", "device")
+        out = {k: getattr(self, k) for k in keys}
+        out["robots"] = ",".join(self.robots)
+        if self.kind == "mt":
+            out["gradnorm_lr"] = self.gradnorm_lr
+        return {k: "none" if v is None or v == "" else str(v) for k, v in out.items()}
+
+
+@dataclass
+class TrainResult:
+    """Curves are keyed like the MLflow metrics: train_loss, eval_loss_<robot>,
+    eval_acc_<robot>, gradnorm_w_<robot> (MT only); ``epochs`` is their x axis."""
+
+    config: TrainConfig
+    status: str  # "finished" | "failed"
+    failure_reason: str | None
+    epochs: list[int]
+    curves: dict[str, list[float]]
+    final_accuracy: dict[str, float]
+    fits: dict[str, CurveFit]
+    normaliser_robot: str
+    normaliser_litres: float
+    model: nn.Module
+    run_id: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "finished"
+
+    @property
+    def accuracy(self) -> float:
+        """Final eval accuracy of a single-robot run (baseline/transfer)."""
+        if len(self.final_accuracy) != 1:
+            raise ValueError("accuracy is per robot for an MT-Net; use final_accuracy")
+        return next(iter(self.final_accuracy.values()))
+
+
+def label_normaliser(dataset: Dataset) -> tuple[str, float]:
+    robot = NORMALISER_ROBOT if NORMALISER_ROBOT in dataset.robots else dataset.robots[0]
+    return robot, float(dataset.labels("train", robot).max())
+
+
+def build_model(cfg: TrainConfig, source: MTNet | None = None) -> nn.Module:
+    if cfg.kind == "mt":
+        return MTNet(cfg.robots, cfg.sl)
+    net = SVNet()
+    return transfer_init(net, source, cfg.hl) if cfg.kind == "transfer" else net
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, x: torch.Tensor, y_litres: torch.Tensor, scale: float) -> tuple[list[float], list[float]]:
+    """Per-robot eval MSE (litres^2) and accuracy (percent, module docstring)."""
+    model.eval()
+    pred = model(x).reshape(len(x), -1) * scale
+    mse = ((pred - y_litres) ** 2).mean(dim=0)
+    acc = 100.0 * (1.0 - ((pred - y_litres).abs() / y_litres).mean(dim=0))
+    return mse.tolist(), acc.tolist()
+
+
+def _tensors(dataset: Dataset, split: str, robots, n, device) -> tuple[torch.Tensor, torch.Tensor]:
+    x = torch.tensor(dataset.inputs(split, n), device=device)  # copies: the frame's arrays are read-only
+    y = np.stack([dataset.labels(split, r, n) for r in robots], axis=1)
+    return x, torch.tensor(y, dtype=torch.float32, device=device)
+
+
+@contextlib.contextmanager
+def _deterministic(seed: int):
+    """Seed everything and switch on deterministic kernels, restoring the global flag after."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS needs it for determinism
+    was = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(was)
+
+
+def _divergence(train_loss: float, eval_loss: list[float], model: nn.Module) -> str | None:
+    if not np.isfinite(train_loss):
+        return f"train loss is {train_loss}"
+    if not np.isfinite(eval_loss).all():
+        return f"eval loss is {eval_loss}"
+    if not all(torch.isfinite(p).all() for p in model.parameters()):
+        return "non-finite network weights"
+    return None
+
+
+def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
+          on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
+    """Train one network; ``on_epoch(epoch, metrics)`` is called after every epoch."""
+    cfg = cfg.resolve(dataset, source)
+    robots, n, bs = cfg.train_robots, cfg.datasize, cfg.batch_size
+    norm_robot, scale = label_normaliser(dataset)
+    x, y = _tensors(dataset, "train", robots, n, cfg.device)
+    y = y / scale
+    x_eval, y_eval = _tensors(dataset, "eval", robots, None, cfg.device)
+    curves: dict[str, list[float]] = {}
+    epochs: list[int] = []
+    status, reason = "finished", None
+    with _deterministic(cfg.seed):
+        model = build_model(cfg, source).to(cfg.device)
+        opt = torch.optim.Adagrad(model.parameters(), lr=cfg.lr)
+        gn = GradNorm(len(robots), model.last_shared().weight, lr=cfg.gradnorm_lr) if cfg.kind == "mt" else None
+        order = torch.Generator().manual_seed(cfg.seed)  # data order, independent of init
+        for epoch in range(1, cfg.epochs + 1):
+            model.train()
+            perm = torch.randperm(n, generator=order).to(cfg.device)
+            loss_sum = torch.zeros((), device=cfg.device)  # summed on device: no sync per step
+            for start in range(0, n, bs):
+                idx = perm[start:start + bs]
+                losses = ((model(x[idx]).reshape(len(idx), -1) - y[idx]) ** 2).mean(dim=0)  # MSE per robot
+                opt.zero_grad(set_to_none=True)
+                if gn is None:
+                    losses.sum().backward()
+                else:
+                    gn.backward(losses)
+                opt.step()
+                if gn is not None:
+                    gn.step()
+                loss_sum += losses.detach().mean() * len(idx)
+            train_loss = loss_sum.item() / n * scale**2
+            eval_loss, eval_acc = evaluate(model, x_eval, y_eval, scale)
+            metrics = {"train_loss": train_loss}
+            for j, robot in enumerate(robots):
+                metrics[f"eval_loss_{robot}"] = eval_loss[j]
+                metrics[f"eval_acc_{robot}"] = eval_acc[j]
+                if gn is not None:
+                    metrics[f"gradnorm_w_{robot}"] = float(gn.weights[j].detach())
+            epochs.append(epoch)
+            for key, value in metrics.items():
+                curves.setdefault(key, []).append(value)
+            if on_epoch is not None:
+                on_epoch(epoch, metrics)
+            if why := _divergence(train_loss, eval_loss, model):
+                status, reason = "failed", f"diverged at epoch {epoch}: {why}"
+                break
+    final = {r: curves[f"eval_acc_{r}"][-1] for r in robots}
+    fits = {r: fit_curve(epochs, curves[f"eval_acc_{r}"]) for r in robots} if status == "finished" else {}
+    return TrainResult(cfg, status, reason, epochs, curves, final, fits, norm_robot, scale, model)
+
+
+def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | None = None,
+             parent_run_id: str | None = None, source_run_id: str | None = None,
+             run_name: str | None = None) -> TrainResult:
+    """Train with MLflow tracking: one run (a child of ``parent_run_id`` if given).
+
+    ``tracker`` is a ``sv.tracking.Tracker``. A transfer loads its MT-Net from
+    ``source_run_id``. Returns the result with ``run_id`` set. An exception while
+    training ends the run FAILED (with the reason) and propagates.
+    """
+    source = None
+    if cfg.kind == "transfer":
+        if not source_run_id:
+            raise ConfigError("a transfer run needs source_run_id (an MT-Net run)")
+        source = tracker.load_mt_net(source_run_id)
+    cfg = cfg.resolve(dataset, source)
+    norm_robot, scale = label_normaliser(dataset)
+    params = {**cfg.params(), "dataset_hash": dataset.content_hash,
+              "normaliser_robot": norm_robot, "normaliser_litres": repr(scale)}
+    tags = {"task_key": task_key, "source_run_id": source_run_id}
+    with tracker.start_run(params, tags=tags, parent_run_id=parent_run_id,
+                           run_name=run_name or cfg.label()) as run:
+        result = train(cfg, dataset, source, on_epoch=run.log_metrics)
+        result.run_id = run.run_id
+        single = cfg.kind != "mt"
+        for robot, fit in result.fits.items():
+            run.log_fit(fit, suffix="" if single else f"_{robot}")
+        if result.ok:
+            run.log_state_dict(result.model.state_dict())
+        run.log_curves_png(result.epochs, result.curves)
+        run.end(result.status, result.failure_reason)
+    return result

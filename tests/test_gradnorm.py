@@ -1,0 +1,82 @@
+import torch
+from torch import nn
+
+from sv.gradnorm import GradNorm
+
+
+class _Tiny(nn.Module):
+    """A shared layer and one linear head per task."""
+
+    def __init__(self, n_tasks):
+        super().__init__()
+        self.shared = nn.Linear(6, 16)
+        self.heads = nn.ModuleList(nn.Linear(16, 1) for _ in range(n_tasks))
+
+    def forward(self, x):
+        z = torch.relu(self.shared(x))
+        return torch.cat([h(z) for h in self.heads], dim=1)
+
+
+def _run(scales, steps=60, lr=0.05, seed=0, model_lr=1e-3, same_heads=False):
+    """Same regression target for every task; task i's loss is multiplied by scales[i]."""
+    torch.manual_seed(seed)
+    n = len(scales)
+    model = _Tiny(n)
+    if same_heads:  # fully symmetric tasks
+        for head in model.heads[1:]:
+            head.load_state_dict(model.heads[0].state_dict())
+    opt = torch.optim.SGD(model.parameters(), lr=model_lr)
+    gn = GradNorm(n, model.shared.weight, lr=lr)
+    x = torch.randn(64, 6)
+    y = (x @ torch.randn(6, 1)).repeat(1, n)
+    scale = torch.tensor(scales)
+    history, g_ratio = [], []
+    for _ in range(steps):
+        losses = scale * ((model(x) - y) ** 2).mean(dim=0)
+        norms = [torch.autograd.grad(losses[i], model.shared.weight, retain_graph=True)[0].norm() for i in range(n)]
+        g = gn.weights.detach() * torch.stack(norms)  # G_i before this step
+        g_ratio.append(float(g.max() / g.min()))
+        opt.zero_grad()
+        gn.backward(losses)
+        opt.step()
+        gn.step()
+        history.append(gn.weights.detach().clone())
+    return gn, history, g_ratio
+
+
+def test_scaled_task_weight_goes_down():
+    gn, history, g_ratio = _run([10.0, 1.0])
+    w = history[-1]
+    assert w[0] < 0.5 < 1.5 < w[1]  # rebalanced, clearly
+    assert history[5][0] > w[0]  # and it kept moving the same way
+    assert g_ratio[-1] < 0.5 * g_ratio[0]  # the weighted gradient norms got closer (from ~10)
+
+
+def test_weights_positive_and_sum_to_n():
+    # A large weight learning rate would push the scaled task's weight below 0 without the clamp.
+    gn, history, _ = _run([1.0, 30.0, 300.0], steps=40, lr=0.5, model_lr=1e-5)
+    for w in history:
+        assert (w > 0).all()
+        assert torch.isclose(w.sum(), torch.tensor(3.0), atol=1e-5)
+    assert min(float(w.min()) for w in history) < 0.05  # the clamp was exercised
+
+
+def test_balanced_tasks_keep_equal_weights():
+    gn, history, _ = _run([1.0, 1.0, 1.0], steps=20, same_heads=True)
+    assert torch.allclose(history[-1], torch.ones(3), atol=1e-4)
+
+
+def test_model_gradient_is_weighted_sum():
+    torch.manual_seed(0)
+    model = _Tiny(2)
+    gn = GradNorm(2, model.shared.weight)
+    with torch.no_grad():
+        gn.weights.copy_(torch.tensor([0.5, 1.5]))
+    x, y = torch.randn(8, 6), torch.randn(8, 2)
+    losses = ((model(x) - y) ** 2).mean(dim=0)
+    gn.backward(losses)
+    got = model.shared.weight.grad.clone()
+    model.zero_grad()
+    ((model(x) - y) ** 2).mean(dim=0).mul(torch.tensor([0.5, 1.5])).sum().backward()
+    assert torch.allclose(got, model.shared.weight.grad)
+    assert gn.weights.grad is not None and gn.initial_losses is not None

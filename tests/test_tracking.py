@@ -1,0 +1,147 @@
+import pytest
+import torch
+
+import sv
+from sv.datasets import load
+from sv.datasets.synthetic import make_synthetic
+from sv.errors import ConfigError
+from sv.models import MTNet
+from sv.tracking import Tracker
+from sv.train import TrainConfig, run_task
+
+PARAMS = {"kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "batch_size", "epochs",
+          "dataset_hash", "device"}
+FAST = dict(batch_size=20, device="cpu")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """One database shared by the module (creating one costs ~2 s): a grid parent with an
+    MT-Net child, a transfer from it, and a diverged baseline."""
+    root = tmp_path_factory.mktemp("tracking")
+    make_synthetic(root / "ds", n_train=200, n_eval=50)
+    ds = load(root / "ds")
+    tracker = Tracker(f"sqlite:///{root}/mlflow.db", "test")
+    parent = tracker.start_run({"grid": "test"}, run_name="grid")
+    mt = run_task(TrainConfig("mt", robots=("kuka", "wam"), sl=2, epochs=3, **FAST), ds, tracker,
+                  task_key="mt/kuka,wam/sl2", parent_run_id=parent.run_id)
+    trf = run_task(TrainConfig("transfer", target="baxter", hl=2, datasize=100, epochs=4, **FAST), ds, tracker,
+                   task_key="trf/baxter", parent_run_id=parent.run_id, source_run_id=mt.run_id)
+    bad = run_task(TrainConfig("baseline", target="kuka", lr=1e6, datasize=100, epochs=3, **FAST), ds, tracker,
+                   task_key="base/kuka")
+    parent.end()
+    return dict(root=root, ds=ds, tracker=tracker, parent=parent.run_id, mt=mt, trf=trf, bad=bad)
+
+
+def test_params_and_tags(env):
+    tr = env["tracker"]
+    run = tr.get_run(env["trf"].run_id)
+    assert PARAMS <= set(run.params)
+    p = run.params
+    assert (p["kind"], p["robots"], p["target"], p["sl"], p["hl"]) == ("transfer", "kuka,wam", "baxter", "2", "2")
+    assert (p["datasize"], p["batch_size"], p["epochs"], p["lr"], p["seed"]) == ("100", "20", "4", "0.1", "0")
+    assert p["dataset_hash"] == env["ds"].content_hash and p["device"] == "cpu"
+    assert p["normaliser_robot"] == "kuka"
+    assert run.status == "FINISHED"
+    assert run.tags["task_key"] == "trf/baxter"
+    assert run.tags["code_version"] == sv.__version__
+    assert run.tags["source_run_id"] == env["mt"].run_id
+    assert run.tags["status"] == "finished" and "failure_reason" not in run.tags
+    # The MT-Net's config is recoverable from its params.
+    mp = tr.get_run(env["mt"].run_id).params
+    assert (mp["kind"], mp["robots"], mp["sl"], mp["target"], mp["hl"]) == ("mt", "kuka,wam", "2", "none", "none")
+
+
+def test_per_epoch_metrics_and_fit(env):
+    tr = env["tracker"]
+    trf, mt = env["trf"], env["mt"]
+    for key in ("train_loss", "eval_loss_baxter", "eval_acc_baxter"):
+        steps, values = tr.metric_history(trf.run_id, key)
+        assert steps == [1, 2, 3, 4] and values == pytest.approx(trf.curves[key])
+    run = tr.get_run(trf.run_id)
+    assert run.metrics["fit_c"] == pytest.approx(trf.fits["baxter"].c)
+    assert {"fit_a", "fit_b"} <= set(run.metrics)
+    for robot in ("kuka", "wam"):
+        for key in ("eval_loss_", "eval_acc_", "gradnorm_w_"):
+            assert tr.metric_history(mt.run_id, key + robot)[0] == [1, 2, 3]
+        # 3 epochs are too few to fit a, b, c: reported as a tag, not a crash.
+        assert tr.get_run(mt.run_id).tags[f"fit_failed_{robot}"] == "true"
+
+
+def test_artifacts(env):
+    tr, trf = env["tracker"], env["trf"]
+    state = tr.load_state_dict(trf.run_id)
+    assert state.keys() == trf.model.state_dict().keys()
+    assert torch.equal(state["hidden.0.weight"], trf.model.hidden[0].weight.detach())
+    png = next((env["root"] / "mlartifacts").glob(f"{trf.run_id}/artifacts/curves.png"))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # artifacts live next to the database
+
+
+def test_diverged_run_is_failed_with_reason(env):
+    run = env["tracker"].get_run(env["bad"].run_id)
+    assert run.status == "FAILED"
+    assert run.tags["status"] == "failed"
+    assert run.tags["failure_reason"].startswith("diverged at epoch")
+    assert "fit_c" not in run.metrics
+
+
+def test_find_runs_by_task_key(env):
+    tr = env["tracker"]
+    assert tr.find_run("trf/baxter").run_id == env["trf"].run_id
+    assert tr.find_run("base/kuka") is None  # only finished runs count by default
+    assert tr.find_run("base/kuka", status=None).run_id == env["bad"].run_id
+    assert tr.find_run("no/such/key") is None
+    assert tr.find_run("it's quoted") is None  # quotes in values are handled
+
+
+def test_nested_runs(env):
+    tr = env["tracker"]
+    children = {r.run_id for r in tr.children(env["parent"])}
+    assert children == {env["mt"].run_id, env["trf"].run_id}
+    assert tr.get_run(env["mt"].run_id).parent_run_id == env["parent"]
+    with pytest.raises(ConfigError, match="no MLflow run"):
+        tr.start_run({}, parent_run_id="0" * 32)
+
+
+def test_load_mt_net_round_trip_and_refusals(env):
+    tr = env["tracker"]
+    net = tr.load_mt_net(env["mt"].run_id)
+    assert isinstance(net, MTNet) and net.robots == ("kuka", "wam") and net.sl == 2
+    for key, value in env["mt"].model.state_dict().items():
+        assert torch.equal(net.state_dict()[key], value)
+    with pytest.raises(ConfigError, match="not an MT-Net"):
+        tr.load_mt_net(env["trf"].run_id)
+    with pytest.raises(ConfigError, match="no MLflow run"):
+        tr.load_mt_net("f" * 32)
+
+
+def test_exception_ends_run_failed(env):
+    tr = env["tracker"]
+    with pytest.raises(RuntimeError):
+        with tr.start_run({"kind": "mt"}, tags={"task_key": "boom"}) as run:
+            raise RuntimeError("out of memory")
+    rec = tr.find_run("boom", status=None)
+    assert rec.run_id == run.run_id and rec.status == "FAILED"
+    assert rec.tags["failure_reason"] == "RuntimeError: out of memory"
+    with pytest.raises(ConfigError, match="did not finish"):
+        tr.load_mt_net(run.run_id)
+
+
+def test_newest_finished_run_wins_and_cwd_is_untouched(env, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    tr = Tracker(env["tracker"].uri, "test")  # reopens the same experiment
+    first = tr.start_run({}, tags={"task_key": "dup"})
+    first.end()
+    second = tr.start_run({}, tags={"task_key": "dup"})
+    second.end()
+    assert tr.find_run("dup").run_id == second.run_id
+    assert len(tr.find_runs({"task_key": "dup"})) == 2
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,157 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from sv.datasets import load
+from sv.datasets.synthetic import make_synthetic
+from sv.errors import ConfigError, DatasetError, SVBenchError
+from sv.models import MTNet, SVNet
+from sv.train import TrainConfig, build_model, default_batch_size, evaluate, label_normaliser, train
+
+FAST = dict(epochs=3, batch_size=20, device="cpu")  # 10 steps per epoch on 200 rows
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # 2-core CI: torch's two intra-op threads fight the test runner; one is faster here.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ds")
+    make_synthetic(folder, n_train=200, n_eval=50, seed=0)
+    return load(folder)
+
+
+def test_default_batch_size_keeps_steps_per_epoch():
+    assert [default_batch_size(n) for n in (50, 100, 1000, 100_000)] == [1, 1, 10, 1000]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(kind="bogus", target="kuka"), "kind"),
+    (dict(kind="baseline"), "target"),
+    (dict(kind="mt", robots=("kuka",), sl=1), "at least 2"),
+    (dict(kind="mt", robots=("kuka", "kuka"), sl=1), "at least 2"),
+    (dict(kind="mt", robots=("kuka", "wam"), sl=0), "sl"),
+    (dict(kind="mt", robots=("kuka", "wam"), sl=4), "sl"),
+    (dict(kind="transfer", target="baxter", hl=0), "hl"),
+    (dict(kind="transfer", target="baxter", hl=4), "hl"),
+    (dict(kind="transfer", target="baxter", hl=2, robots=("kuka", "wam"), sl=1), "hl=2 > sl=1"),
+    (dict(kind="transfer", target="kuka", hl=1, robots=("kuka", "wam"), sl=1), "source robots"),
+    (dict(kind="baseline", target="kuka", epochs=0), "epochs"),
+    (dict(kind="baseline", target="kuka", lr=0.0), "lr"),
+    (dict(kind="baseline", target="kuka", batch_size=0), "batch_size"),
+])
+def test_config_validation(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        TrainConfig(**kwargs)
+
+
+def test_resolve_checks_dataset_and_fills_defaults(ds):
+    cfg = TrainConfig("baseline", target="kuka", device="cpu").resolve(ds)
+    assert (cfg.datasize, cfg.batch_size) == (200, 2)
+    assert TrainConfig("baseline", target="kuka", datasize=100).resolve(ds).batch_size == 1
+    with pytest.raises(ConfigError, match="'ur5' is not in dataset"):
+        TrainConfig("baseline", target="ur5").resolve(ds)
+    with pytest.raises(DatasetError, match="datasize=201"):
+        TrainConfig("baseline", target="kuka", datasize=201).resolve(ds)
+    with pytest.raises(ConfigError, match="batch_size"):
+        TrainConfig("baseline", target="kuka", datasize=10, batch_size=20).resolve(ds)
+    with pytest.raises(SVBenchError, match="source"):
+        TrainConfig("transfer", target="baxter", hl=1).resolve(ds)
+    mt = MTNet(("kuka", "wam"), 1)
+    with pytest.raises(ConfigError, match="hl=2 > sl=1"):
+        TrainConfig("transfer", target="baxter", hl=2).resolve(ds, mt)
+    with pytest.raises(ConfigError, match="unseen"):
+        TrainConfig("transfer", target="wam", hl=1).resolve(ds, mt)
+
+
+def test_accuracy_definition():
+    class Times(nn.Module):  # predicts 1.1 x the (normalised) truth, stored in column 0
+        def forward(self, x):
+            return 1.1 * x[:, 0]
+
+    truth = torch.tensor([[10.0], [20.0], [40.0]])
+    x = torch.cat([truth / 50.0, torch.zeros(3, 13)], dim=1)
+    mse, acc = evaluate(Times(), x, truth, scale=50.0)
+    assert acc == [pytest.approx(90.0)]  # 100 * (1 - mean |pred - true| / true)
+    assert mse == [pytest.approx(float(((0.1 * truth) ** 2).mean()), rel=1e-5)]  # litres^2
+
+
+def test_one_normaliser_for_all_robots(ds, tmp_path):
+    assert label_normaliser(ds) == ("kuka", pytest.approx(ds.labels("train", "kuka").max()))
+    make_synthetic(tmp_path, robots=("wam", "baxter"), n_train=20, n_eval=5)
+    no_kuka = load(tmp_path)
+    assert label_normaliser(no_kuka) == ("baxter", pytest.approx(no_kuka.labels("train", "baxter").max()))
+
+
+def test_baseline_trains_and_reports(ds):
+    res = train(TrainConfig("baseline", target="wam", **FAST), ds)
+    assert res.ok and res.status == "finished" and res.failure_reason is None
+    assert res.epochs == [1, 2, 3]
+    assert set(res.curves) == {"train_loss", "eval_loss_wam", "eval_acc_wam"}
+    assert all(len(v) == 3 for v in res.curves.values())
+    assert res.accuracy == res.final_accuracy["wam"] == res.curves["eval_acc_wam"][-1]
+    assert math.isfinite(res.accuracy)
+    assert res.normaliser_robot == "kuka"  # kuka normalises wam's labels too
+    assert isinstance(res.model, SVNet)
+    # The returned model reproduces the reported accuracy.
+    x = torch.tensor(ds.inputs("eval"))
+    y = torch.tensor(ds.labels("eval", "wam"), dtype=torch.float32)[:, None]
+    assert evaluate(res.model, x, y, res.normaliser_litres)[1][0] == pytest.approx(res.accuracy, abs=1e-4)
+
+
+def test_same_seed_same_numbers_different_seed_different(ds):
+    a = train(TrainConfig("baseline", target="kuka", seed=3, **FAST), ds)
+    b = train(TrainConfig("baseline", target="kuka", seed=3, **FAST), ds)
+    c = train(TrainConfig("baseline", target="kuka", seed=4, **FAST), ds)
+    assert a.curves == b.curves
+    for key in a.model.state_dict():
+        assert torch.equal(a.model.state_dict()[key], b.model.state_dict()[key])
+    assert a.curves["train_loss"] != c.curves["train_loss"]
+    assert a.curves["eval_acc_kuka"] != c.curves["eval_acc_kuka"]
+
+
+def test_divergence_marks_run_failed(ds):
+    res = train(TrainConfig("baseline", target="kuka", lr=1e6, datasize=100, epochs=5, device="cpu"), ds)
+    assert res.status == "failed" and not res.ok
+    assert res.failure_reason.startswith("diverged at epoch")
+    assert len(res.epochs) < 5  # stopped early
+    assert res.fits == {}  # no curve fit for a failed run
+
+
+def test_mt_with_gradnorm(ds):
+    robots = ("kuka", "wam", "sawyer")
+    cfg = TrainConfig("mt", robots=robots, sl=2, **FAST)
+    res = train(cfg, ds)
+    assert res.ok and isinstance(res.model, MTNet) and res.model.sl == 2
+    assert set(res.final_accuracy) == set(robots)
+    weights = np.array([res.curves[f"gradnorm_w_{r}"] for r in robots])
+    assert np.allclose(weights.sum(axis=0), 3.0, atol=1e-4) and (weights > 0).all()
+    assert not np.allclose(weights, 1.0)  # GradNorm did move them
+    again = train(cfg, ds)
+    assert again.curves == res.curves  # deterministic with GradNorm too
+
+
+def test_transfer_starts_from_source_layer(ds):
+    mt = MTNet(("kuka", "wam"), 2)
+    cfg = TrainConfig("transfer", target="baxter", hl=2, seed=5, **FAST).resolve(ds, mt)
+    assert cfg.robots == ("kuka", "wam") and cfg.sl == 2
+    torch.manual_seed(5)
+    baseline_init = SVNet()
+    torch.manual_seed(5)
+    net = build_model(cfg, mt)
+    assert torch.equal(net.hidden[1].weight, mt.shared[1].weight)
+    # Same seed as the baseline: only the copied layer differs at the start.
+    assert torch.equal(net.hidden[0].weight, baseline_init.hidden[0].weight)
+    assert torch.equal(net.out.weight, baseline_init.out.weight)
+    res = train(cfg, ds, source=mt)
+    assert res.ok and set(res.final_accuracy) == {"baxter"}
+    assert not torch.equal(res.model.hidden[1].weight, mt.shared[1].weight)  # fine-tuned, not frozen
