@@ -2,24 +2,27 @@
 
 A voxel of the world grid is occupied when its centre lies inside a link's
 solid at some time step: the centre is mapped into the link frame and the
-link's inside-fraction grid is sampled trilinearly (inside where >= 1/2).
+link's signed-distance grid is sampled trilinearly (inside where <= 0).
 Grids are bit-packed (one uint32 holds 32 voxels), one grid per trajectory of
 the chunk; the first time a bit is set the trajectory's voxel count goes up,
-so the swept volume is count * h^3 with no second pass.
+so the swept volume is count * h^3 with no second pass. Each trajectory's grid
+is shifted by its own sub-voxel phase so that the lattice is not aligned with
+the robot's base and joint axes (aligned lattices alias: a vertical joint axis
+through a voxel centre gives the same error at every step).
 """
 
 import warp as wp
 
 
 @wp.func
-def frac_at(frac: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, i: int, j: int, k: int) -> float:
+def sdf_at(sdf: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, i: int, j: int, k: int) -> float:
     if i < 0 or j < 0 or k < 0 or i >= n[0] or j >= n[1] or k >= n[2]:
-        return 0.0
-    return frac[base + (i * n[1] + j) * n[2] + k]
+        return 1.0e3  # far outside
+    return sdf[base + (i * n[1] + j) * n[2] + k]
 
 
 @wp.func
-def sample_trilinear(frac: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, u: wp.vec3) -> float:
+def sample_trilinear(sdf: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, u: wp.vec3) -> float:
     # u is in voxel units with voxel centres at integers.
     i0 = int(wp.floor(u[0]))
     j0 = int(wp.floor(u[1]))
@@ -27,10 +30,10 @@ def sample_trilinear(frac: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, u
     fx = u[0] - float(i0)
     fy = u[1] - float(j0)
     fz = u[2] - float(k0)
-    c00 = frac_at(frac, base, n, i0, j0, k0) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0, k0) * fx
-    c10 = frac_at(frac, base, n, i0, j0 + 1, k0) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0 + 1, k0) * fx
-    c01 = frac_at(frac, base, n, i0, j0, k0 + 1) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0, k0 + 1) * fx
-    c11 = frac_at(frac, base, n, i0, j0 + 1, k0 + 1) * (1.0 - fx) + frac_at(frac, base, n, i0 + 1, j0 + 1, k0 + 1) * fx
+    c00 = sdf_at(sdf, base, n, i0, j0, k0) * (1.0 - fx) + sdf_at(sdf, base, n, i0 + 1, j0, k0) * fx
+    c10 = sdf_at(sdf, base, n, i0, j0 + 1, k0) * (1.0 - fx) + sdf_at(sdf, base, n, i0 + 1, j0 + 1, k0) * fx
+    c01 = sdf_at(sdf, base, n, i0, j0, k0 + 1) * (1.0 - fx) + sdf_at(sdf, base, n, i0 + 1, j0, k0 + 1) * fx
+    c11 = sdf_at(sdf, base, n, i0, j0 + 1, k0 + 1) * (1.0 - fx) + sdf_at(sdf, base, n, i0 + 1, j0 + 1, k0 + 1) * fx
     c0 = c00 * (1.0 - fy) + c10 * fy
     c1 = c01 * (1.0 - fy) + c11 * fy
     return c0 * (1.0 - fz) + c1 * fz
@@ -40,12 +43,13 @@ def sample_trilinear(frac: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, u
 def mark_sweep(
     poses: wp.array2d(dtype=wp.transformd),  # (S, L) link frames in the world (root) frame
     step_traj: wp.array(dtype=wp.int32),  # (S,) chunk-local trajectory of each step
-    frac: wp.array(dtype=wp.float32),  # all links' inside-fraction grids, flattened
-    link_base: wp.array(dtype=wp.int32),  # (L,) offset of each link's grid in frac
+    sdf: wp.array(dtype=wp.float32),  # all links' signed-distance grids, flattened
+    link_base: wp.array(dtype=wp.int32),  # (L,) offset of each link's grid in sdf
     link_dims: wp.array(dtype=wp.vec3i),  # (L,) grid shape of each link
     link_origin: wp.array(dtype=wp.vec3),  # (L,) min corner of each link's grid, link frame
     link_pitch: wp.array(dtype=wp.float32),  # (L,)
     grid_origin: wp.vec3,  # world min corner of the occupancy grid
+    phase: wp.array(dtype=wp.vec3),  # (B,) per-trajectory sub-voxel shift of the grid (de-aliasing)
     h: float,  # voxel size
     dims: wp.vec3i,  # occupancy grid shape
     words: int,  # uint32 words per trajectory grid
@@ -54,6 +58,7 @@ def mark_sweep(
 ):
     s, l = wp.tid()
     b = step_traj[s]
+    origin = grid_origin + phase[b]
     Td = poses[s, l]
     pd = wp.transform_get_translation(Td)
     qd = wp.transform_get_rotation(Td)
@@ -72,22 +77,22 @@ def mark_sweep(
         w = wp.transform_point(T, corner)
         lo = wp.min(lo, w)
         hi = wp.max(hi, w)
-    i0 = wp.max(int(wp.floor((lo[0] - grid_origin[0]) / h - 0.5)), 0)
-    j0 = wp.max(int(wp.floor((lo[1] - grid_origin[1]) / h - 0.5)), 0)
-    k0 = wp.max(int(wp.floor((lo[2] - grid_origin[2]) / h - 0.5)), 0)
-    i1 = wp.min(int(wp.ceil((hi[0] - grid_origin[0]) / h - 0.5)), dims[0] - 1)
-    j1 = wp.min(int(wp.ceil((hi[1] - grid_origin[1]) / h - 0.5)), dims[1] - 1)
-    k1 = wp.min(int(wp.ceil((hi[2] - grid_origin[2]) / h - 0.5)), dims[2] - 1)
+    i0 = wp.max(int(wp.floor((lo[0] - origin[0]) / h - 0.5)), 0)
+    j0 = wp.max(int(wp.floor((lo[1] - origin[1]) / h - 0.5)), 0)
+    k0 = wp.max(int(wp.floor((lo[2] - origin[2]) / h - 0.5)), 0)
+    i1 = wp.min(int(wp.ceil((hi[0] - origin[0]) / h - 0.5)), dims[0] - 1)
+    j1 = wp.min(int(wp.ceil((hi[1] - origin[1]) / h - 0.5)), dims[1] - 1)
+    k1 = wp.min(int(wp.ceil((hi[2] - origin[2]) / h - 0.5)), dims[2] - 1)
 
     base = link_base[l]
     word0 = b * words
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
             for k in range(k0, k1 + 1):
-                centre = grid_origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, (float(k) + 0.5) * h)
+                centre = origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, (float(k) + 0.5) * h)
                 p = wp.transform_point(Tinv, centre)
                 u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
-                if sample_trilinear(frac, base, n, u) >= 0.5:
+                if sample_trilinear(sdf, base, n, u) <= 0.0:
                     idx = (i * dims[1] + j) * dims[2] + k
                     bit = wp.uint32(1) << wp.uint32(idx & 31)
                     old = wp.atomic_or(bits, word0 + (idx >> 5), bit)

@@ -14,6 +14,7 @@ chunks whose bit grids fit ``grid_bytes``, and time steps in blocks of
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from dataclasses import dataclass
@@ -86,7 +87,7 @@ class Grid:
 
     @classmethod
     def around(cls, centre: np.ndarray, radius: float, h: float) -> "Grid":
-        n = int(math.ceil(2 * radius / h)) + 2
+        n = int(math.ceil(2 * radius / h)) + 3  # +1 voxel for the per-trajectory phase shift
         origin = np.asarray(centre, dtype=np.float64) - n * h / 2
         return cls(origin, h, (n, n, n))
 
@@ -96,11 +97,11 @@ class _StagedSolids:
 
     def __init__(self, solids: list[LinkSolid], device: str):
         wp = _wp()
-        sizes = [s.frac.size for s in solids]
+        sizes = [s.sdf.size for s in solids]
         base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
-        self.frac = wp.array(np.concatenate([s.frac.ravel() for s in solids]).astype(np.float32), dtype=wp.float32, device=device)
+        self.sdf = wp.array(np.concatenate([s.sdf.ravel() for s in solids]).astype(np.float32), dtype=wp.float32, device=device)
         self.base = wp.array(base, dtype=wp.int32, device=device)
-        self.dims = wp.array(np.array([s.frac.shape for s in solids], np.int32), dtype=wp.vec3i, device=device)
+        self.dims = wp.array(np.array([s.sdf.shape for s in solids], np.int32), dtype=wp.vec3i, device=device)
         self.origin = wp.array(np.array([s.origin for s in solids], np.float32), dtype=wp.vec3, device=device)
         self.pitch = wp.array(np.array([s.pitch for s in solids], np.float32), dtype=wp.float32, device=device)
         self.count = len(solids)
@@ -116,20 +117,30 @@ def matrices_to_transforms(T: np.ndarray) -> np.ndarray:
     return np.concatenate([flat[:, :3, 3], quat], axis=1).reshape(T.shape[:-2] + (7,))
 
 
-def _mark(staged: _StagedSolids, grid: Grid, poses, step_traj, bits, counts, device: str) -> None:
+def grid_phases(pairs: np.ndarray, h: float) -> np.ndarray:
+    """Deterministic sub-voxel grid shift for each pair, from a hash of its values (chunking-independent)."""
+    out = np.empty((len(pairs), 3), np.float32)
+    for i, row in enumerate(np.ascontiguousarray(pairs, dtype=np.float64)):
+        digest = hashlib.blake2b(row.tobytes(), digest_size=6).digest()
+        out[i] = np.frombuffer(digest, dtype=np.uint16) / 65536.0
+    return out * np.float32(h)
+
+
+def _mark(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, bits, counts, device: str) -> None:
     wp = _wp()
     from kernels.occupancy import mark_sweep
 
     wp.launch(
         mark_sweep,
         dim=(poses.shape[0], poses.shape[1]),
-        inputs=[poses, step_traj, staged.frac, staged.base, staged.dims, staged.origin, staged.pitch,
-                wp.vec3(*grid.origin.astype(np.float32)), float(grid.h), wp.vec3i(*grid.dims), grid.words, bits, counts],
+        inputs=[poses, step_traj, staged.sdf, staged.base, staged.dims, staged.origin, staged.pitch,
+                wp.vec3(*grid.origin.astype(np.float32)), phase, float(grid.h), wp.vec3i(*grid.dims), grid.words, bits, counts],
         device=device,
     )
 
 
-def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, device: str | None = None) -> np.ndarray:
+def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, device: str | None = None,
+                phases: np.ndarray | None = None) -> np.ndarray:
     """Swept volume (litres) of rigid solids moved through given poses, one trajectory per list item.
 
     ``poses[b]`` is (steps, n_solids, 4, 4). Used for closed-form checks and by
@@ -142,7 +153,9 @@ def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, de
     flat = np.concatenate([matrices_to_transforms(p) for p in poses])
     bits = wp.zeros(len(poses) * grid.words, dtype=wp.uint32, device=device)
     counts = wp.zeros(len(poses), dtype=wp.int32, device=device)
-    _mark(staged, grid, wp.array(flat, dtype=wp.transformd, device=device), wp.array(traj, dtype=wp.int32, device=device), bits, counts, device)
+    phases = np.zeros((len(poses), 3), np.float32) if phases is None else np.asarray(phases, np.float32)
+    _mark(staged, grid, wp.array(flat, dtype=wp.transformd, device=device), wp.array(traj, dtype=wp.int32, device=device),
+          wp.array(phases, dtype=wp.vec3, device=device), bits, counts, device)
     return counts.numpy().astype(np.float64) * grid.h**3 * 1000.0
 
 
@@ -214,6 +227,7 @@ class SweptVolumeEngine:
         c2 = wp.array(pairs[:, dof:], dtype=wp.float64, device=d)
         bits = wp.zeros(len(pairs) * self.grid.words, dtype=wp.uint32, device=d)
         counts = wp.zeros(len(pairs), dtype=wp.int32, device=d)
+        phase = wp.array(grid_phases(pairs, self.grid.h), dtype=wp.vec3, device=d)
         n_links = self._link_joint.shape[0]
         for s0 in range(0, len(traj), self.max_steps):
             st = wp.array(traj[s0 : s0 + self.max_steps], dtype=wp.int32, device=d)
@@ -221,10 +235,10 @@ class SweptVolumeEngine:
             poses = wp.empty((st.shape[0], n_links), dtype=wp.transformd, device=d)
             wp.launch(fk_steps, dim=st.shape[0], device=d,
                       inputs=[c1, c2, st, tt, self._joint_origin, self._joint_axis, self._link_joint, self._link_offset, poses])
-            _mark(self._staged, self.grid, poses, st, bits, counts, d)
+            _mark(self._staged, self.grid, poses, st, phase, bits, counts, d)
         return counts.numpy().astype(np.float64) * self.grid.h**3 * 1000.0
 
     def memory_bound(self) -> int:
         """Upper bound on the engine's working memory in bytes (device and, on CPU, host)."""
         grid, steps = self.chunk * 4 * self.grid.words, self.max_steps * (self._link_joint.shape[0] * POSE_BYTES + 12)
-        return grid + steps + int(self._staged.frac.shape[0]) * 4 + self.chunk * 2 * self.robot.dof * 8
+        return grid + steps + int(self._staged.sdf.shape[0]) * 4 + self.chunk * 2 * self.robot.dof * 8

@@ -26,6 +26,7 @@ Definitions used everywhere in sv-bench:
 from __future__ import annotations
 
 import contextlib
+import numbers
 import os
 import random
 from collections.abc import Callable
@@ -110,10 +111,15 @@ class TrainConfig:
             if self.target in self.robots:
                 raise ConfigError(f"target={self.target!r} is one of the source robots ({','.join(self.robots)}); "
                                   "transfer targets must be unseen")
-        for name, low in (("epochs", 1), ("datasize", 1), ("batch_size", 1)):
+        for name in ("epochs", "datasize", "batch_size", "seed", "sl", "hl"):
             value = getattr(self, name)
-            if value is not None and (not isinstance(value, int) or value < low):
-                raise ConfigError(f"{name} must be an integer >= {low}, got {name}={value!r}")
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise ConfigError(f"{name} must be an integer, got {name}={value!r}")
+            object.__setattr__(self, name, int(value))  # numpy ints from a grid become plain ints
+            if name in ("epochs", "datasize", "batch_size") and value < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {name}={value!r}")
         for name in ("lr", "gradnorm_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {name}={getattr(self, name)!r}")

@@ -80,3 +80,26 @@ def test_model_gradient_is_weighted_sum():
     ((model(x) - y) ** 2).mean(dim=0).mul(torch.tensor([0.5, 1.5])).sum().backward()
     assert torch.allclose(got, model.shared.weight.grad)
     assert gn.weights.grad is not None and gn.initial_losses is not None
+
+
+def test_weight_gradient_follows_l1_to_detached_targets():
+    torch.manual_seed(1)
+    model = _Tiny(3)
+    gn = GradNorm(3, model.shared.weight)
+    x, y = torch.randn(16, 6), torch.randn(16, 3)
+    first = ((model(x) - y) ** 2).mean(dim=0)
+    gn.backward(first)  # records L_i(0)
+    gn.step()
+    with torch.no_grad():
+        model.heads[0].bias.add_(1.0)  # task 0 now trains worse: r_0 > 1
+    losses = ((model(x) - y) ** 2).mean(dim=0)
+    norms = torch.stack([torch.autograd.grad(losses[i], model.shared.weight, retain_graph=True)[0].norm()
+                         for i in range(3)])
+    w = gn.weights.detach().clone()
+    gn.backward(losses)
+    g = w * norms
+    ratio = losses.detach() / gn.initial_losses
+    target = g.mean() * ratio / ratio.mean()  # alpha = 1
+    # d/dw_i sum_j |G_j - target_j| with targets held constant, scaled by 1 / G_avg.
+    expected = torch.sign(g - target) * norms / target.mean()
+    assert torch.allclose(gn.weights.grad, expected, rtol=1e-4)

@@ -74,15 +74,16 @@ def test_resolve_checks_dataset_and_fills_defaults(ds):
 
 
 def test_accuracy_definition():
-    class Times(nn.Module):  # predicts 1.1 x the (normalised) truth, stored in column 0
+    class PlusFive(nn.Module):  # predicts the truth (stored in column 0, normalised) + 5 litres
         def forward(self, x):
-            return 1.1 * x[:, 0]
+            return x[:, 0] + 5.0 / 50.0
 
     truth = torch.tensor([[10.0], [20.0], [40.0]])
     x = torch.cat([truth / 50.0, torch.zeros(3, 13)], dim=1)
-    mse, acc = evaluate(Times(), x, truth, scale=50.0)
-    assert acc == [pytest.approx(90.0)]  # 100 * (1 - mean |pred - true| / true)
-    assert mse == [pytest.approx(float(((0.1 * truth) ** 2).mean()), rel=1e-5)]  # litres^2
+    mse, acc = evaluate(PlusFive(), x, truth, scale=50.0)
+    # 100 * (1 - mean |pred - true| / true): relative errors 0.5, 0.25, 0.125
+    assert acc == [pytest.approx(100.0 * (1.0 - (0.5 + 0.25 + 0.125) / 3), rel=1e-5)]
+    assert mse == [pytest.approx(25.0, rel=1e-5)]  # litres^2
 
 
 def test_one_normaliser_for_all_robots(ds, tmp_path):
@@ -117,6 +118,19 @@ def test_same_seed_same_numbers_different_seed_different(ds):
         assert torch.equal(a.model.state_dict()[key], b.model.state_dict()[key])
     assert a.curves["train_loss"] != c.curves["train_loss"]
     assert a.curves["eval_acc_kuka"] != c.curves["eval_acc_kuka"]
+
+
+def test_seed_sets_data_order(ds, monkeypatch):
+    import sv.train
+
+    def fixed_init(cfg, source=None):  # the same initial weights whatever the seed
+        torch.manual_seed(0)
+        return SVNet()
+
+    monkeypatch.setattr(sv.train, "build_model", fixed_init)
+    a = train(TrainConfig("baseline", target="kuka", seed=1, **FAST), ds)
+    b = train(TrainConfig("baseline", target="kuka", seed=2, **FAST), ds)
+    assert a.curves["train_loss"] != b.curves["train_loss"]  # only the batch order differs
 
 
 def test_divergence_marks_run_failed(ds):

@@ -1,10 +1,10 @@
-"""Each moving link's occupied solid, as an inside-fraction grid in the link frame.
+"""Each moving link's occupied solid, as a signed-distance grid in the link frame.
 
 The rule (it must not depend on a mesh being closed; most CAD meshes are not):
 
 1. Work on a fine lattice of pitch ``q = pitch / SUB`` in the link frame.
-2. Primitives (box, cylinder, sphere) are classified exactly: a fine voxel is
-   inside when its centre is inside the primitive.
+2. Primitives (box, cylinder, sphere) need no lattice: their exact signed
+   distance is evaluated at the link grid's voxel centres.
 3. Meshes are voxelised by their surface: a fine voxel is *surface* when the
    subdivided surface passes through it. Gaps narrower than about two fine
    voxels are sealed by one morphological closing. Every fine voxel that is then
@@ -16,13 +16,15 @@ The rule (it must not depend on a mesh being closed; most CAD meshes are not):
    small openings counts the space it wraps, and a polygon soup counts what its
    pieces enclose together; space that is open to the outside in more than a
    few directions (a concavity, a wide cup) stays empty.
-4. Fine values: enclosed = 1, surface = 1/2 (a surface voxel is on average
-   half inside), outside = 0. The link's grid at ``pitch`` holds the mean of
-   each SUB^3 block: the fraction of that voxel inside the solid.
+4. Signed distance on the fine lattice: 0 on surface voxels, minus the
+   distance to the nearest surface voxel in enclosed ones, plus it outside.
+   Surface voxel centres lie on the surface on average, so the zero level is
+   unbiased; the link grid at ``pitch`` takes the fine value at its centres.
+   Several elements of one link combine by the minimum (a union).
 
 The sweep kernel samples this grid trilinearly and counts a point as inside
-where the fraction is >= 1/2, which puts the boundary where the surface is
-rather than half a voxel outside it.
+where the distance is <= 0: the boundary lands between voxel centres where the
+surface is, instead of on a staircase that a rotating link would smear outward.
 """
 
 from __future__ import annotations
@@ -41,36 +43,35 @@ from .urdf import Geometry, MovingLink, Robot
 
 SUB = 4  # fine voxels per coarse voxel edge
 VISIBLE_MIN = 20  # of 26 lattice directions; chosen on the CAD arms (tube bores fill, concavities don't)
-ALGORITHM = "surface-close1-fill6-vis20-half-v1"  # bump when the rule changes: invalidates caches
+ALGORITHM = "surface-close1-fill6-vis20-sdf-v1"  # bump when the rule changes: invalidates caches
 DIRECTIONS = [d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0)]
 
 
 @dataclass(frozen=True)
 class LinkSolid:
-    """Inside fraction on a regular grid in the link frame; voxel (i, j, k) spans origin + [i, i+1) * pitch."""
+    """Signed distance (m, negative inside) at voxel centres origin + (i + 1/2) * pitch, link frame."""
 
     name: str
     origin: np.ndarray  # (3,) link-frame coordinates of the grid's min corner
     pitch: float
-    frac: np.ndarray  # (nx, ny, nz) float32 in [0, 1]
+    sdf: np.ndarray  # (nx, ny, nz) float32
+
+    @property
+    def inside(self) -> np.ndarray:
+        return self.sdf <= 0
 
     @property
     def volume(self) -> float:
-        """Volume in m^3 (sum of inside fractions)."""
-        return float(self.frac.sum(dtype=np.float64)) * self.pitch**3
+        """Volume in m^3 by counting inside voxel centres."""
+        return float(self.inside.sum()) * self.pitch**3
 
     @property
     def empty(self) -> bool:
-        return not bool((self.frac > 0).any())
-
-    def corners(self) -> np.ndarray:
-        """(8, 3) corners of the grid box in the link frame."""
-        hi = self.origin + np.array(self.frac.shape) * self.pitch
-        return np.array([[x, y, z] for x in (self.origin[0], hi[0]) for y in (self.origin[1], hi[1]) for z in (self.origin[2], hi[2])])
+        return not bool(self.inside.any())
 
     def radius(self) -> float:
-        """Largest distance of any occupied voxel corner from the link frame origin."""
-        idx = np.argwhere(self.frac > 0)
+        """Largest distance of any inside voxel's corner from the link frame origin."""
+        idx = np.argwhere(self.inside)
         if len(idx) == 0:
             return 0.0
         lo = self.origin + idx * self.pitch
@@ -112,16 +113,19 @@ def _surface_points(mesh, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _primitive_inside(g: Geometry, points_link: np.ndarray) -> np.ndarray:
+def _primitive_sdf(g: Geometry, points_link: np.ndarray) -> np.ndarray:
+    """Exact signed distance of a URDF primitive (negative inside)."""
     inv = np.linalg.inv(g.origin)
     p = points_link @ inv[:3, :3].T + inv[:3, 3]
     if g.kind == "box":
-        return (np.abs(p) <= np.asarray(g.size) / 2).all(axis=-1)
+        d = np.abs(p) - np.asarray(g.size) / 2
+        return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(axis=-1), 0)
     if g.kind == "cylinder":  # URDF cylinders run along the element's z axis
         r, length = g.size
-        return (p[..., 0] ** 2 + p[..., 1] ** 2 <= r * r) & (np.abs(p[..., 2]) <= length / 2)
+        d = np.stack([np.hypot(p[..., 0], p[..., 1]) - r, np.abs(p[..., 2]) - length / 2], axis=-1)
+        return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(axis=-1), 0)
     if g.kind == "sphere":
-        return (p**2).sum(axis=-1) <= g.size[0] ** 2
+        return np.linalg.norm(p, axis=-1) - g.size[0]
     raise ValueError(g.kind)
 
 
@@ -165,45 +169,56 @@ def _hit_directions(surface: np.ndarray) -> np.ndarray:
     return count
 
 
-def voxelize_link(link: MovingLink, pitch: float) -> LinkSolid:
-    """Inside-fraction grid of one link's geometry (see the module docstring for the rule)."""
+def _mesh_sdf(meshes, origin: np.ndarray, shape: np.ndarray, pitch: float) -> np.ndarray:
+    """Signed distance of the meshes' solid (rule in the module docstring) at the link grid's centres."""
     from scipy import ndimage
 
+    q = pitch / SUB
+    fine_shape = shape * SUB
+    surface = np.zeros(fine_shape, bool)
+    for mesh in meshes:
+        pts = _surface_points(mesh, spacing=q / 2)
+        idx = np.clip(np.floor((pts - origin) / q).astype(np.int64), 0, fine_shape - 1)
+        surface[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    closed = ndimage.binary_closing(surface, structure=np.ones((3, 3, 3), bool), iterations=1)
+    solid = ndimage.binary_fill_holes(closed) | (_hit_directions(closed) >= VISIBLE_MIN)
+    dist = ndimage.distance_transform_edt(~surface).astype(np.float32) * np.float32(q)
+    fine = np.where(solid & ~surface, -dist, dist)
+    # A coarse centre sits midway between fine centres SUB*i + SUB/2 - 1 and SUB*i + SUB/2.
+    lo, hi = SUB // 2 - 1, SUB // 2
+    n = shape
+    out = np.zeros(n, np.float32)
+    for dx in (lo, hi):
+        for dy in (lo, hi):
+            for dz in (lo, hi):
+                out += fine[dx::SUB, dy::SUB, dz::SUB][: n[0], : n[1], : n[2]]
+    return out / 8
+
+
+def voxelize_link(link: MovingLink, pitch: float) -> LinkSolid:
+    """Signed-distance grid of one link's geometry (see the module docstring for the rule)."""
     if not (pitch > 0 and np.isfinite(pitch)):
         raise RobotError(f"voxel pitch must be > 0, got {pitch}")
-    meshes = [(_load_mesh(g)) for g in link.geometry if g.kind == "mesh"]
+    meshes = [_load_mesh(g) for g in link.geometry if g.kind == "mesh"]
     prims = [g for g in link.geometry if g.kind != "mesh"]
     if not meshes and not prims:
-        return LinkSolid(link.name, np.zeros(3), pitch, np.zeros((1, 1, 1), np.float32))
+        return LinkSolid(link.name, np.zeros(3), pitch, np.ones((1, 1, 1), np.float32))
     bounds = [m.bounds for m in meshes] + [_primitive_bounds(g) for g in prims]
     lo = np.min([b[0] for b in bounds], axis=0)
     hi = np.max([b[1] for b in bounds], axis=0)
-    # One empty coarse voxel of margin on each side so the exterior surrounds the solid.
-    origin = np.floor(lo / pitch) * pitch - pitch
-    shape = (np.ceil((hi - origin) / pitch).astype(int) + 1) * SUB
-    q = pitch / SUB
-    fine = np.zeros(shape, np.float32)
-
+    # Two empty voxels of margin on each side: the exterior surrounds the solid and
+    # trilinear samples near the box edge see outside values.
+    origin = np.floor(lo / pitch) * pitch - 2 * pitch
+    shape = np.ceil((hi - origin) / pitch).astype(int) + 2
+    sdf = np.full(shape, np.inf, np.float32)
     if prims:
-        axes = [origin[d] + (np.arange(shape[d]) + 0.5) * q for d in range(3)]
+        axes = [origin[d] + (np.arange(shape[d]) + 0.5) * pitch for d in range(3)]
         centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
         for g in prims:
-            fine[_primitive_inside(g, centres)] = 1.0
+            sdf = np.minimum(sdf, _primitive_sdf(g, centres).astype(np.float32))
     if meshes:
-        surface = np.zeros(shape, bool)
-        for mesh in meshes:
-            pts = _surface_points(mesh, spacing=q / 2)
-            idx = np.floor((pts - origin) / q).astype(np.int64)
-            idx = np.clip(idx, 0, np.array(shape) - 1)
-            surface[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-        closed = ndimage.binary_closing(surface, structure=np.ones((3, 3, 3), bool), iterations=1)
-        solid = ndimage.binary_fill_holes(closed) | (_hit_directions(closed) >= VISIBLE_MIN)
-        enclosed = solid & ~surface
-        fine = np.maximum(fine, np.where(enclosed, 1.0, np.where(surface, 0.5, 0.0)).astype(np.float32))
-
-    n = shape // SUB
-    frac = fine.reshape(n[0], SUB, n[1], SUB, n[2], SUB).mean(axis=(1, 3, 5), dtype=np.float64).astype(np.float32)
-    return LinkSolid(link.name, origin, float(pitch), frac)
+        sdf = np.minimum(sdf, _mesh_sdf(meshes, origin, shape, pitch))
+    return LinkSolid(link.name, origin, float(pitch), sdf)
 
 
 # ------------------------------------------------------------------ cache
@@ -229,7 +244,7 @@ def link_solids(robot: Robot, pitch: float, cache: Path | None = None) -> list[L
             if path.is_file():
                 try:
                     with np.load(path) as z:
-                        out.append(LinkSolid(link.name, z["origin"], float(z["pitch"]), z["frac"]))
+                        out.append(LinkSolid(link.name, z["origin"], float(z["pitch"]), z["sdf"]))
                     continue
                 except (OSError, ValueError, KeyError):
                     pass  # a damaged cache entry is rebuilt below
@@ -237,7 +252,7 @@ def link_solids(robot: Robot, pitch: float, cache: Path | None = None) -> list[L
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez_compressed(tmp, origin=solid.origin, pitch=solid.pitch, frac=solid.frac)
+            np.savez_compressed(tmp, origin=solid.origin, pitch=solid.pitch, sdf=solid.sdf)
             os.replace(tmp, path)
         out.append(solid)
     return out

@@ -364,7 +364,7 @@ def _fmt(values) -> str:
     return " ".join(repr(float(v) + 0.0) for v in values)
 
 
-def _prim_xml(p: Prim, indent: str) -> list[str]:
+def _prim_xml(p: Prim, tag: str, indent: str) -> list[str]:
     rpy = "0 0 0"
     if p.kind == "cylinder" and p.axis == 0:
         rpy = f"0 {HALF_PI} 0"
@@ -374,23 +374,21 @@ def _prim_xml(p: Prim, indent: str) -> list[str]:
         shape = f'<box size="{_fmt(p.size)}"/>'
     else:
         shape = f'<cylinder radius="{p.size[0]!r}" length="{p.size[1]!r}"/>'
-    out = []
-    for tag in ("visual", "collision"):
-        out += [
-            f"{indent}<{tag}>",
-            f'{indent}  <origin xyz="{_fmt(p.center)}" rpy="{rpy}"/>',
-            f"{indent}  <geometry>{shape}</geometry>",
-            f"{indent}</{tag}>",
-        ]
-    return out
+    return [
+        f"{indent}<{tag}>",
+        f'{indent}  <origin xyz="{_fmt(p.center)}" rpy="{rpy}"/>',
+        f"{indent}  <geometry>{shape}</geometry>",
+        f"{indent}</{tag}>",
+    ]
 
 
 def _link_xml(name: str, prims: list[Prim]) -> list[str]:
     if not prims:
         return [f'  <link name="{name}"/>']
     out = [f'  <link name="{name}">']
-    for p in prims:
-        out += _prim_xml(p, "    ")
+    for tag in ("visual", "collision"):  # the same primitives in both
+        for p in prims:
+            out += _prim_xml(p, tag, "    ")
     out.append("  </link>")
     return out
 
