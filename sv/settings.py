@@ -18,6 +18,7 @@ ENV_ROBOTS_DIR = "SV_BENCH_ROBOTS_DIR"
 ENV_DATA_DIR = "SV_BENCH_DATA_DIR"
 ENV_TRACKING_URI = "SV_BENCH_TRACKING_URI"
 ENV_CACHE_DIR = "SV_BENCH_CACHE_DIR"
+BUILTIN = "builtin"  # robots_dir value that selects the built-in approximations explicitly
 
 
 def _config() -> dict:
@@ -42,7 +43,7 @@ def _resolve(explicit, env: str, key: str, default):
 def robots_dir(explicit: str | os.PathLike | None = None) -> Path | None:
     """Folder of CAD robot descriptions, or None to use the built-in approximations."""
     value = _resolve(explicit, ENV_ROBOTS_DIR, "robots_dir", None)
-    if value is None:
+    if value is None or str(value) == BUILTIN:
         return None
     path = Path(value).expanduser()
     if not path.is_dir():

@@ -528,6 +528,11 @@ def readme(results: dict) -> str:
         "x/y/z in the link frame (mm), primitives vs hull; the CAD collision geometry's volume (primitives:",
         "analytic; meshes: convex hull) for reference. The root link does not move and is ignored by the sweep.",
         "",
+        "Links without CAD visual geometry (the tip frames; Baxter's `left_hand` and Sawyer's `right_hand` only",
+        "have small collision cylinders) get no primitives. Links hung off the chain in the CAD descriptions",
+        "(Sawyer's head on `right_l0`, Baxter's gripper/camera frames and its `*_visual` collision-only links,",
+        "Sawyer's `*_2` collision links) are not part of the built-ins.",
+        "",
     ]
     for robot, (reports, widened, source) in results.items():
         root, tip = CHAINS[robot]

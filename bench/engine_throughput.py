@@ -1,0 +1,96 @@
+"""Swept-volume engine throughput: SV samples per second per robot and device, peak memory.
+
+    python bench/engine_throughput.py --robots-dir ROBOTS --n 200 --devices cpu,cuda
+
+For each robot the engine is built once (link voxelisation, cached), warmed up
+on a few pairs (kernel compile), then timed on N Table I pairs, ``--repeats``
+times (median reported). With more than one device the same pairs run on each
+and the script prints the ratio to the first device and the largest relative
+difference between devices. Prints a Markdown table; ``--json`` writes the rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sv.robots.catalogue import PAPER_ROBOTS, resolve  # noqa: E402
+from sv.robots.limits import TABLE_I  # noqa: E402
+from sv.sweep import DEFAULT_H, SweepConfig, SweptVolumeEngine, _wp  # noqa: E402
+from sv.trajectories import sample_pairs  # noqa: E402
+
+
+def peak_host_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robots", default=",".join(PAPER_ROBOTS))
+    ap.add_argument("--robots-dir", default=None, help="CAD robots folder (default: built-in approximations)")
+    ap.add_argument("--n", type=int, default=200, help="pairs timed per robot and device")
+    ap.add_argument("--h", type=float, default=DEFAULT_H)
+    ap.add_argument("--devices", default="cpu")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    wp = _wp()
+    pairs = sample_pairs(args.n, TABLE_I, seed=12345, split="train")
+    rows, values = [], {}
+    for name in args.robots.split(","):
+        robot = resolve(name, robots_dir=args.robots_dir)
+        for device in args.devices.split(","):
+            t0 = time.perf_counter()
+            engine = SweptVolumeEngine(robot, SweepConfig(h=args.h, device=device), cache_dir=args.cache_dir)
+            build = time.perf_counter() - t0
+            engine.volumes(pairs[:4])  # compile + warm-up
+            if device.startswith("cuda"):
+                wp.synchronize_device(device)
+            times = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                v = engine.volumes(pairs)
+                if device.startswith("cuda"):
+                    wp.synchronize_device(device)
+                times.append(time.perf_counter() - t0)
+            values[(name, device)] = v
+            med = statistics.median(times)
+            dev_peak = wp.get_mempool_used_mem_high(device) / 2**20 if device.startswith("cuda") else None
+            rows.append({
+                "robot": name, "device": device, "h": args.h, "pairs": args.n,
+                "sv_per_s": args.n / med, "median_s": med, "min_s": min(times), "max_s": max(times),
+                "build_s": build, "mean_steps": float(engine.intervals(pairs).mean() + 1),
+                "chunk": engine.chunk, "bound_mib": engine.memory_bound() / 2**20,
+                "peak_host_mib": peak_host_mib(), "peak_device_mib": dev_peak,
+                "mean_sv_l": float(v.mean()), "approximate": robot.approximate,
+            })
+            print(json.dumps(rows[-1]), flush=True)
+    devices = args.devices.split(",")
+    print("\n| robot | device | SV/s | ratio vs " + devices[0] + " | max rel diff vs " + devices[0]
+          + " | mean steps | peak host MiB | peak device MiB | bound MiB |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        base = next(b for b in rows if b["robot"] == r["robot"] and b["device"] == devices[0])
+        a, b = values[(r["robot"], r["device"])], values[(r["robot"], devices[0])]
+        diff = float(np.max(np.abs(a - b) / np.maximum(b, 1e-9)))
+        dev = "-" if r["peak_device_mib"] is None else f"{r['peak_device_mib']:.0f}"
+        print(f"| {r['robot']} | {r['device']} | {r['sv_per_s']:.1f} | {r['sv_per_s'] / base['sv_per_s']:.1f} | "
+              f"{diff:.2e} | {r['mean_steps']:.0f} | {r['peak_host_mib']:.0f} | {dev} | {r['bound_mib']:.0f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
