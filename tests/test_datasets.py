@@ -1,0 +1,158 @@
+"""Dataset generation through the CLI: layout, metadata, resume, cache, integrity, bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sv.cli import main
+from sv.datasets import load
+from sv.datasets.generate import DataConfig, generate
+from sv.errors import DatasetError
+from tests.conftest import write_urdf
+
+SMALL = dict(robots=("kuka", "wam"), n_train=12, n_eval=5, h=0.05)
+
+
+def _gen(tmp_path, **kw):
+    cfg = DataConfig(**{**SMALL, **kw})
+    return generate(cfg, robots_dir="builtin", data_dir=tmp_path / "data", device="cpu", progress=False)
+
+
+def test_dataset_layout_and_metadata(tmp_path):
+    folder = _gen(tmp_path)
+    df = pd.read_parquet(folder / "train.parquet")  # plain pandas
+    assert list(df.columns) == [f"c1_{j}" for j in range(7)] + [f"c2_{j}" for j in range(7)] + ["sv_kuka", "sv_wam"]
+    assert len(df) == 12 and (df[["sv_kuka", "sv_wam"]] > 0).all().all()
+    meta = json.loads((folder / "meta.json").read_text())
+    assert meta["config"]["h"] == 0.05 and meta["config"]["seed"] == 0
+    assert meta["approximate_robots"] == ["kuka", "wam"]
+    assert meta["robot_info"]["kuka"]["sources"]["kuka.urdf"]
+    assert meta["units"]["sv"] == "litre" and "step_rule" in meta and meta["code_version"]
+    ds = load(folder)
+    assert ds.inputs("eval").shape == (5, 14) and ds.content_hash == meta["content_hash"]
+    # Same pairs for every robot: seeded pairs in Table I (narrowed by < 1e-3 rad where the
+    # WAM's limits are rounded tighter than the paper's printed degrees).
+    from sv.robots.limits import TABLE_I
+    from sv.trajectories import sample_pairs
+
+    ranges = np.array(meta["sampling_ranges_rad"])
+    assert np.abs(ranges - TABLE_I).max() < 1e-3
+    np.testing.assert_allclose(ds.inputs("train"), sample_pairs(12, ranges, 0).astype(np.float32))
+
+
+def test_same_config_is_cached_and_subset_consistent(tmp_path):
+    a = _gen(tmp_path)
+    stamp = (a / "train.parquet").stat().st_mtime_ns
+    assert _gen(tmp_path) == a and (a / "train.parquet").stat().st_mtime_ns == stamp
+    b = _gen(tmp_path, n_train=6)
+    assert b != a
+    # The first 6 pairs of the 12-pair dataset are the 6-pair dataset, labels included.
+    np.testing.assert_allclose(load(b).labels("train", "kuka"), load(a).labels("train", "kuka", 6))
+
+
+def test_resume_keeps_finished_parts(tmp_path, monkeypatch):
+    import sv.datasets.generate as gen
+
+    calls = []
+    real = gen.SweptVolumeEngine.volumes
+
+    def crash_on_second(self, pairs, progress=None):
+        calls.append(self.robot.name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as if killed mid-run
+        return real(self, pairs, progress)
+
+    monkeypatch.setattr(gen.SweptVolumeEngine, "volumes", crash_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        _gen(tmp_path)
+    folders = list((tmp_path / "data").iterdir())
+    assert len(folders) == 1 and not (folders[0] / "meta.json").exists()  # nothing looks complete
+    assert len(list((folders[0] / ".parts").rglob("*.npy"))) == 1
+    monkeypatch.setattr(gen.SweptVolumeEngine, "volumes", real)
+    done = []
+    monkeypatch.setattr(gen.SweptVolumeEngine, "volumes", lambda self, p, progress=None: done.append(1) or real(self, p, progress))
+    folder = _gen(tmp_path)
+    assert len(done) == 3  # 4 parts in all, 1 kept from the killed run
+    assert not (folder / ".parts").exists()
+    fresh = generate(DataConfig(**SMALL), robots_dir="builtin", data_dir=tmp_path / "fresh", device="cpu", progress=False)
+    pd.testing.assert_frame_equal(load(folder).train, load(fresh).train)
+
+
+@pytest.mark.parametrize("target", ["train.parquet", "eval.parquet", "meta.json"])
+def test_any_changed_byte_is_detected(tmp_path, target):
+    folder = _gen(tmp_path)
+    path = folder / target
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=target.replace(".", r"\.")):
+        load(folder)
+
+
+def test_truncated_and_missing_files_are_detected(tmp_path):
+    folder = _gen(tmp_path)
+    (folder / "eval.parquet").write_bytes((folder / "eval.parquet").read_bytes()[:100])
+    with pytest.raises(DatasetError, match="eval.parquet: sha256 mismatch"):
+        load(folder)
+    (folder / "meta.json").unlink()
+    with pytest.raises(DatasetError, match="meta.json: missing"):
+        load(folder)
+
+
+def _cli(capsys, *args):
+    code = main(list(args))
+    return code, capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--robots", "kuka,r2d2"], "unknown robot 'r2d2'"),
+        (["--h", "0"], "voxel size h must be a positive"),
+        (["--h", "-0.1"], "voxel size h must be a positive"),
+        (["--train", "0"], "--train must be a positive integer"),
+        (["--robots", "kuka,kuka"], "duplicate robot"),
+        (["--robots-dir", "/nonexistent/robots"], "robots folder /nonexistent/robots does not exist"),
+    ],
+)
+def test_data_cli_bad_input_is_one_line(tmp_path, capsys, args, match):
+    code, out = _cli(capsys, "data", "--data-dir", str(tmp_path / "d"), "--quiet", *args)
+    assert code == 2
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sv-bench: error:") and __import__("re").search(match, lines[0])
+    assert not (tmp_path / "d").exists()  # nothing half-written
+
+
+def test_data_cli_user_urdf_and_strict_ranges(tmp_path, capsys):
+    arm = write_urdf(tmp_path / "arm.urdf", [{"geometry": '<box size="0.05 0.05 0.2"/>', "xyz": "0 0 0.1"}] * 7)
+    code, out = _cli(capsys, "data", "--robots", f"{arm}:base:l7", "--train", "3", "--eval", "2", "--h", "0.05",
+                     "--data-dir", str(tmp_path / "d"), "--device", "cpu", "--quiet")
+    assert code == 0, out.err
+    assert list(load(out.out.strip()).robots) == ["arm"]
+    tight = write_urdf(tmp_path / "tight.urdf", [{"geometry": '<box size="0.1 0.1 0.1"/>', "lower": -1, "upper": 1}] * 7)
+    code, out = _cli(capsys, "data", "--robots", f"{tight}:base:l7", "--ranges", "strict", "--data-dir", str(tmp_path / "e"))
+    assert code == 2 and "Table I" in out.err and not (tmp_path / "e").exists()
+    code, out = _cli(capsys, "data", "--robots", f"{arm}:base:l6", "--data-dir", str(tmp_path / "e"))
+    assert code == 2 and "has 6 revolute joints" in out.err
+
+
+def test_console_script_runs_without_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "sv.cli", "data", "--h", "-1", "--data-dir", str(tmp_path)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_common_ranges_narrow_to_the_cad_wam(cad_dir):
+    from sv.datasets.generate import plan
+
+    p = plan(DataConfig(robots=("kuka", "wam"), n_train=1, n_eval=1), robots_dir=cad_dir)
+    assert any(n.startswith("J1 min -114.600 -> -113.732") for n in p.range_notes)
+    assert np.rad2deg(p.ranges[4, 1]) == pytest.approx(71.62, abs=0.01)
+    from sv.errors import RobotError
+
+    with pytest.raises(RobotError, match="Table I"):
+        plan(DataConfig(robots=("kuka", "wam"), n_train=1, n_eval=1, ranges="strict"), robots_dir=cad_dir)
