@@ -30,7 +30,7 @@ import numbers
 import os
 import random
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -170,7 +170,8 @@ class TrainConfig:
 @dataclass
 class TrainResult:
     """Curves are keyed like the MLflow metrics: train_loss, eval_loss_<robot>,
-    eval_acc_<robot>, gradnorm_w_<robot> (MT only); ``epochs`` is their x axis."""
+    eval_acc_<robot>, gradnorm_w_<robot> (MT only); ``epochs`` is their x axis.
+    ``fits``: sv.gains fit of each robot's eval accuracy curve (empty for a failed run)."""
 
     config: TrainConfig
     status: str  # "finished" | "failed"
