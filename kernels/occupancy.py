@@ -86,15 +86,36 @@ def mark_sweep(
 
     base = link_base[l]
     word0 = b * words
+    # Voxel-centre box of the link grid (outside it the distance is positive anyway).
+    box_lo = lo_l + wp.vec3(0.5, 0.5, 0.5) * pitch
+    box_hi = lo_l + ext - wp.vec3(0.5, 0.5, 0.5) * pitch
+    dz = wp.transform_vector(Tinv, wp.vec3(0.0, 0.0, h))  # link-frame step along a grid column
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
-            for k in range(k0, k1 + 1):
-                centre = origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, (float(k) + 0.5) * h)
-                p = wp.transform_point(Tinv, centre)
+            # Clip the column to the link box (slab test): skips most of the AABB's empty corners.
+            a = wp.transform_point(Tinv, origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, 0.5 * h))
+            t0 = float(k0)
+            t1 = float(k1)
+            for m in range(3):
+                if wp.abs(dz[m]) < 1.0e-12:
+                    if a[m] < box_lo[m] or a[m] > box_hi[m]:
+                        t1 = -1.0
+                else:
+                    ta = (box_lo[m] - a[m]) / dz[m]
+                    tb = (box_hi[m] - a[m]) / dz[m]
+                    t0 = wp.max(t0, wp.min(ta, tb))
+                    t1 = wp.min(t1, wp.max(ta, tb))
+            ka = int(wp.ceil(t0))
+            kb = int(wp.floor(t1))
+            for k in range(ka, kb + 1):
+                idx = (i * dims[1] + j) * dims[2] + k
+                word = word0 + (idx >> 5)
+                bit = wp.uint32(1) << wp.uint32(idx & 31)
+                if (bits[word] & bit) != wp.uint32(0):
+                    continue  # set by an earlier step: a load is cheaper than 8 samples
+                p = a + dz * float(k)
                 u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
                 if sample_trilinear(sdf, base, n, u) <= 0.0:
-                    idx = (i * dims[1] + j) * dims[2] + k
-                    bit = wp.uint32(1) << wp.uint32(idx & 31)
-                    old = wp.atomic_or(bits, word0 + (idx >> 5), bit)
+                    old = wp.atomic_or(bits, word, bit)
                     if (old & bit) == wp.uint32(0):
                         wp.atomic_add(counts, b, 1)
