@@ -105,9 +105,9 @@ def mark_sweep(
                     tb = (box_hi[m] - a[m]) / dz[m]
                     t0 = wp.max(t0, wp.min(ta, tb))
                     t1 = wp.min(t1, wp.max(ta, tb))
-            ka = int(wp.ceil(t0))
-            kb = int(wp.floor(t1))
-            for k in range(ka, kb + 1):
+            if t0 > t1:
+                continue  # also guards the int conversion: t0, t1 now lie in [k0, k1]
+            for k in range(int(wp.ceil(t0)), int(wp.floor(t1)) + 1):
                 idx = (i * dims[1] + j) * dims[2] + k
                 word = word0 + (idx >> 5)
                 bit = wp.uint32(1) << wp.uint32(idx & 31)
