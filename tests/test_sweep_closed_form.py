@@ -139,3 +139,13 @@ def test_cpu_and_cuda_agree(tmp_path):
     cpu = SweptVolumeEngine(robot, SweepConfig(device="cpu")).volumes(pairs)
     gpu = SweptVolumeEngine(robot, SweepConfig(device="cuda")).volumes(pairs)
     np.testing.assert_allclose(gpu, cpu, rtol=1e-3)
+
+
+def test_chunking_and_step_blocks_do_not_change_results(tmp_path):
+    # Memory is bounded by chunks of trajectories and blocks of steps; results must not depend on them.
+    robot = _one_joint_robot(tmp_path, '<box size="0.3 0.1 0.05"/>', "0.2 0 0")
+    pairs = np.array([[-1.0, 1.2], [0.0, 3.0], [0.5, 0.5], [2.0, -2.5], [0.1, 0.2]])
+    big = SweptVolumeEngine(robot, SweepConfig(device="cpu"))
+    small = SweptVolumeEngine(robot, SweepConfig(device="cpu", grid_bytes=1, max_steps=7))
+    assert small.chunk == 1 and small.memory_bound() < big.memory_bound()
+    np.testing.assert_array_equal(small.volumes(pairs), big.volumes(pairs))
