@@ -19,6 +19,17 @@ def cad_dir():
     return path
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    # 2-core CI: torch's intra-op threads fight the test runner; one thread is faster here.
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(autouse=True)
 def _isolated(tmp_path, monkeypatch):
     # Every test gets its own cache, data folder and tracking store.

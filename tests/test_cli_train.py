@@ -1,21 +1,12 @@
 import re
 
 import pytest
-import torch
 
 from sv.cli import main
 from sv.datasets.synthetic import make_synthetic
 from sv.tracking import Tracker
 
 RUN_ID = re.compile(r"^run ([0-9a-f]{32})$", re.M)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -14,14 +14,6 @@ PARAMS = {"kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "bat
 FAST = dict(batch_size=20, device="cpu")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     """One database shared by the module (creating one costs ~2 s): a grid parent with an

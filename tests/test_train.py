@@ -14,15 +14,6 @@ from sv.train import TrainConfig, build_model, default_batch_size, evaluate, lab
 FAST = dict(epochs=3, batch_size=20, device="cpu")  # 10 steps per epoch on 200 rows
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # 2-core CI: torch's two intra-op threads fight the test runner; one is faster here.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ds")

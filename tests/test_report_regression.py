@@ -1,0 +1,139 @@
+"""Regression on reproduced table values (design card: "pytest regression on reproduced table values").
+
+(a) Every committed report under reports/*/ is recomputed from its own raw_runs.csv and
+    spec.json (no MLflow) and must equal its committed table CSVs exactly.
+(b) The ``tiny`` grid runs end to end on the CPU with fixed seeds (data generation,
+    training, MLflow, report) and its values must match tests/data/expected_tiny.json
+    within the tolerances stored there. On the machine that wrote the file they match
+    exactly; the tolerances absorb floating-point differences of other CPUs/BLAS builds.
+    The test also retrains one transfer in this process and checks that its curve is
+    bit-identical to the one the worker logged (same seed -> identical numbers).
+
+Regenerate the expected values (after an intended change of numbers)::
+
+    SV_BENCH_UPDATE_EXPECTED=1 pytest tests/test_report_regression.py -k end_to_end
+
+and commit tests/data/expected_tiny.json with the change that explains it.
+"""
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from sv.executor import run_grid
+from sv.grids import get
+from sv.report import build_report
+from sv.tables import RAW_FILE, TABLE_FILES, read_raw, recompute
+from sv.tracking import Tracker
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPECTED = Path(__file__).parent / "data" / "expected_tiny.json"
+UPDATE = os.environ.get("SV_BENCH_UPDATE_EXPECTED") == "1"
+TOLERANCES = {"accuracy": 1.0, "transferability": 10.0, "gain": 2.0}  # absolute: pp, pp, epochs or pp
+REPORTS = sorted(p.parent for p in ROOT.glob("reports/*/" + RAW_FILE))
+
+
+@pytest.mark.parametrize("folder", REPORTS, ids=[p.name for p in REPORTS])
+def test_committed_report_tables_recompute_exactly(folder):
+    recomputed = recompute(folder)
+    assert set(recomputed) == set(TABLE_FILES.values())
+    for name, text in recomputed.items():
+        assert (folder / name).read_text() == text, f"{folder.name}/{name} differs from its recomputation"
+    for fig in ("fig1_learning_curves.png", "fig3_accuracy_fit.png", "fig4_speedup_gain.png", "README.md"):
+        assert (folder / fig).is_file()
+
+
+def test_there_is_a_committed_report():
+    if not REPORTS:
+        pytest.skip("no reports/*/raw_runs.csv yet (run `sv-bench run --grid smoke && sv-bench report --grid smoke`)")
+    assert any(p.name == "smoke" for p in REPORTS)
+
+
+def _strip(key: str) -> str:
+    return key.rsplit("/data=", 1)[0]
+
+
+def _values(folder: Path) -> dict:
+    """The numbers the regression pins: every table cell and every run's final accuracy."""
+    import pandas as pd
+
+    out = {"table2": {}, "table3": {}, "table4": {}, "final_accuracy": {}, "selection": {}}
+    t2 = pd.read_csv(folder / "table2.csv", keep_default_na=False, dtype=str)
+    for _, r in t2.iterrows():
+        out["table2"][f"{r['measure']}/sl={r['sl']}/hl={r['hl']}/n_src={r['n_src']}"] = r["value"]
+    t3 = pd.read_csv(folder / "table3.csv", keep_default_na=False, dtype=str)
+    for _, r in t3.iterrows():
+        out["table3"][f"{r['measure']}/n={r['datasize']}/n_src={r['n_src']}"] = r["value"]
+    t4 = pd.read_csv(folder / "table4.csv", keep_default_na=False, dtype=str)
+    for _, r in t4.iterrows():
+        out["table4"][f"{r['model']}/n={r['datasize']}/n_src={r['n_src']}"] = r["value"]
+    for _, r in read_raw(folder / RAW_FILE).iterrows():
+        if r["final_accuracy"]:
+            out["final_accuracy"][_strip(r["task_key"])] = f"{float(r['final_accuracy']):.4f}"
+    sel = pd.read_csv(folder / "selection.csv", keep_default_na=False, dtype=str)
+    out["selection"] = {r["n_src"]: f"sl={r['sl']},hl={r['hl']}" for _, r in sel.iterrows()}
+    return out
+
+
+def _tolerance(section: str, key: str) -> float:
+    if section == "table2" or "transferability" in key:
+        return TOLERANCES["transferability"]
+    if section == "table3":
+        return TOLERANCES["gain"]
+    return TOLERANCES["accuracy"]
+
+
+@pytest.mark.timeout(180)
+def test_tiny_grid_end_to_end_matches_expected_values(tmp_path):
+    grid = get("tiny")
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    t0 = time.perf_counter()
+    res = run_grid(grid, workers=2, tracking_uri=uri, data_dir=tmp_path / "data", progress=False)
+    n_tasks = len(grid.stage1(1, "x")) + len(grid.stage2({2: (1, 1)}, 1, "x"))
+    assert res.count("finished") == n_tasks and res.selection == {2: (1, 1)}
+    folder = build_report(grid, tracking_uri=uri, out=tmp_path / "report")
+    seconds = time.perf_counter() - t0
+    for name, text in recompute(folder).items():
+        assert (folder / name).read_text() == text
+    readme = (folder / "README.md").read_text()
+    assert "built-in approximations" in readme and "## Claims" in readme
+
+    # Determinism: retrain one transfer here (main process, 1 thread) from the logged MT-Net.
+    from sv.datasets import load
+    from sv.train import train
+
+    raw = read_raw(folder / RAW_FILE)
+    row = raw[(raw["kind"] == "transfer") & (raw["datasize"] == str(grid.full_size))].iloc[0]
+    task = next(t for t in grid.stage1(1, grid.data_id(None)) if t.key == row["task_key"])
+    tracker = Tracker(uri)
+    data_run = raw[raw["kind"] == "data"].iloc[0]["run_id"]
+    dataset = load(tracker.get_run(data_run).tags["dataset_path"])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        again = train(task.train_config("cpu"), dataset, tracker.load_mt_net(row["source_run_id"]))
+    finally:
+        torch.set_num_threads(threads)
+    assert again.curves[f"eval_acc_{task.target}"] == json.loads(row["eval_acc_json"])[task.target]
+
+    values = _values(folder)
+    if UPDATE:
+        EXPECTED.parent.mkdir(parents=True, exist_ok=True)
+        EXPECTED.write_text(json.dumps({"grid": grid.name, "tolerances": TOLERANCES, "seconds": round(seconds, 1),
+                                        **values}, indent=1, sort_keys=True) + "\n")
+        pytest.skip(f"wrote {EXPECTED}")
+    expected = json.loads(EXPECTED.read_text())
+    assert values["selection"] == expected["selection"]
+    for section in ("table2", "table3", "table4", "final_accuracy"):
+        assert set(values[section]) == set(expected[section]), section
+        for key, want in expected[section].items():
+            got = values[section][key]
+            if want == "" or got == "":
+                assert got == want, f"{section} {key}: {got!r} vs expected {want!r}"
+                continue
+            tol = _tolerance(section, key)
+            assert abs(float(got) - float(want)) <= tol, f"{section} {key}: {got} vs expected {want} (tol {tol})"
