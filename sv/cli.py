@@ -106,7 +106,114 @@ def _cmd_train(args) -> int:
 
 
 # ---------------------------------------------------------------- grid (harness)
-# [harness] adds `sv-bench grids|tasks|run|report` here.
+def _grid_common(p, *, tracking: bool = True) -> None:
+    p.add_argument("--grid", required=True, help="grid name (see `sv-bench grids`)")
+    p.add_argument("--seeds", type=int, default=1, help="repeat every training task with seeds 0..N-1 (default 1)")
+    p.add_argument("--robots-dir", default=None, help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
+    if tracking:
+        p.add_argument("--tracking-uri", default=None,
+                       help="MLflow URI (default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
+        p.add_argument("--experiment", default=None, help="MLflow experiment (default sv-bench)")
+
+
+def _add_grids(sub) -> None:
+    p = sub.add_parser("grids", help="list the named grids")
+    p.set_defaults(func=_cmd_grids)
+
+
+def _cmd_grids(args) -> int:
+    from .grids import GRIDS
+
+    for g in GRIDS.values():
+        n_mt = sum(len(g.source_sets(n)) for n in g.n_sources) * len(g.sls)
+        print(f"{g.name:6s} {g.description}")
+        print(f"{'':6s} {n_mt} MT-Nets, {len(g.robots) * (1 + len(g.small_sizes))} baselines and the transfers per "
+              f"seed; {g.epochs} epochs; thresholds {g.thresholds[0]:g}..{g.thresholds[-1]:g} %")
+    return 0
+
+
+def _add_tasks(sub) -> None:
+    p = sub.add_parser("tasks", help="list a grid's tasks and their status (done/pending/failed/...)")
+    _grid_common(p)
+    p.add_argument("--max-attempts", type=int, default=2, help="attempts before a failed task is final (default 2)")
+    p.set_defaults(func=_cmd_tasks)
+
+
+def _cmd_tasks(args) -> int:
+    from collections import Counter
+
+    from .executor import task_table
+    from .grids import get
+
+    rows, selection, note = task_table(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
+                                       experiment=args.experiment, robots_dir=args.robots_dir,
+                                       max_attempts=args.max_attempts)
+    for r in rows:
+        extra = f"  ({r.reason})" if r.reason else ""
+        print(f"{r.status:8s} {r.task.key}{extra}")
+    counts = Counter(r.status for r in rows)
+    print(f"{len(rows)} tasks: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
+    if selection is not None:
+        print("selection: " + (", ".join(f"{n} src -> SL{sl} HL{hl}" for n, (sl, hl) in sorted(selection.items()))
+                               or "none"))
+    if note:
+        print(note)
+    return 0
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="run a grid (resumable: finished tasks are skipped)")
+    _grid_common(p)
+    p.add_argument("--workers", type=int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per task (default 1; results do not depend on --workers)")
+    p.add_argument("--device", default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
+    p.add_argument("--data-dir", default=None, help="where datasets are stored (default ./sv-data)")
+    p.add_argument("--max-attempts", type=int, default=2,
+                   help="attempts per task over all invocations; a failed task is retried until then (default 2)")
+    p.add_argument("--reclaim", action="store_true",
+                   help="treat every RUNNING run of this grid as stale (e.g. left by a killed run on another host)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args) -> int:
+    from .executor import run_grid
+    from .grids import get
+
+    grid = get(args.grid)
+    res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device, tracking_uri=args.tracking_uri,
+                   experiment=args.experiment, robots_dir=args.robots_dir, data_dir=args.data_dir,
+                   threads=args.threads, max_attempts=args.max_attempts, reclaim=args.reclaim,
+                   progress=not args.quiet)
+    counts = {s: res.count(s) for s in ("finished", "done", "failed", "blocked", "busy")}
+    print(f"grid {grid.name}: {len(res.outcomes)} tasks: " + ", ".join(f"{v} {k}" for k, v in counts.items())
+          + f" in {res.seconds:.0f} s (parent run {res.parent_run_id})")
+    if res.stale_marked:
+        print(f"marked {len(res.stale_marked)} stale run(s) of a killed invocation FAILED")
+    if res.selection is not None:
+        print("selection: " + (", ".join(f"{n} src -> SL{sl} HL{hl}" for n, (sl, hl) in sorted(res.selection.items()))
+                               or "none"))
+    for key, out in res.outcomes.items():
+        if not out.ok:
+            print(f"sv-bench: {out.status}: {key}: {out.reason}", file=sys.stderr)
+    return 1 if counts["failed"] or counts["blocked"] or counts["busy"] else 0
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser("report", help="write reports/<grid>/ (tables, figures, claims) from the MLflow runs")
+    _grid_common(p)
+    p.add_argument("--out", default=None, help="report folder (default reports/<grid>)")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args) -> int:
+    from .grids import get
+    from .report import build_report
+
+    folder = build_report(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
+                          experiment=args.experiment, robots_dir=args.robots_dir, out=args.out)
+    print(folder / "README.md")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -117,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-ADDERS = [_add_data, _add_train]
+ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report]
 
 
 def main(argv: list[str] | None = None) -> int:

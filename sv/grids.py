@@ -1,0 +1,200 @@
+"""Named grids: the paper's experiment (``full``), a CPU ``smoke`` grid and a ``tiny`` one for tests.
+
+A grid is data: its dataset config, epochs, shared-layer counts, source-set sizes,
+reduced data sizes and speedup thresholds. It expands into tasks in two stages:
+
+* **Stage 1** (paper Sec. V-B): the dataset; an MT-Net for every source set of
+  ``n_sources`` robots (all 2- and 3-robot subsets of the four) x SL in ``sls``;
+  a transfer of every HL k <= SL of each MT-Net to every *unseen* target at full
+  data (the Table II "triplet x target" experiments); baselines of every robot at
+  every reduced size and at full data.
+* **Selection** ``best-triplets`` (paper: "triplets with the best transferability
+  are selected"): computed from the Table II cells of the stage-1 runs, read back
+  from MLflow. Rule, per number of source robots: the (SL, HL) cell with the
+  highest speedup transferability + accuracy-gain transferability (equal weights);
+  ties go to the higher accuracy-gain transferability, then fewer shared layers,
+  then the lower HL. Cells with no usable occurrence (all failed) are not eligible.
+  The paper's Table II gives [2 src, 1 SL, 1st HL] and [3 src, 1 SL, 1st HL] by
+  this rule (both maxima of their column). See ``sv.tables.select_triplets``.
+* **Stage 2** (paper Sec. V-C, Tables III and IV): for each selected triplet, a
+  transfer from every MT-Net with that (sources size, SL) to every unseen target at
+  every reduced data size. These tasks carry ``selection="best-triplets"``.
+
+``--seeds N`` repeats every training task with seeds 0..N-1 (the dataset is shared);
+a transfer uses the MT-Net of its own seed and is compared with the baseline of
+its own seed. The selection pools all N seeds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import combinations
+
+from .datasets.generate import DataConfig
+from .errors import ConfigError
+from .gains import THRESHOLDS
+from .robots.catalogue import PAPER_ROBOTS
+from .tasks import Task, baseline_task, data_task, mt_task, transfer_task
+
+SELECTION = "best-triplets"
+
+
+@dataclass(frozen=True)
+class Grid:
+    name: str
+    description: str
+    data: DataConfig
+    epochs: int
+    sls: tuple[int, ...] = (1, 2, 3)
+    n_sources: tuple[int, ...] = (2, 3)
+    small_sizes: tuple[int, ...] = (100, 1000)
+    thresholds: tuple[float, ...] = THRESHOLDS
+    steps_per_epoch: int | None = None  # None: the paper's rule (batch = datasize // 100, ~100 steps)
+    robots_dir: str | None = None  # "builtin" pins the built-in arms; None: --robots-dir / $SV_BENCH_ROBOTS_DIR / toml
+    notes: tuple[str, ...] = field(default=())
+
+    def __post_init__(self):
+        n_rob = len(self.data.robots)
+        for k in self.n_sources:
+            if not 2 <= k < n_rob:
+                raise ConfigError(f"grid {self.name}: {k} source robots needs at least {k + 1} robots (has {n_rob})")
+        if any(s >= self.data.n_train for s in self.small_sizes):
+            raise ConfigError(f"grid {self.name}: reduced sizes {self.small_sizes} must be below n_train={self.data.n_train}")
+        if self.epochs < 4:
+            raise ConfigError(f"grid {self.name}: epochs={self.epochs}; the accuracy fit needs at least 4 epochs")
+
+    def batch_size(self, datasize: int) -> int | None:
+        """Batch size for ``datasize`` rows: None (sv.train's default) unless the grid sets steps_per_epoch."""
+        return None if self.steps_per_epoch is None else max(1, datasize // self.steps_per_epoch)
+
+    @property
+    def robots(self) -> tuple[str, ...]:
+        return tuple(self.data.robots)
+
+    @property
+    def full_size(self) -> int:
+        return self.data.n_train
+
+    def robots_source(self, explicit=None):
+        """The robots folder to use: an explicit --robots-dir, else the grid's own choice, else the settings."""
+        return explicit if explicit not in (None, "") else self.robots_dir
+
+    def data_id(self, robots_dir=None) -> str:
+        """Short dataset identity (robot files and their hashes, ranges, h, sizes, seed)."""
+        from .datasets.generate import plan
+
+        return plan(self.data, self.robots_source(robots_dir)).key[:10]
+
+    def data_task(self, data_id: str) -> Task:
+        return data_task(self.data, data_id)
+
+    def source_sets(self, n: int) -> list[tuple[str, ...]]:
+        return [tuple(sorted(c)) for c in combinations(sorted(self.robots), n)]
+
+    def mt_tasks(self, seed: int, data: Task) -> list[Task]:
+        return [mt_task(src, sl, self.full_size, epochs=self.epochs, seed=seed, data=data,
+                        batch_size=self.batch_size(self.full_size))
+                for n in sorted(self.n_sources, reverse=True) for src in self.source_sets(n) for sl in self.sls]
+
+    def stage1(self, seeds: int, data_id: str) -> list[Task]:
+        """Data, MT-Nets, full-data transfers, baselines; in priority order (long tasks that gate others first)."""
+        data = self.data_task(data_id)
+        mts, transfers, baselines = [], [], []
+        for seed in range(seeds):
+            for mt in self.mt_tasks(seed, data):
+                mts.append(mt)
+                for hl in range(1, mt.sl + 1):
+                    transfers.extend(transfer_task(mt, hl, tgt, self.full_size, data=data,
+                                                   batch_size=self.batch_size(self.full_size))
+                                     for tgt in sorted(self.robots) if tgt not in mt.sources)
+            for size in (self.full_size, *sorted(self.small_sizes, reverse=True)):
+                baselines.extend(baseline_task(r, size, epochs=self.epochs, seed=seed, data=data,
+                                               batch_size=self.batch_size(size))
+                                 for r in sorted(self.robots))
+        return [data, *mts, *baselines, *transfers]
+
+    def stage2(self, selection: dict[int, tuple[int, int]], seeds: int, data_id: str) -> list[Task]:
+        """Reduced-data transfers of the selected triplets ({n_src: (sl, hl)}) to every unseen target."""
+        data = self.data_task(data_id)
+        out = []
+        for seed in range(seeds):
+            for mt in self.mt_tasks(seed, data):
+                pick = selection.get(len(mt.sources))
+                if pick is None or pick[0] != mt.sl:
+                    continue
+                for size in sorted(self.small_sizes):
+                    out.extend(transfer_task(mt, pick[1], tgt, size, data=data, batch_size=self.batch_size(size),
+                                             stage=2, selection=SELECTION)
+                               for tgt in sorted(self.robots) if tgt not in mt.sources)
+        return out
+
+    def spec(self, seeds: int) -> dict:
+        """What the tables need besides the runs (written to the report as spec.json)."""
+        return {"grid": self.name, "robots": sorted(self.robots), "full_size": self.full_size,
+                "small_sizes": sorted(self.small_sizes), "sls": list(self.sls), "n_sources": list(self.n_sources),
+                "thresholds": list(self.thresholds), "epochs": self.epochs, "seeds": seeds,
+                "steps_per_epoch": self.steps_per_epoch,
+                "data": {"n_train": self.data.n_train, "n_eval": self.data.n_eval, "h": self.data.h,
+                         "seed": self.data.seed}}
+
+
+GRIDS: dict[str, Grid] = {}
+
+
+def register(grid: Grid) -> Grid:
+    if grid.name in GRIDS:
+        raise ConfigError(f"grid {grid.name!r} is already registered")
+    GRIDS[grid.name] = grid
+    return grid
+
+
+def get(name: str) -> Grid:
+    try:
+        return GRIDS[name]
+    except KeyError:
+        raise ConfigError(f"unknown grid {name!r}; known: {', '.join(GRIDS)}") from None
+
+
+register(Grid(
+    name="full",
+    description="the paper: 4 arms, 100k/10k pairs at h=0.02, SL 1-3, 2 and 3 sources, reduced sizes 100 and 1000",
+    data=DataConfig(robots=PAPER_ROBOTS, n_train=100_000, n_eval=10_000),
+    epochs=100,
+))
+
+# Smoke: the whole pipeline on a 2-core CPU in a few minutes. Everything is scaled
+# down: full data 400 rows, reduced 20 and 100 (the paper's 100 and 1000), 12 epochs
+# of 25 steps (batch = n // 25; the paper: ~100 steps), so accuracies are far below
+# the paper's. The speedup thresholds are lowered to the band these short curves
+# reach; with the paper's 80..100 % almost every threshold would be unreached by
+# both curves and the speedup measures would say nothing.
+register(Grid(
+    name="smoke",
+    description="CPU smoke test: built-in arms at h=0.05, 400/100 pairs, 12 epochs x 25 steps, SL 1-2, "
+                "reduced sizes 20 and 100",
+    data=DataConfig(robots=PAPER_ROBOTS, n_train=400, n_eval=100, h=0.05),
+    epochs=12,
+    steps_per_epoch=25,
+    robots_dir="builtin",
+    sls=(1, 2),
+    small_sizes=(20, 100),
+    thresholds=tuple(float(t) for t in range(50, 71)),
+    notes=("speedup thresholds are 50..70 % (the paper: 80..100 %), the band the smoke grid's short curves reach",
+           "batches are n // 25 (25 steps per epoch; the paper: n // 100), to fit a 2-core CPU",
+           "a smoke test of the pipeline at 1/250 of the paper's data: the numbers are not a reproduction"),
+))
+
+# Tiny: three arms (so only 2-source MT-Nets), for the end-to-end and kill tests.
+register(Grid(
+    name="tiny",
+    description="unit-test grid: 3 built-in arms at h=0.05, 50/20 pairs, 8 epochs x 10 steps, SL 1, reduced size 10",
+    data=DataConfig(robots=("kuka", "sawyer", "wam"), n_train=50, n_eval=20, h=0.05),
+    epochs=8,
+    steps_per_epoch=10,
+    robots_dir="builtin",
+    sls=(1,),
+    n_sources=(2,),
+    small_sizes=(10,),
+    thresholds=tuple(float(t) for t in range(30, 51)),
+    notes=("speedup thresholds are 30..50 % (the paper: 80..100 %); batches are n // 10; a test grid, not a result",),
+))
