@@ -375,7 +375,7 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row)
         ["grid", f"`{grid.name}`: {grid.description}"],
         ["dataset", f"robots {', '.join(spec['robots'])}; {d['n_train']} train / {d['n_eval']} eval pairs; "
                     f"h = {d['h']} m; data seed {d['seed']}; content hash `{str(data_row.get('dataset_hash', ''))[:16]}`"],
-        ["training", f"{spec['epochs']} epochs; Adagrad lr 0.1; batch max(1, n // {spec.get('steps_per_epoch') or 100})"
+        ["training", f"{spec['epochs']} epochs; Adagrad lr 0.1, initial accumulator 0.1; batch max(1, n // {spec.get('steps_per_epoch') or 100})"
                      f"{'' if spec.get('steps_per_epoch') else ' (the paper)'}; seeds 0..{seeds - 1}"],
         ["MT-Nets", f"SL in {spec['sls']}; source sets of {spec['n_sources']} robots"],
         ["data sizes", f"full {spec['full_size']} (paper 100k); reduced {spec['small_sizes']} (paper 100, 1000)"],

@@ -14,7 +14,8 @@ Definitions used everywhere in sv-bench:
   the robot and value are logged as params ``normaliser_robot``/``normaliser_litres``.
   Using the whole split (not the first ``datasize`` rows) keeps the scale the same
   for every data size, so transferred weights see the labels they were trained on.
-* **Losses**: training minimises MSE on normalised labels (Adagrad, lr 0.1);
+* **Losses**: training minimises MSE on normalised labels (Adagrad, lr 0.1,
+  initial accumulator 0.1 as in Keras/TensorFlow);
   reported losses (``train_loss``, ``eval_loss_<robot>``) are MSE in litres^2.
   ``train_loss`` is the mean over the epoch's batches (and over robots for an MT-Net).
 * **Batch size** default: ``max(1, datasize // 100)``, so an epoch is always ~100
@@ -82,6 +83,10 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     gradnorm_lr: float = 0.025
+    # Adagrad's starting accumulator. torch defaults to 0, which makes the first step
+    # +-lr on every weight (0.1 here: it erases a transferred layer). Keras/TensorFlow,
+    # the likely framework of the paper, start at 0.1; so do we.
+    adagrad_init: float = 0.1
 
     def __post_init__(self):
         object.__setattr__(self, "robots", tuple(self.robots))
@@ -120,6 +125,8 @@ class TrainConfig:
             object.__setattr__(self, name, int(value))  # numpy ints from a grid become plain ints
             if name in ("epochs", "datasize", "batch_size") and value < 1:
                 raise ConfigError(f"{name} must be an integer >= 1, got {name}={value!r}")
+        if not self.adagrad_init >= 0:
+            raise ConfigError(f"adagrad_init must be >= 0, got adagrad_init={self.adagrad_init!r}")
         for name in ("lr", "gradnorm_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {name}={getattr(self, name)!r}")
@@ -159,7 +166,8 @@ class TrainConfig:
 
     def params(self) -> dict[str, str]:
         """MLflow params (strings; 'none' for unset). Call on a resolved config."""
-        keys = ("kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "batch_size", "epochs", "device")
+        keys = ("kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "adagrad_init", "batch_size", "epochs",
+                "device")
         out = {k: getattr(self, k) for k in keys}
         out["robots"] = ",".join(self.robots)
         if self.kind == "mt":
@@ -264,7 +272,7 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
     status, reason = "finished", None
     with _deterministic(cfg.seed):
         model = build_model(cfg, source).to(cfg.device)
-        opt = torch.optim.Adagrad(model.parameters(), lr=cfg.lr)
+        opt = torch.optim.Adagrad(model.parameters(), lr=cfg.lr, initial_accumulator_value=cfg.adagrad_init)
         gn = GradNorm(len(robots), model.last_shared().weight, lr=cfg.gradnorm_lr) if cfg.kind == "mt" else None
         order = torch.Generator().manual_seed(cfg.seed)  # data order, independent of init
         for epoch in range(1, cfg.epochs + 1):
