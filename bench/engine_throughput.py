@@ -85,7 +85,7 @@ def main() -> int:
         a, b = values[(r["robot"], r["device"])], values[(r["robot"], devices[0])]
         diff = float(np.max(np.abs(a - b) / np.maximum(b, 1e-9)))
         dev = "-" if r["peak_device_mib"] is None else f"{r['peak_device_mib']:.0f}"
-        print(f"| {r['robot']} | {r['device']} | {r['sv_per_s']:.1f} | {r["sv_per_s"] / base["sv_per_s"]:.3g} | "
+        print(f"| {r['robot']} | {r['device']} | {r['sv_per_s']:.1f} | {r['sv_per_s'] / base['sv_per_s']:.3g} | "
               f"{diff:.2e} | {r['mean_steps']:.0f} | {r['peak_host_mib']:.0f} | {dev} | {r['bound_mib']:.0f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))

@@ -173,18 +173,30 @@ def _add_run(sub) -> None:
     p.add_argument("--reclaim", action="store_true",
                    help="treat every RUNNING run of this grid as stale (e.g. left by a killed run on another host)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: worker processes on this machine (default); ray: Ray tasks (sv/ray_executor.py)")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster address (auto, host:6379, ray://host:10001); default: start a local Ray instance")
     p.set_defaults(func=_cmd_run)
 
 
 def _cmd_run(args) -> int:
-    from .executor import run_grid
+    from .executor import make_executor, run_grid
     from .grids import get
 
     grid = get(args.grid)
-    res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device, tracking_uri=args.tracking_uri,
-                   experiment=args.experiment, robots_dir=args.robots_dir, data_dir=args.data_dir,
-                   threads=args.threads, max_attempts=args.max_attempts, reclaim=args.reclaim,
-                   progress=not args.quiet)
+    executor = None
+    if getattr(args, "executor", "local") != "local" or getattr(args, "address", None):
+        executor = make_executor(args.executor, workers=args.workers, threads=args.threads, device=args.device,
+                                 address=args.address)
+    try:
+        res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device,
+                       tracking_uri=args.tracking_uri, experiment=args.experiment, robots_dir=args.robots_dir,
+                       data_dir=args.data_dir, threads=args.threads, max_attempts=args.max_attempts,
+                       reclaim=args.reclaim, progress=not args.quiet, executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
     counts = {s: res.count(s) for s in ("finished", "done", "failed", "blocked", "busy")}
     print(f"grid {grid.name}: {len(res.outcomes)} tasks: " + ", ".join(f"{v} {k}" for k, v in counts.items())
           + f" in {res.seconds:.0f} s (parent run {res.parent_run_id})")
@@ -216,6 +228,66 @@ def _cmd_report(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- tune (Optuna)
+def _add_tune(sub) -> None:
+    p = sub.add_parser("tune", help="Optuna study over lr, batch size and Adagrad's initial accumulator (resumable)")
+    p.add_argument("--kind", choices=["baseline", "transfer"], required=True)
+    p.add_argument("--robot", required=True, help="the robot learnt (a transfer's unseen target)")
+    p.add_argument("--datasize", type=int, required=True, help="training rows (the first N of the train split)")
+    p.add_argument("--trials", type=int, required=True, help="run until this many trials are complete or pruned")
+    p.add_argument("--storage", required=True, help="Optuna RDB storage, e.g. sqlite:///tune.db")
+    p.add_argument("--study", default=None, help="study name (default: kind-robot-nN[-hlK-from-RUN])")
+    p.add_argument("--dataset", required=True, help="dataset folder (made by `sv-bench data` or a grid's data task)")
+    p.add_argument("--source", default=None, help="transfer: run id of a finished MT-Net run")
+    p.add_argument("--source-tracking-uri", default=None, help="transfer: the store holding --source (default: --tracking-uri)")
+    p.add_argument("--hl", type=int, default=None, help="transfer: hidden layer to transfer")
+    p.add_argument("--epochs", type=int, default=100, help="fixed training epochs per trial (default 100)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="centre of the batch-size choices (x1/4..x4; default max(1, datasize // 100))")
+    p.add_argument("--seed", type=int, default=0, help="TPE sampler and training seed (default 0)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow URI (default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
+    p.set_defaults(func=_cmd_tune)
+
+
+def _cmd_tune(args) -> int:
+    import json
+
+    from .tune import summary, tune
+
+    study = tune(args.kind, args.robot, args.datasize, args.trials, args.storage, study_name=args.study,
+                 dataset=args.dataset, source=args.source, hl=args.hl, epochs=args.epochs, seed=args.seed,
+                 batch_size=args.batch_size, device=args.device, tracking_uri=args.tracking_uri,
+                 source_tracking_uri=args.source_tracking_uri, threads=args.threads)
+    print(json.dumps(summary(study), indent=1))
+    return 0
+
+
+def _add_analyze(sub) -> None:
+    p = sub.add_parser("analyze", help="network analysis of the full-data baselines (paper Sec. V-D: Table V, Figs. 5, 6)")
+    _grid_common(p)
+    p.add_argument("--out", default=None, help="analysis folder (default reports/<grid>/analysis)")
+    p.add_argument("--increments", type=int, default=200, help="increments per joint sweep (default 200, the paper)")
+    p.add_argument("--fixed", choices=["zero", "midpoint"], default="zero",
+                   help="where the other joints stay during a sweep: 0 clipped into the range (default) or the midpoint")
+    p.add_argument("--sequence", choices=["consecutive", "from-start"], default="consecutive",
+                   help="SV sequence: SV(q_n, q_n+1) of each motion step (default) or SV(q_0, q_n)")
+    p.add_argument("--device", default="cpu", help="engine device for the true SVs: cpu (default), cuda, auto")
+    p.set_defaults(func=_cmd_analyze)
+
+
+def _cmd_analyze(args) -> int:
+    from .analysis import run_analysis
+    from .grids import get
+
+    folder = run_analysis(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri, experiment=args.experiment,
+                          robots_dir=args.robots_dir, out=args.out, increments=args.increments, fixed=args.fixed,
+                          sequence=args.sequence, device=None if args.device == "auto" else args.device)
+    print(folder / "README.md")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sv-bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -224,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report]
+ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -207,6 +207,25 @@ class LocalExecutor:
         return results
 
 
+EXECUTORS = ("local", "ray")
+
+
+def make_executor(name: str = "local", *, workers: int | None = None, threads: int = 1, device: str = "auto",
+                  address: str | None = None):
+    """An executor by name: ``local`` (``LocalExecutor``) or ``ray`` (``sv.ray_executor.RayExecutor``;
+    ``address`` None starts a local Ray instance). The caller closes it (``with`` or ``close()``)."""
+    if name == "local":
+        if address:
+            raise ConfigError("--address is for --executor ray")
+        return LocalExecutor(workers=workers or default_workers(device), threads=threads)
+    if name == "ray":
+        from .ray_executor import RayExecutor
+
+        return RayExecutor(address=address, workers=workers, threads=threads,
+                           gpus_per_task=1.0 if device.startswith("cuda") else 0.0)
+    raise ConfigError(f"unknown executor {name!r}; known: {', '.join(EXECUTORS)}")
+
+
 # ---------------------------------------------------------------- grid runs
 @dataclass
 class GridRun:
