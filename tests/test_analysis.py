@@ -1,0 +1,207 @@
+"""Network analysis (paper Sec. V-D): KS tests, Eq. 5 proxy, neuron-wise proxy, and the orchestration."""
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from sv.analysis import (HIDDEN_LAYERS, LAYERS, PAPER_TABLE_V, cumulative_activations, distance_proxy,
+                         evaluate_claims, fixed_configuration, ks_matrix, layer_weights, neuronwise_proxy, offdiag_mean,
+                         paper_p, robot_order, sweep_pairs)
+from sv.errors import ConfigError
+from sv.models import HIDDEN, SVNet
+from sv.robots.limits import TABLE_I
+
+
+# ---------------------------------------------------------------- KS
+def test_ks_identical_samples_give_p_one_and_shifted_give_p_zero():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=5000)
+    p, d = ks_matrix({"a": x, "b": x.copy(), "c": x + 1.0}, ["a", "b", "c"])
+    assert p[0, 1] == pytest.approx(1.0) and d[0, 1] == 0.0
+    assert p[0, 2] < 1e-100 and p[1, 2] < 1e-100 and d[0, 2] > 0.3
+    assert np.allclose(p, p.T) and np.all(np.diag(p) == 1.0)
+
+
+def test_ks_same_parent_distribution_is_not_rejected():
+    rng = np.random.default_rng(1)
+    p, _ = ks_matrix({"a": rng.uniform(size=4000), "b": rng.uniform(size=4000)}, ["a", "b"])
+    assert p[0, 1] > 0.01
+
+
+def test_layer_weights_are_the_four_weight_matrices():
+    net = SVNet()
+    w = layer_weights(net)
+    assert list(w) == list(LAYERS)
+    assert [len(v) for v in w.values()] == [14 * HIDDEN[0], HIDDEN[0] * HIDDEN[1], HIDDEN[1] * HIDDEN[2], HIDDEN[2]]
+    assert np.array_equal(w["W12"], net.hidden[1].weight.detach().numpy().ravel().astype(np.float64))
+
+
+def test_paper_table_v_is_symmetric_with_unit_diagonal():
+    for m in PAPER_TABLE_V.values():
+        assert np.array_equal(m, m.T) and np.all(np.diag(m) == 1)
+    assert paper_p("W01", "kuka", "wam") == 0.3 and paper_p("W12", "baxter", "kuka") == 0.0
+    assert math.isnan(paper_p("W01", "kuka", "myarm"))
+    assert robot_order(["wam", "sawyer", "kuka", "zz", "baxter"]) == ["kuka", "baxter", "wam", "sawyer", "zz"]
+
+
+# ---------------------------------------------------------------- Eq. 5
+def test_distance_proxy_identical_is_zero_and_known_difference():
+    a = np.linspace(10, 20, 200)
+    assert distance_proxy(a, a) == 0.0
+    assert distance_proxy(a, a + 0.5) == pytest.approx(0.5 * math.sqrt(200))
+    assert distance_proxy([0, 0], [3, 4]) == pytest.approx(5.0)
+    with pytest.raises(ConfigError):
+        distance_proxy([1, 2], [1, 2, 3])
+
+
+@pytest.mark.parametrize("sequence", ["consecutive", "from-start"])
+def test_sweep_pairs_cover_each_range_in_increments(sequence):
+    pairs, joints, angles = sweep_pairs(TABLE_I, increments=10, sequence=sequence)
+    assert pairs.shape == (70, 14) and np.array_equal(np.bincount(joints), [10] * 7)
+    base = fixed_configuration(TABLE_I)
+    assert np.array_equal(base, np.zeros(7))  # every Table I range holds 0
+    for j in range(7):
+        rows = pairs[joints == j]
+        others = [k for k in range(7) if k != j]
+        assert np.all(rows[:, others] == base[others]) and np.all(rows[:, [7 + k for k in others]] == base[others])
+        assert rows[-1, 7 + j] == pytest.approx(TABLE_I[j, 1]) and np.allclose(angles[joints == j], rows[:, 7 + j])
+        step = (TABLE_I[j, 1] - TABLE_I[j, 0]) / 10
+        if sequence == "consecutive":
+            assert rows[0, j] == pytest.approx(TABLE_I[j, 0])
+            assert np.allclose(rows[:, 7 + j] - rows[:, j], step)
+        else:
+            assert np.allclose(rows[:, j], TABLE_I[j, 0])
+    mid = fixed_configuration(TABLE_I, "midpoint")
+    assert np.allclose(mid, TABLE_I.mean(axis=1))
+    with pytest.raises(ConfigError):
+        sweep_pairs(TABLE_I, increments=0)
+
+
+# ---------------------------------------------------------------- Fig. 6
+def test_neuronwise_proxy_is_invariant_to_neuron_permutation():
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(size=(64, 7)), rng.uniform(size=(64, 7))
+    d = neuronwise_proxy(a, b)
+    assert d.shape == (64,)
+    assert np.allclose(neuronwise_proxy(a[rng.permutation(64)], b[rng.permutation(64)]), d)
+    assert np.all(neuronwise_proxy(a, a[rng.permutation(64)]) == 0)
+
+
+def test_neuronwise_proxy_known_values():
+    # ranks by magnitude: ref (5, 3, 1); other (4, 2, 0) -> d = (1, 1, 1), whatever the neuron order
+    assert np.allclose(neuronwise_proxy(np.array([1.0, 5.0, 3.0]), np.array([2.0, 0.0, 4.0])), [1, 1, 1])
+    ref = np.array([[3.0, 4.0], [0.0, 0.0]])
+    assert np.allclose(neuronwise_proxy(ref, np.zeros((2, 2))), [5.0, 0.0])
+
+
+def test_cumulative_activations_and_permuted_net_give_zero_proxy():
+    torch.manual_seed(0)
+    net = SVNet(hidden=(16, 8, 4))
+    perm = SVNet(hidden=(16, 8, 4))
+    perm.load_state_dict(net.state_dict())
+    idx = torch.randperm(16)  # permute HL1's neurons (rows of W01, columns of W12): same function
+    with torch.no_grad():
+        perm.hidden[0].weight.copy_(net.hidden[0].weight[idx])
+        perm.hidden[0].bias.copy_(net.hidden[0].bias[idx])
+        perm.hidden[1].weight.copy_(net.hidden[1].weight[:, idx])
+    pairs, joints, _ = sweep_pairs(TABLE_I, increments=5)
+    ca, cb = cumulative_activations(net, pairs, joints), cumulative_activations(perm, pairs, joints)
+    assert [c.shape for c in ca] == [(16, 7), (8, 7), (4, 7)]
+    for a, b in zip(ca, cb):
+        assert np.allclose(neuronwise_proxy(a, b), 0, atol=1e-5)
+    assert not np.allclose(ca[0], cb[0])  # the neurons really moved
+
+
+# ---------------------------------------------------------------- claims
+def test_claims_follow_the_numbers():
+    robots = ["kuka", "baxter", "wam", "sawyer"]
+    hi, lo = np.full((4, 4), 0.5), np.full((4, 4), 0.5)
+    lo[1, :] = lo[:, 1] = 1e-9  # baxter's row low
+    np.fill_diagonal(hi, 1)
+    np.fill_diagonal(lo, 1)
+    ks = {"W01": (hi, 0 * hi), "W12": (lo, 0 * lo), "W23": (hi, 0 * hi)}
+    proxy = {"kuka": 0.0, "wam": 2.0, "sawyer": 8.0, "baxter": 25.0}
+    top = {f"Phi{k}": {"baxter": 3.0, "wam": 1.0, "sawyer": 2.0} for k in (1, 2, 3)}
+    verdicts = {c["claim"][:4]: c["verdict"] for c in evaluate_claims(robots, ks, proxy, top)}
+    assert verdicts == {"(a) ": "holds", "(b1)": "holds", "(b2)": "holds", "(b3)": "holds", "(c) ": "holds"}
+    proxy["wam"] = 30.0
+    ks = {"W01": (lo, 0 * lo), "W12": (hi, 0 * hi), "W23": (hi, 0 * hi)}
+    verdicts = {c["claim"][:4]: c["verdict"] for c in evaluate_claims(robots, ks, proxy, top)}
+    assert verdicts["(a) "] == verdicts["(b2)"] == verdicts["(b3)"] == "does not hold"
+    # exact ties on p (all underflow to 0) go to the larger KS statistic
+    zero = np.eye(4)
+    d_big = np.full((4, 4), 0.3)
+    ks = {"W01": (zero, 0.1 * d_big), "W12": (zero, d_big), "W23": (zero, 0.2 * d_big)}
+    assert evaluate_claims(robots, ks, {}, {})[0]["verdict"] == "holds"
+    assert offdiag_mean(np.array([[1, 2], [2, 1]])) == 2.0
+
+
+# ---------------------------------------------------------------- end to end (fake runs, real engine)
+def _log_baseline(tracker, key, net):
+    run = tracker.start_run({"kind": "baseline", "normaliser_litres": "50.0"}, tags={"task_key": key})
+    with run:
+        run.log_state_dict(net.state_dict())
+    return run.run_id
+
+
+@pytest.mark.timeout(120)
+def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
+    from sv.cli import main
+    from sv.grids import get
+    from sv.tracking import Tracker
+
+    grid = get("tiny")
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    tracker = Tracker(uri)
+    data_id = grid.data_id(None)
+    tasks = grid.stage1(1, data_id)
+    meta_dir = tmp_path / "ds"
+    meta_dir.mkdir()
+    ranges = TABLE_I.copy()
+    (meta_dir / "meta.json").write_text(json.dumps({
+        "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
+        "sampling_ranges_rad": ranges.tolist(), "approximate_robots": list(grid.robots), "content_hash": "abc"}))
+    data = tracker.start_run({"kind": "data"}, tags={"task_key": tasks[0].key, "dataset_path": str(meta_dir)})
+    data.end()
+    nets = {}
+    for seed, robot in ((0, "kuka"), (0, "sawyer"), (1, "wam")):  # kuka and sawyer: identical nets
+        torch.manual_seed(seed)
+        nets[robot] = SVNet()
+    with torch.no_grad():
+        nets["wam"].hidden[1].weight.mul_(3.0)  # a robot-specific W12
+    ids = {}
+    for t in tasks:
+        if t.kind == "baseline" and t.datasize == grid.full_size:
+            ids[t.target] = _log_baseline(tracker, t.key, nets[t.target])
+
+    out = tmp_path / "analysis"
+    rc = main(["analyze", "--grid", "tiny", "--tracking-uri", uri, "--out", str(out), "--increments", "3"])
+    assert rc == 0
+    for f in ("README.md", "table5.csv", "table5_W12.csv", "distance_proxy.csv", "neuron_proxy.csv", "claims.csv",
+              "sv_sequences.csv", "weight_stats.csv", "fig5_weight_densities.png", "fig6_neuron_proxy.png"):
+        assert (out / f).is_file(), f
+    t5 = pd.read_csv(out / "table5.csv")
+    ks_pair = t5[(t5["robot_a"] == "kuka") & (t5["robot_b"] == "sawyer")]
+    assert np.allclose(ks_pair["p_value"], 1.0)
+    w12 = t5[(t5["layer"] == "W12") & (t5["robot_b"] == "wam")]
+    assert (w12["p_value"] < 1e-10).all()
+    neuron = pd.read_csv(out / "neuron_proxy.csv")
+    assert (neuron[neuron["robot"] == "sawyer"]["distance"] == 0).all()
+    assert len(neuron) == 2 * sum(HIDDEN)
+    prox = pd.read_csv(out / "distance_proxy.csv")
+    assert set(prox["robot"]) == {"sawyer", "wam"} and (prox["proxy_true_litres"] > 0).all()
+    seq = pd.read_csv(out / "sv_sequences.csv")
+    assert len(seq) == 21 and (seq[["sv_kuka", "sv_sawyer", "sv_wam"]] > 0).all().all()
+    readme = (out / "README.md").read_text()
+    assert "built-in approximations" in readme and "Table V" in readme and "W12 is the most robot-specific" in readme
+    claims = pd.read_csv(out / "claims.csv")
+    assert claims.iloc[0]["verdict"] == "holds"  # W12 was made robot-specific
+    runs = tracker.find_runs({"kind": "analysis", "grid": "tiny"})
+    assert len(runs) == 1
+    arts = {a.path for a in tracker.client.list_artifacts(runs[0].run_id)}
+    assert {"README.md", "table5.csv", "fig5_weight_densities.png"} <= arts
+    assert set(HIDDEN_LAYERS) == {"W01", "W12", "W23"}
