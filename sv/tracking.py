@@ -150,6 +150,29 @@ class TrackedRun:
             self.end("failed", f"{exc_type.__name__}: {exc}"[:5000])
 
 
+def check_uri(uri: str) -> None:
+    """Fail fast, in one line, on a store that cannot work: MLflow itself retries for minutes."""
+    if uri.startswith(("http://", "https://")):
+        import urllib.error
+        import urllib.request
+
+        try:
+            with urllib.request.urlopen(uri.rstrip("/") + "/health", timeout=5) as reply:
+                reply.read(64)
+        except (urllib.error.URLError, OSError, ValueError) as exc:
+            reason = getattr(exc, "reason", exc)
+            raise ConfigError(f"tracking server {uri} is unreachable ({reason}); start it or fix --tracking-uri") from None
+    elif uri.startswith("sqlite:///") and uri != "sqlite:///:memory:":
+        db = Path(uri[len("sqlite:///"):]).expanduser()
+        folder = db.parent if db.parent != Path("") else Path(".")
+        if not folder.is_dir():
+            raise ConfigError(f"tracking URI {uri}: folder {folder} does not exist")
+        if db.is_dir():
+            raise ConfigError(f"tracking URI {uri}: {db} is a folder, not a database file")
+        if not os.access(folder, os.W_OK) or (db.exists() and not os.access(db, os.W_OK)):
+            raise ConfigError(f"tracking URI {uri}: {db if db.exists() else folder} is not writable")
+
+
 class Tracker:
     """An MLflow experiment at a tracking URI (default: sv.settings.tracking_uri()).
 
@@ -159,9 +182,14 @@ class Tracker:
 
     def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT):
         self.uri = tracking_uri(uri)
+        check_uri(self.uri)
         self.client = MlflowClient(tracking_uri=self.uri)
         self.experiment = experiment
-        self.experiment_id = self._experiment_id(experiment)
+        try:
+            self.experiment_id = self._experiment_id(experiment)
+        except MlflowException as exc:
+            raise ConfigError(f"tracking URI {self.uri}: cannot open experiment {experiment!r} "
+                              f"({str(exc).splitlines()[0][:200]})") from None
 
     def _experiment_id(self, name: str) -> str:
         exp = self.client.get_experiment_by_name(name)

@@ -27,7 +27,7 @@ from ..robots.catalogue import PAPER_ROBOTS, check_ranges, resolve
 from ..robots.limits import TABLE_I
 from ..robots.solids import ALGORITHM as SOLID_ALGORITHM
 from ..robots.urdf import Robot, require_dof
-from ..sweep import DEFAULT_H, DEFAULT_STEP_FRACTION, ENGINE_VERSION, SweepConfig, SweptVolumeEngine
+from ..sweep import DEFAULT_H, DEFAULT_STEP_FRACTION, ENGINE_VERSION, SweepConfig, SweptVolumeEngine, resolve_device
 from ..trajectories import sample_pairs
 from .store import META_FILE, read_meta, verify, write_dataset
 
@@ -154,7 +154,17 @@ def _load_part(path: Path, n: int) -> np.ndarray | None:
 def generate(cfg: DataConfig, *, robots_dir=None, data_dir=None, out=None, device=None, progress=True,
              cache_dir=None) -> Path:
     """Make (or find) the dataset for ``cfg`` and return its folder."""
+    try:
+        return _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir)
+    except OSError as exc:  # disk full, permissions...: finished parts stay, nothing looks complete
+        where = exc.filename or (out or settings.data_dir(data_dir))
+        raise DatasetError(f"{where}: cannot write the dataset ({exc.strerror or exc}); "
+                           "free space or fix permissions, then rerun to resume") from None
+
+
+def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir) -> Path:
     p = plan(cfg, robots_dir)
+    device = resolve_device(device)  # a bad --device fails before any work or output
     folder = Path(out) if out else settings.data_dir(data_dir) / f"sv-{p.key[:16]}"
     if (folder / META_FILE).is_file():
         meta = read_meta(folder)
