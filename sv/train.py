@@ -327,19 +327,28 @@ def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | Non
             raise ConfigError("a transfer run needs source_run_id (an MT-Net run)")
         source = tracker.load_mt_net(source_run_id)
     cfg = cfg.resolve(dataset, source)
-    norm_robot, scale = label_normaliser(dataset)
-    params = {**cfg.params(), "dataset_hash": dataset.content_hash,
-              "normaliser_robot": norm_robot, "normaliser_litres": repr(scale)}
     tags = {"task_key": task_key, "source_run_id": source_run_id}
-    with tracker.start_run(params, tags=tags, parent_run_id=parent_run_id,
+    with tracker.start_run(run_params(cfg, dataset), tags=tags, parent_run_id=parent_run_id,
                            run_name=run_name or cfg.label()) as run:
         result = train(cfg, dataset, source, on_epoch=run.log_metrics)
-        result.run_id = run.run_id
-        single = cfg.kind != "mt"
-        for robot, fit in result.fits.items():
-            run.log_fit(fit, suffix="" if single else f"_{robot}")
-        if result.ok:
-            run.log_state_dict(result.model.state_dict())
-        run.log_curves_png(result.epochs, result.curves)
-        run.end(result.status, result.failure_reason)
+        log_result(run, result)
     return result
+
+
+def run_params(cfg: TrainConfig, dataset: Dataset) -> dict[str, str]:
+    """MLflow params of a resolved config on ``dataset`` (shared with sv.batched)."""
+    norm_robot, scale = label_normaliser(dataset)
+    return {**cfg.params(), "dataset_hash": dataset.content_hash,
+            "normaliser_robot": norm_robot, "normaliser_litres": repr(scale)}
+
+
+def log_result(run, result: TrainResult) -> None:
+    """Everything logged after training: fits, model.pt (if finished), curves.png, end status."""
+    result.run_id = run.run_id
+    single = result.config.kind != "mt"
+    for robot, fit in result.fits.items():
+        run.log_fit(fit, suffix="" if single else f"_{robot}")
+    if result.ok:
+        run.log_state_dict(result.model.state_dict())
+    run.log_curves_png(result.epochs, result.curves)
+    run.end(result.status, result.failure_reason)

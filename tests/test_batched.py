@@ -1,0 +1,192 @@
+"""Batched multi-model training (sv.batched) gives sv.train.train's numbers, task by task."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sv.batched import group_configs, run_tasks_batched, train_batched, train_many
+from sv.datasets import load
+from sv.datasets.synthetic import make_synthetic
+from sv.errors import ConfigError
+from sv.models import MTNet, SVNet
+from sv.tracking import Tracker
+from sv.train import TrainConfig, run_task, train
+
+FAST = dict(epochs=3, batch_size=20, device="cpu")  # 10 steps per epoch on 200 rows
+RTOL = 1e-4  # bmm vs addmm kernels: not bitwise, but float-close after 3 epochs
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ds")
+    make_synthetic(folder, n_train=200, n_eval=50, seed=0)
+    return load(folder)
+
+
+@pytest.fixture(scope="module")
+def mt_source():
+    torch.manual_seed(11)
+    return MTNet(("kuka", "wam"), 2)
+
+
+def assert_same(ref, got, rtol=RTOL):
+    assert got.status == ref.status and got.failure_reason == ref.failure_reason
+    assert got.config == ref.config and got.epochs == ref.epochs
+    assert set(got.curves) == set(ref.curves)
+    for key, values in ref.curves.items():
+        np.testing.assert_allclose(got.curves[key], values, rtol=rtol, err_msg=key)
+    assert set(got.final_accuracy) == set(ref.final_accuracy)
+    for robot, acc in ref.final_accuracy.items():
+        assert got.final_accuracy[robot] == pytest.approx(acc, rel=rtol)
+    assert set(got.fits) == set(ref.fits)
+    for robot, fit in ref.fits.items():
+        assert got.fits[robot].ok == fit.ok
+    assert (got.normaliser_robot, got.normaliser_litres) == (ref.normaliser_robot, ref.normaliser_litres)
+    assert type(got.model) is type(ref.model)
+    a, b = ref.model.state_dict(), got.model.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(b[key], a[key], rtol=rtol, atol=1e-5)
+
+
+def test_baselines_and_transfer_match_one_at_a_time(ds, mt_source):
+    cfgs = [TrainConfig("baseline", target="kuka", seed=1, **FAST),
+            TrainConfig("baseline", target="wam", seed=2, **FAST),
+            TrainConfig("transfer", target="baxter", hl=2, seed=3, **FAST),
+            # another data size with the same batch size and steps per epoch: a ragged last batch
+            TrainConfig("baseline", target="sawyer", seed=4, datasize=190, **FAST)]
+    sources = [None, None, mt_source, None]
+    seen = []
+    got = train_batched(cfgs, ds, sources, on_epoch=lambda i, epoch, m: seen.append((i, epoch, set(m))))
+    for cfg, src, res in zip(cfgs, sources, got):
+        assert_same(train(cfg, ds, src), res)
+        assert isinstance(res.model, SVNet)
+    assert sorted((i, e) for i, e, _ in seen) == [(i, e) for i in range(4) for e in (1, 2, 3)]
+    # The transferred layer was copied from the source, then trained (not frozen).
+    assert not torch.equal(got[2].model.hidden[1].weight, mt_source.shared[1].weight)
+
+
+def test_mt_nets_with_gradnorm_match(ds):
+    cfgs = [TrainConfig("mt", robots=("kuka", "wam", "sawyer"), sl=2, seed=0, **FAST),
+            TrainConfig("mt", robots=("baxter", "kuka", "wam"), sl=2, seed=0, **FAST),
+            TrainConfig("mt", robots=("wam", "baxter", "sawyer"), sl=2, seed=2, epochs=2, batch_size=20, device="cpu")]
+    got = train_batched(cfgs, ds)
+    for cfg, res in zip(cfgs, got):
+        ref = train(cfg, ds)
+        assert_same(ref, res)
+        assert isinstance(res.model, MTNet) and res.model.robots == cfg.robots
+        w = np.array([res.curves[f"gradnorm_w_{r}"] for r in cfg.robots])
+        assert np.allclose(w.sum(axis=0), 3.0, atol=1e-4) and not np.allclose(w, 1.0)
+    assert got[2].epochs == [1, 2]  # fewer epochs: retired early, the others went on
+
+
+def test_diverging_task_fails_alone(ds):
+    # Batch 20, not the paper's batch 1 at 100 rows: at batch 1 and lr 0.1 the first epoch is chaotic
+    # (a 1e-7 change of the initial weights moves epoch 2's loss by ~1 %), so only kernels
+    # identical to sv.train's could match there.
+    opts = dict(epochs=5, batch_size=20, device="cpu")
+    good = [TrainConfig("baseline", target="kuka", seed=1, **opts),
+            TrainConfig("baseline", target="wam", seed=2, **opts)]
+    bad = TrainConfig("baseline", target="kuka", lr=1e6, **opts)
+    got = train_batched([good[0], bad, good[1]], ds)
+    alone = train_batched(good, ds)  # without the bad task: bitwise the same curves
+    ref_bad = train(bad, ds)
+    assert ref_bad.status == "failed"
+    assert got[1].status == "failed" and not got[1].ok
+    assert got[1].failure_reason == ref_bad.failure_reason  # same epoch, same reason
+    assert got[1].failure_reason.startswith("diverged at epoch") and got[1].fits == {}
+    assert len(got[1].epochs) < 5
+    for cfg, res in zip(good, (got[0], got[2])):
+        assert res.ok and res.epochs == [1, 2, 3, 4, 5]
+        assert_same(train(cfg, ds), res)
+    assert [r.curves for r in alone] == [got[0].curves, got[2].curves]
+
+
+def test_grouping(ds, mt_source):
+    cfgs = [TrainConfig("baseline", target="kuka", **FAST),
+            TrainConfig("mt", robots=("kuka", "wam"), sl=1, **FAST),
+            TrainConfig("transfer", target="baxter", hl=1, **FAST),
+            TrainConfig("baseline", target="kuka", datasize=100, device="cpu"),  # batch 1: its own group
+            TrainConfig("mt", robots=("sawyer", "baxter"), sl=1, **FAST),
+            TrainConfig("mt", robots=("kuka", "wam"), sl=2, **FAST),
+            TrainConfig("baseline", target="wam", **FAST)]
+    sources = [None, None, mt_source, None, None, None, None]
+    assert group_configs(cfgs, ds, sources) == [[0, 2, 6], [1, 4], [3], [5]]
+    assert group_configs(cfgs, ds, sources, max_batch=2) == [[0, 2], [6], [1, 4], [3], [5]]
+    with pytest.raises(ConfigError, match="share shape"):
+        train_batched(cfgs[:2], ds)
+    res = train_many([cfgs[0], cfgs[4], cfgs[6]], ds, max_batch=1)
+    assert [r.config.kind for r in res] == ["baseline", "mt", "baseline"]
+
+
+def _run_view(tracker, run_id):
+    r = tracker.get_run(run_id)
+    drop = {"mlflow.runName", "mlflow.parentRunId", "mlflow.user", "mlflow.source.name", "mlflow.source.type",
+            "mlflow.source.git.commit"}
+    tags = {k: v for k, v in r.tags.items() if k not in drop}
+    arts = sorted(a.path for a in tracker.client.list_artifacts(run_id))
+    hist = {k: tracker.metric_history(run_id, k) for k in r.metrics}
+    return r.status, r.params, tags, arts, hist
+
+
+def test_run_tasks_batched_logs_like_run_task(ds):
+    tracker = Tracker()
+    parent = tracker.start_run({"grid": "test"}, run_name="parent")
+    mt = run_task(TrainConfig("mt", robots=("kuka", "wam"), sl=1, epochs=1, batch_size=20, device="cpu"), ds, tracker)
+    cfgs = [TrainConfig("baseline", target="sawyer", seed=1, **FAST),
+            TrainConfig("transfer", target="baxter", hl=1, **FAST),
+            TrainConfig("baseline", target="kuka", lr=1e6, epochs=3, batch_size=20, device="cpu")]  # fails
+    keys = ["k-base", "k-transfer", "k-bad"]
+    srcs = [None, mt.run_id, None]
+    got = run_tasks_batched(cfgs, ds, tracker, task_keys=keys, parent_run_id=parent.run_id, source_run_ids=srcs)
+    refs = [run_task(c, ds, tracker, task_key=k, parent_run_id=parent.run_id, source_run_id=s)
+            for c, k, s in zip(cfgs, keys, srcs)]
+    assert [r.status for r in got] == ["finished", "finished", "failed"]
+    for ref, res in zip(refs, got):
+        assert res.run_id and res.run_id != ref.run_id
+        a, b = _run_view(tracker, ref.run_id), _run_view(tracker, res.run_id)
+        assert b[:4] == a[:4]  # status, params, tags, artifacts
+        assert b[4].keys() == a[4].keys()
+        for key, (steps, values) in a[4].items():
+            assert b[4][key][0] == steps
+            np.testing.assert_allclose(b[4][key][1], values, rtol=RTOL, err_msg=key)
+        assert tracker.get_run(res.run_id).parent_run_id == parent.run_id
+    state = tracker.load_state_dict(got[1].run_id)
+    assert state.keys() == SVNet().state_dict().keys()
+
+
+def test_tiny_grid_with_batched_executor(tmp_path):
+    import json
+    from collections import Counter
+
+    from sv.batched import BatchedExecutor
+    from sv.executor import run_grid
+    from sv.grids import get
+    from sv.report import build_report
+    from sv.tables import RAW_FILE, read_raw
+
+    grid = get("tiny")
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    res = run_grid(grid, tracking_uri=uri, data_dir=tmp_path / "data", progress=False, executor=BatchedExecutor())
+    data_id = grid.data_id(None)
+    tasks = [*grid.stage1(1, data_id), *grid.stage2({2: (1, 1)}, 1, data_id)]
+    assert res.count("finished") == len(tasks) and res.selection == {2: (1, 1)}
+    runs = [r for r in Tracker(uri).find_runs({"sv_grid": "tiny"}, status=None) if "task_key" in r.tags]
+    assert Counter(r.tags["task_key"] for r in runs if r.status == "FINISHED") == {t.key: 1 for t in tasks}
+    for r in runs:
+        assert r.parent_run_id == res.parent_run_id and r.tags["sv_kind"] in ("data", "baseline", "mt", "transfer")
+    # Same numbers as the one-at-a-time grid, within the regression test's accuracy tolerance, where
+    # training is not chaotic: at batch 1 (n=10 here) a 1e-7 change of the initial weights already
+    # moves sv.train.train's own final accuracy by points, so those runs are only checked for being finite.
+    folder = build_report(grid, tracking_uri=uri, out=tmp_path / "report")
+    expected = json.loads((Path(__file__).parent / "data" / "expected_tiny.json").read_text())["final_accuracy"]
+    got = {r["task_key"].rsplit("/data=", 1)[0]: float(r["final_accuracy"])
+           for _, r in read_raw(folder / RAW_FILE).iterrows() if r["final_accuracy"]}
+    assert set(got) == set(expected)
+    for key, want in expected.items():
+        assert np.isfinite(got[key])
+        if "/bs=1/" in key:
+            continue
+        assert abs(got[key] - float(want)) <= 1.0, f"{key}: {got[key]} vs one at a time {want}"
