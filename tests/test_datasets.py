@@ -156,3 +156,13 @@ def test_common_ranges_narrow_to_the_cad_wam(cad_dir):
 
     with pytest.raises(RobotError, match="Table I"):
         plan(DataConfig(robots=("kuka", "wam"), n_train=1, n_eval=1, ranges="strict"), robots_dir=cad_dir)
+
+
+def test_committed_dataset_is_found_by_its_key(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cfg = DataConfig(**SMALL)
+    shipped = generate(cfg, robots_dir="builtin", out=tmp_path / "data" / "shipped", device="cpu", progress=False)
+    import sv.datasets.generate as gen
+
+    monkeypatch.setattr(gen.SweptVolumeEngine, "volumes", lambda *a, **k: pytest.fail("recomputed"))
+    assert generate(cfg, robots_dir="builtin", device="cpu", progress=False).resolve() == shipped.resolve()

@@ -129,6 +129,21 @@ def plan(cfg: DataConfig, robots_dir=None) -> Plan:
     return Plan(cfg, robots, ranges, notes, key, info)
 
 
+COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
+
+
+def find_committed(key: str) -> Path | None:
+    """A finished dataset under ./data/ made from exactly this configuration, if any (verified)."""
+    for meta in sorted(COMMITTED_DIR.glob(f"*/{META_FILE}")):
+        try:
+            if read_meta(meta.parent).get("key") == key:
+                verify(meta.parent)
+                return meta.parent
+        except DatasetError:
+            continue  # a damaged copy is not used; generation proceeds
+    return None
+
+
 def _part_path(folder: Path, robot: str, split: str, start: int) -> Path:
     return folder / ".parts" / robot / f"{split}-{start:09d}.npy"
 
@@ -165,6 +180,8 @@ def generate(cfg: DataConfig, *, robots_dir=None, data_dir=None, out=None, devic
 def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir) -> Path:
     p = plan(cfg, robots_dir)
     device = resolve_device(device)  # a bad --device fails before any work or output
+    if not out and (found := find_committed(p.key)) is not None:
+        return found
     folder = Path(out) if out else settings.data_dir(data_dir) / f"sv-{p.key[:16]}"
     if (folder / META_FILE).is_file():
         meta = read_meta(folder)
