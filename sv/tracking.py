@@ -173,6 +173,29 @@ def check_uri(uri: str) -> None:
             raise ConfigError(f"tracking URI {uri}: {db if db.exists() else folder} is not writable")
 
 
+def _create_sqlite_store_atomically(uri: str) -> None:
+    """Create a new SQLite store under a temporary name and link it into place when fully migrated.
+
+    MLflow builds its schema in a few dozen migrations; a process killed in between leaves a
+    half-migrated database that every later run fails to open. Built aside, the store at ``uri``
+    is either absent or complete.
+    """
+    if not uri.startswith("sqlite:///") or uri == "sqlite:///:memory:":
+        return
+    db = Path(uri[len("sqlite:///"):]).expanduser()
+    if db.exists():
+        return
+    tmp = db.with_name(f".{db.name}.{os.getpid()}.tmp")
+    try:
+        MlflowClient(tracking_uri=f"sqlite:///{tmp}").search_experiments(max_results=1)  # runs the migrations
+        try:
+            os.link(tmp, db)  # never replaces a store another process linked first
+        except FileExistsError:
+            pass
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 class Tracker:
     """An MLflow experiment at a tracking URI (default: sv.settings.tracking_uri()).
 
@@ -183,6 +206,7 @@ class Tracker:
     def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT):
         self.uri = tracking_uri(uri)
         check_uri(self.uri)
+        _create_sqlite_store_atomically(self.uri)
         self.client = MlflowClient(tracking_uri=self.uri)
         self.experiment = experiment
         try:

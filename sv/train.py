@@ -210,9 +210,22 @@ def label_normaliser(dataset: Dataset) -> tuple[str, float]:
     return robot, float(dataset.labels("train", robot).max())
 
 
+MT_INIT_STREAM = 0x4D54  # "MT": MT-Nets draw their initial weights from their own stream
+
+
 def build_model(cfg: TrainConfig, source: MTNet | None = None) -> nn.Module:
+    """Fresh weights from the torch seed; an MT-Net's from a stream of its own.
+
+    A baseline and a transfer of the same seed start from the same weights, so a transfer differs
+    from its baseline only in the copied layer. An MT-Net of that seed must not share them: a
+    transfer of its layer 2 would otherwise also get (in its "fresh" layer 1) the MT-Net's initial
+    layer 1, which its layer 2 was trained on top of (a seed coupling that inflated transfer gains).
+    """
     if cfg.kind == "mt":
-        return MTNet(cfg.robots, cfg.sl)
+        mt_seed = int(np.random.SeedSequence([cfg.seed, MT_INIT_STREAM]).generate_state(1)[0])
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(mt_seed)
+            return MTNet(cfg.robots, cfg.sl)
     net = SVNet()
     return transfer_init(net, source, cfg.hl) if cfg.kind == "transfer" else net
 

@@ -160,3 +160,18 @@ def test_transfer_starts_from_source_layer(ds):
     res = train(cfg, ds, source=mt)
     assert res.ok and set(res.final_accuracy) == {"baxter"}
     assert not torch.equal(res.model.hidden[1].weight, mt.shared[1].weight)  # fine-tuned, not frozen
+
+
+def test_mt_net_init_is_independent_of_the_baseline_init(ds):
+    # Same seed: a baseline and a transfer share fresh weights; an MT-Net must not (seed coupling).
+    from sv.train import _deterministic
+
+    with _deterministic(0):
+        base = build_model(TrainConfig("baseline", target="kuka"))
+    with _deterministic(0):
+        mt = build_model(TrainConfig("mt", robots=("kuka", "wam"), sl=1))
+    with _deterministic(0):
+        again = build_model(TrainConfig("mt", robots=("kuka", "wam"), sl=1))
+    w_base, w_mt = base.layers()[0].weight, mt.last_shared().weight
+    assert w_base.shape == w_mt.shape and not torch.allclose(w_base, w_mt)
+    assert torch.equal(w_mt, again.last_shared().weight)  # still deterministic
