@@ -207,13 +207,14 @@ class LocalExecutor:
         return results
 
 
-EXECUTORS = ("local", "ray")
+EXECUTORS = ("local", "ray", "batched")
 
 
 def make_executor(name: str = "local", *, workers: int | None = None, threads: int = 1, device: str = "auto",
                   address: str | None = None):
-    """An executor by name: ``local`` (``LocalExecutor``) or ``ray`` (``sv.ray_executor.RayExecutor``;
-    ``address`` None starts a local Ray instance). The caller closes it (``with`` or ``close()``)."""
+    """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``sv.ray_executor.RayExecutor``;
+    ``address`` None starts a local Ray instance) or ``batched`` (``sv.batched.BatchedExecutor``: ready
+    tasks of one shape trained together in this process, for a GPU). The caller closes it."""
     if name == "local":
         if address:
             raise ConfigError("--address is for --executor ray")
@@ -223,6 +224,12 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
 
         return RayExecutor(address=address, workers=workers, threads=threads,
                            gpus_per_task=1.0 if device.startswith("cuda") else 0.0)
+    if name == "batched":
+        if address:
+            raise ConfigError("--address is for --executor ray")
+        from .batched import BatchedExecutor
+
+        return BatchedExecutor(threads=threads)
     raise ConfigError(f"unknown executor {name!r}; known: {', '.join(EXECUTORS)}")
 
 

@@ -165,8 +165,10 @@ def check_uri(uri: str) -> None:
     elif uri.startswith("sqlite:///") and uri != "sqlite:///:memory:":
         db = Path(uri[len("sqlite:///"):]).expanduser()
         folder = db.parent if db.parent != Path("") else Path(".")
-        if not folder.is_dir():
-            raise ConfigError(f"tracking URI {uri}: folder {folder} does not exist")
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"tracking URI {uri}: cannot create folder {folder} ({exc.strerror})") from None
         if db.is_dir():
             raise ConfigError(f"tracking URI {uri}: {db} is a folder, not a database file")
         if not os.access(folder, os.W_OK) or (db.exists() and not os.access(db, os.W_OK)):

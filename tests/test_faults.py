@@ -237,7 +237,7 @@ def test_tracking_uri_not_writable(tmp_path, capsys, synth):
     blocker.write_text("not a folder")
     argv, _ = _train(tmp_path, synth)
     argv[argv.index("--tracking-uri") + 1] = f"sqlite:///{blocker}/mlflow.db"
-    _refused(capsys, argv, r"tracking URI .*: folder .*file does not exist")
+    _refused(capsys, argv, r"tracking URI .*: cannot create folder .*file \((File exists|Not a directory)\)")
     argv[argv.index("--tracking-uri") + 1] = f"sqlite:///{tmp_path}"
     _refused(capsys, argv, r"is a folder, not a database file")
 

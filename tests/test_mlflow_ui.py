@@ -1,0 +1,138 @@
+"""The MLflow UI, in headless Chromium, shows the tiny grid logged to a tracking server.
+
+Uses the server and grid run of tests/test_tracking_server.py (one per session). Checks
+that the runs page lists the grid's parent run and, expanded, all its child runs; that
+a baseline and a transfer to the same robot open in the compare view; and that the
+compare view's eval accuracy metric plots both curves against the step. Screenshots
+go to $SV_BENCH_UI_SCREENSHOTS (e.g. reports/mlflow_ui) or the test's tmp folder.
+
+Skipped when Chromium, chromedriver or selenium is missing (.ci/run installs
+Debian's chromium and chromium-driver).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import urllib.parse
+from pathlib import Path
+
+import pytest
+
+from sv.tracking import DEFAULT_EXPERIMENT, Tracker
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+         "--window-size=1600,1400"]
+
+pytestmark = pytest.mark.skipif(not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()),
+                                reason="chromium/chromedriver not installed (apt-get install chromium chromium-driver)")
+
+
+@pytest.fixture(scope="session")
+def served_ui(tmp_path_factory):
+    from tests.test_tracking_server import served_tiny_grid
+
+    return served_tiny_grid(tmp_path_factory.mktemp("served"))
+
+
+@pytest.fixture
+def browser(tmp_path):
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    profile = tempfile.mkdtemp(prefix="sv-chromium-", dir=tmp_path)
+    for flag in [*FLAGS, f"--user-data-dir={profile}"]:
+        opts.add_argument(flag)
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    driver.set_page_load_timeout(60)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _shots(tmp_path) -> Path:
+    folder = Path(os.environ.get("SV_BENCH_UI_SCREENSHOTS") or tmp_path)
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _close_assistant(driver) -> None:
+    from selenium.webdriver.common.by import By
+
+    for b in driver.find_elements(By.CSS_SELECTOR, "button[aria-label='Close']"):
+        try:
+            b.click()
+        except Exception:  # noqa: BLE001 - the side panel is optional UI
+            pass
+
+
+@pytest.mark.timeout(300)
+def test_mlflow_ui_lists_grid_and_compares_baseline_with_transfer(served_ui, browser, tmp_path):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    url, res = served_ui.server.url, served_ui.result
+    tracker = Tracker(url, DEFAULT_EXPERIMENT)
+    eid = tracker.experiment_id
+    children = tracker.children(res.parent_run_id)
+    parent_name = f"grid-{served_ui.grid.name}"
+    shots = _shots(tmp_path)
+    wait = WebDriverWait(browser, 60, poll_frequency=0.5)
+
+    # Runs page ("Model training" view): the parent run, then expanded, its children.
+    browser.get(f"{url}/#/experiments/{eid}/runs?workflowType=machine_learning")
+
+    def parent_row(d):  # (a rerun of the grid adds another, childless, parent run of the same name)
+        return d.find_elements(By.CSS_SELECTOR, f"div[role='row'][row-id='{res.parent_run_id}']")
+
+    row = wait.until(parent_row)[0]
+    _close_assistant(browser)
+    assert parent_name in row.text
+    row.find_element(By.CSS_SELECTOR, "button[data-component-id*='runnamecellrenderer']").click()
+    want = {r.run_id for r in children}
+
+    def listed(d):
+        ids = {e.get_attribute("row-id") for e in d.find_elements(By.CSS_SELECTOR, "div[role='row'][row-id]")}
+        return ids if want <= ids else False
+
+    wait.until(listed)
+    names = {a.text.strip() for a in browser.find_elements(By.TAG_NAME, "a")}
+    assert {r.tags["mlflow.runName"] for r in children} <= names
+    browser.save_screenshot(str(shots / "runs_parent_and_children.png"))
+
+    # Compare a baseline with a transfer to the same robot at the same data size.
+    transfer = max((r for r in children if r.params["kind"] == "transfer"), key=lambda r: int(r.params["datasize"]))
+    target, n = transfer.params["target"], transfer.params["datasize"]
+    baseline = next(r for r in children if r.params["kind"] == "baseline" and r.params["target"] == target
+                    and r.params["datasize"] == n)
+    ids = json.dumps([baseline.run_id, transfer.run_id])
+    browser.get(f"{url}/#/compare-runs?runs={urllib.parse.quote(ids)}&experiments={urllib.parse.quote(json.dumps([eid]))}")
+    metric = f"eval_acc_{target}"
+    wait.until(lambda d: "Comparing 2 Runs" in d.find_element(By.TAG_NAME, "body").text)
+    body = browser.find_element(By.TAG_NAME, "body").text
+    assert baseline.tags["mlflow.runName"] in body and transfer.tags["mlflow.runName"] in body
+    links = wait.until(lambda d: [a for a in d.find_elements(By.TAG_NAME, "a") if a.text.strip() == metric])
+    _close_assistant(browser)
+    browser.execute_script("arguments[0].scrollIntoView({block: 'center'})", links[0])
+    browser.save_screenshot(str(shots / "compare_runs.png"))
+    links[0].click()
+
+    # The metric page: both eval accuracy curves against the step.
+    wait.until(lambda d: len(d.find_elements(By.CSS_SELECTOR, ".js-plotly-plot .scatterlayer .trace")) >= 2)
+    wait.until(lambda d: "(step=" in d.find_element(By.TAG_NAME, "body").text)
+    body = browser.find_element(By.TAG_NAME, "body").text
+    for run in (baseline, transfer):
+        assert f"{run.tags['mlflow.runName']} ({metric})" in body  # the plot's legend
+        steps, values = tracker.metric_history(run.run_id, metric)
+        assert f"(step={steps[-1]})" in body
+    _close_assistant(browser)
+    browser.save_screenshot(str(shots / "compare_eval_accuracy.png"))
+    assert (shots / "compare_eval_accuracy.png").stat().st_size > 10_000

@@ -1,0 +1,104 @@
+"""``sv-bench tune``: Optuna studies over the training hyperparameters, resumable, pruned, tracked in MLflow."""
+
+import optuna
+import pytest
+
+from sv.cli import main
+from sv.datasets import load
+from sv.datasets.synthetic import make_synthetic
+from sv.errors import ConfigError
+from sv.tracking import Tracker
+from sv.train import TrainConfig, run_task
+from sv.tune import TUNE_EXPERIMENT_PREFIX, batch_choices, best_params, load_study, tune
+
+EPOCHS = 4
+
+
+@pytest.fixture
+def setup(tmp_path):
+    make_synthetic(tmp_path / "ds", robots=("kuka", "baxter", "wam"), n_train=120, n_eval=40)
+    return {"dataset": str(tmp_path / "ds"), "storage": f"sqlite:///{tmp_path}/tune.db",
+            "tracking_uri": f"sqlite:///{tmp_path}/mlflow.db"}
+
+
+def _states(study):
+    return [t.state for t in study.get_trials(deepcopy=False)]
+
+
+def test_batch_choices_around_the_default_rule():
+    assert batch_choices(100) == [1, 2, 4]  # default max(1, 100 // 100) = 1
+    assert batch_choices(100, 4) == [1, 2, 4, 8, 16]
+    assert batch_choices(1000) == [2, 5, 10, 20, 40]
+    assert max(batch_choices(10, 8)) == 10  # never above the data size
+
+
+@pytest.mark.timeout(180)
+def test_baseline_study_resumes_prunes_and_tracks_every_trial(setup):
+    kw = dict(dataset=setup["dataset"], epochs=EPOCHS, seed=3, batch_size=4, tracking_uri=setup["tracking_uri"])
+    study = tune("baseline", "kuka", 80, 3, setup["storage"], study_name="s", **kw)
+    assert len(study.trials) == 3 and set(_states(study)) <= {optuna.trial.TrialState.COMPLETE,
+                                                              optuna.trial.TrialState.PRUNED}
+    assert study.trials[0].params == {"lr": 0.1, "batch_size": 4, "adagrad_init": 0.1}  # the paper's values first
+    first = [(t.number, t.params, t.value) for t in study.trials]
+    # A hopeless configuration: once 3 trials are in, the median pruner stops it early.
+    study.enqueue_trial({"lr": 1e-3, "batch_size": 16, "adagrad_init": 1.0})
+    again = tune("baseline", "kuka", 80, 5, setup["storage"], study_name="s", **kw)  # resume: 2 more trials
+    assert len(again.trials) == 5
+    assert [(t.number, t.params, t.value) for t in again.trials[:3]] == first
+    assert again.trials[3].state == optuna.trial.TrialState.PRUNED
+    assert max(again.trials[3].intermediate_values) < EPOCHS
+    assert tune("baseline", "kuka", 80, 5, setup["storage"], study_name="s", **kw).trials == again.trials  # done
+
+    tracker = Tracker(setup["tracking_uri"], TUNE_EXPERIMENT_PREFIX + "s")
+    runs = tracker.find_runs({"optuna_study": "s"}, status=None)
+    assert sorted(int(r.tags["optuna_trial"]) for r in runs) == list(range(5))
+    for r in runs:
+        trial = again.trials[int(r.tags["optuna_trial"])]
+        assert trial.user_attrs["mlflow_run_id"] == r.run_id
+        assert r.tags["optuna_state"] == trial.state.name
+        assert r.status == {"COMPLETE": "FINISHED", "PRUNED": "KILLED"}[trial.state.name]
+        assert float(r.params["lr"]) == pytest.approx(trial.params["lr"])
+        steps, acc = tracker.metric_history(r.run_id, "eval_acc_kuka")
+        assert steps == sorted(trial.intermediate_values) and acc == pytest.approx(
+            [trial.intermediate_values[s] for s in steps])
+
+    best = best_params("s", setup["storage"])
+    assert best == best_params(again) and set(best) == {"lr", "batch_size", "adagrad_init"}
+    assert again.best_value == max(t.value for t in again.trials if t.value is not None
+                                   and t.state == optuna.trial.TrialState.COMPLETE)
+    # The tuned values plug into TrainConfig.
+    TrainConfig("baseline", target="kuka", datasize=80, epochs=1, **best).resolve(load(setup["dataset"]))
+    with pytest.raises(ConfigError, match="was made for"):  # another configuration, same study name
+        tune("baseline", "wam", 80, 5, setup["storage"], study_name="s", **kw)
+    with pytest.raises(ConfigError, match="no Optuna study"):
+        load_study("nope", setup["storage"])
+
+
+@pytest.mark.timeout(180)
+def test_transfer_study_and_cli(setup, capsys):
+    ds = load(setup["dataset"])
+    tracker = Tracker(setup["tracking_uri"])
+    mt = run_task(TrainConfig("mt", robots=("kuka", "wam"), sl=1, epochs=2, seed=0, device="cpu"), ds, tracker)
+    assert mt.ok
+    # A RUNNING run of a killed tuner (its trial is not running) is closed on the next start.
+    orphan = Tracker(setup["tracking_uri"], TUNE_EXPERIMENT_PREFIX + "t").start_run(
+        {}, tags={"optuna_study": "t", "optuna_trial": "7"})
+    rc = main(["tune", "--kind", "transfer", "--robot", "baxter", "--datasize", "60", "--trials", "2",
+               "--storage", setup["storage"], "--study", "t", "--dataset", setup["dataset"], "--source", mt.run_id,
+               "--hl", "1", "--epochs", "3", "--tracking-uri", setup["tracking_uri"]])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert '"study": "t"' in out and '"best_params"' in out
+    study = load_study("t", setup["storage"])
+    assert len(study.trials) == 2 and study.user_attrs["sv_config"]["source"] == mt.run_id
+    runs = Tracker(setup["tracking_uri"], TUNE_EXPERIMENT_PREFIX + "t").find_runs({"optuna_study": "t"}, status=None)
+    by_id = {r.run_id: r for r in runs}
+    assert by_id[orphan.run_id].status == "FAILED"
+    trial_runs = [r for r in runs if r.run_id != orphan.run_id]
+    assert all(r.params["kind"] == "transfer" and r.params["hl"] == "1" and r.tags["source_run_id"] == mt.run_id
+               for r in trial_runs)
+    # A transfer study needs its source; a baseline takes none.
+    assert main(["tune", "--kind", "transfer", "--robot", "baxter", "--datasize", "60", "--trials", "1",
+                 "--storage", setup["storage"], "--dataset", setup["dataset"]]) == 2
+    assert main(["tune", "--kind", "baseline", "--robot", "baxter", "--datasize", "60", "--trials", "1",
+                 "--storage", setup["storage"], "--dataset", setup["dataset"], "--hl", "1"]) == 2
