@@ -381,23 +381,16 @@ source net loaded from the grid's MLflow store.
 
 Columns `gain_*` are differences of the means in percentage points.
 
-## The grid's seed-0 gain is a seed coupling
+## The grid's own seed-0 runs against the retrained seeds
 
 {seed0}
 
 {_md(g.reset_index())}
 
-Why: a transfer and its MT-Net are trained with the same seed (`seed=0` in every smoke task), and
-`sv.train.train` seeds torch before building either network, so the transfer's "fresh" layers start
-from exactly the weights the MT-Net's corresponding layers started from (the first `Linear(14, 1024)`
-is built first in both). With HL = 2 the copied layer 2 then sits on a layer 1 that is the MT-Net's
-*initial* layer 1, which the MT-Net's training barely moved: the pair still fits, and the transfer
-looks much better than a baseline. With any other seed the fresh layer 1 is unrelated to the copied
-layer 2 and the gain is gone. (HL = 1 copies layer 1 itself; a check on wam gave 75.0 / 74.9 / 75.4 % for
-HL = 1 with seeds 0 / 1 / 2 against 84.6 / 75.0 / 73.2 % for HL = 2: no jump at seed 0.) A
-fix belongs in `sv/train.py` (derive the fresh-layer init of a transfer from a stream independent of the
-MT-Net's, e.g. seed the model init with (seed, kind)), and it changes the smoke grid's selection and
-tables.
+The grid trains every task with seed 0; the comparison above retrains on other seeds, so the two gains
+are two draws of the same quantity. (Before the fix in `sv.train.build_model`, which gives MT-Nets an
+init stream of their own, a transfer's "fresh" layers started from its MT-Net's initial weights when
+both had the same seed, and the seed-0 gains of HL >= 2 transfers were inflated by that coupling.)
 
 ## Best hyperparameters per study (on seed 0)
 

@@ -5,7 +5,6 @@ executor, see tests/test_report_regression.py); training runs with one torch thr
 per task either way, so the numbers do not depend on the executor.
 """
 
-import json
 
 import pytest
 
@@ -18,7 +17,7 @@ from sv.report import build_report  # noqa: E402
 from sv.tables import recompute  # noqa: E402
 from sv.tasks import Outcome, Task  # noqa: E402
 from sv.tracking import Tracker  # noqa: E402
-from tests.test_report_regression import EXPECTED, _tolerance, _values  # noqa: E402
+from tests.test_report_regression import _values, assert_matches_expected  # noqa: E402
 
 
 def _double(task, deps):
@@ -57,15 +56,4 @@ def test_tiny_grid_on_local_ray_matches_local_executor(tmp_path):
     folder = build_report(grid, tracking_uri=uri, out=tmp_path / "report")
     for name, text in recompute(folder).items():
         assert (folder / name).read_text() == text
-    values = _values(folder)
-    expected = json.loads(EXPECTED.read_text())
-    assert values["selection"] == expected["selection"]
-    for section in ("table2", "table3", "table4", "final_accuracy"):
-        assert set(values[section]) == set(expected[section]), section
-        for key, want in expected[section].items():
-            got = values[section][key]
-            if want == "" or got == "":
-                assert got == want, f"{section} {key}: {got!r} vs expected {want!r}"
-                continue
-            tol = _tolerance(section, key)
-            assert abs(float(got) - float(want)) <= tol, f"{section} {key}: {got} vs expected {want} (tol {tol})"
+    assert_matches_expected(_values(folder))

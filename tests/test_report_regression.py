@@ -79,6 +79,21 @@ def _values(folder: Path) -> dict:
     return out
 
 
+def assert_matches_expected(values: dict) -> None:
+    """The tiny grid's table values against tests/data/expected_tiny.json, within TOLERANCES."""
+    expected = json.loads(EXPECTED.read_text())
+    assert values["selection"] == expected["selection"]
+    for section in ("table2", "table3", "table4", "final_accuracy"):
+        assert set(values[section]) == set(expected[section]), section
+        for key, want in expected[section].items():
+            got = values[section][key]
+            if want == "" or got == "":
+                assert got == want, f"{section} {key}: {got!r} vs expected {want!r}"
+                continue
+            tol = _tolerance(section, key)
+            assert abs(float(got) - float(want)) <= tol, f"{section} {key}: {got} vs expected {want} (tol {tol})"
+
+
 def _tolerance(section: str, key: str) -> float:
     if section == "table2" or "transferability" in key:
         return TOLERANCES["transferability"]
@@ -126,14 +141,4 @@ def test_tiny_grid_end_to_end_matches_expected_values(tmp_path):
         EXPECTED.write_text(json.dumps({"grid": grid.name, "tolerances": TOLERANCES, "seconds": round(seconds, 1),
                                         **values}, indent=1, sort_keys=True) + "\n")
         pytest.skip(f"wrote {EXPECTED}")
-    expected = json.loads(EXPECTED.read_text())
-    assert values["selection"] == expected["selection"]
-    for section in ("table2", "table3", "table4", "final_accuracy"):
-        assert set(values[section]) == set(expected[section]), section
-        for key, want in expected[section].items():
-            got = values[section][key]
-            if want == "" or got == "":
-                assert got == want, f"{section} {key}: {got!r} vs expected {want!r}"
-                continue
-            tol = _tolerance(section, key)
-            assert abs(float(got) - float(want)) <= tol, f"{section} {key}: {got} vs expected {want} (tol {tol})"
+    assert_matches_expected(values)
