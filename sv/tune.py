@@ -263,7 +263,6 @@ def compare(*, grid_tracking_uri: str, dataset: str, robots, datasize: int, epoc
     seed 0; the comparison retrains every model on ``seeds`` (not the tuning seed) and
     writes ``out``/comparison.csv (one row per robot, model and seed), summary.csv and
     README.md."""
-    import numpy as np
     import pandas as pd
     import torch
 
