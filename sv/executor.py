@@ -374,15 +374,19 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
                   None if robots_dir is None else str(robots_dir), None if data_dir is None else str(data_dir),
                   device, threads, progress)
     fn = functools.partial(_call, ctx=ctx)
-    try:
-        outcomes: dict[str, Outcome] = {}
-        todo = _prepare(tracker, stage1, outcomes, max_attempts=max_attempts, reclaim=reclaim, robots_dir=robots_dir,
+    outcomes: dict[str, Outcome] = {}
+
+    def run_stage(tasks, label: str) -> None:
+        todo = _prepare(tracker, tasks, outcomes, max_attempts=max_attempts, reclaim=reclaim, robots_dir=robots_dir,
                         data_dir=data_dir, device=device, stale_marked=result.stale_marked)
-        bar = _Progress(todo, progress, f"{grid.name} stage 1")
+        bar = _Progress(todo, progress, f"{grid.name} {label}")
         try:
             outcomes.update(executor.run(todo, fn, done=outcomes, on_done=bar))
         finally:
             bar.close()
+
+    try:
+        run_stage(stage1, "stage 1")
         # Selection: from the stage-1 runs as recorded in MLflow (not from memory).
         rows = collect_runs(tracker, [t for t in stage1 if t.kind in ("baseline", "transfer")])
         table2 = compute_table2(rows, grid.spec(seeds))
@@ -391,13 +395,7 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
         parent.set_tags({"sv_selection": ";".join(f"{n}src:sl{sl}:hl{hl}" for n, (sl, hl) in sorted(selection.items()))
                          or "none"})
         stage2 = grid.stage2(selection, seeds, data_id)
-        todo = _prepare(tracker, stage2, outcomes, max_attempts=max_attempts, reclaim=reclaim, robots_dir=robots_dir,
-                        data_dir=data_dir, device=device, stale_marked=result.stale_marked)
-        bar = _Progress(todo, progress, f"{grid.name} stage 2")
-        try:
-            outcomes.update(executor.run(todo, fn, done=outcomes, on_done=bar))
-        finally:
-            bar.close()
+        run_stage(stage2, "stage 2")
         result.outcomes = {t.key: outcomes[t.key] for t in (*stage1, *stage2)}
     except KeyboardInterrupt:
         parent.end("killed", "interrupted")
