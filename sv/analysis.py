@@ -473,8 +473,10 @@ def _csv(df) -> str:
 
 def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | None = None, robots_dir=None,
                  out=None, increments: int = DEFAULT_INCREMENTS, fixed: str = "zero", sequence: str = "consecutive",
-                 device: str | None = "cpu", log: bool = True) -> Path:
-    """Analyse the full-data baselines of ``grid`` and write the analysis folder (see the module doc)."""
+                 device: str | None = "cpu", log: bool = True, data=None) -> Path:
+    """Analyse the full-data baselines of ``grid`` and write the analysis folder (see the module doc).
+
+    ``data``: the dataset folder the grid was run with ``--data`` (the true-SV sequences still need the robots)."""
     import pandas as pd
     import torch
 
@@ -486,7 +488,7 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     fixed_configuration(np.zeros((1, 2)), fixed)  # validate early
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT)
     rdir = grid.robots_source(robots_dir)
-    data_id = grid.data_id(rdir)
+    data_id = grid.data_id(rdir, data)
     found, missing = find_baselines(tracker, grid, seeds, data_id)
     if not found:
         raise ConfigError(f"grid {grid.name}: no finished full-data baseline run at {tracker.uri} "

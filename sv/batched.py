@@ -484,9 +484,10 @@ class BatchedExecutor:
     goes on. ``Outcome.seconds`` of a batched task is its group's wall time.
     """
 
-    def __init__(self, max_batch: int = 16, threads: int = 1):
+    def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None):
         self.max_batch = max_batch
         self.threads = threads
+        self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
 
     def close(self, wait: bool = True) -> None:
         pass
@@ -500,7 +501,7 @@ class BatchedExecutor:
     def run(self, tasks, fn, done=None, on_done=None):
         import time
 
-        from .executor import _blocked, _deps
+        from .executor import _blocked, _deps, past, stop_pending
         from .tasks import TRAIN_KINDS, Outcome, check_graph
 
         ctx = getattr(fn, "keywords", {}).get("ctx")
@@ -518,6 +519,9 @@ class BatchedExecutor:
         torch.set_num_threads(self.threads)
         try:
             while pending:
+                if past(self.deadline):
+                    stop_pending(pending, finish)
+                    break
                 ready = [t for t in pending if all(k in outcomes for k in t.needs)]
                 for t in ready:
                     if (out := _blocked(t, outcomes)) is not None:

@@ -110,10 +110,24 @@ def _grid_common(p, *, tracking: bool = True) -> None:
     p.add_argument("--grid", required=True, help="grid name (see `sv-bench grids`)")
     p.add_argument("--seeds", type=int, default=1, help="repeat every training task with seeds 0..N-1 (default 1)")
     p.add_argument("--robots-dir", default=None, help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="train on this finished dataset (e.g. data/paper) instead of generating one; it must match "
+                        "the grid's data config. Needs neither the robots nor the engine")
     if tracking:
         p.add_argument("--tracking-uri", default=None,
                        help="MLflow URI (default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
         p.add_argument("--experiment", default=None, help="MLflow experiment (default sv-bench)")
+
+
+def _tuned_args(p) -> None:
+    p.add_argument("--tuned", action="append", default=[], metavar="STUDY",
+                   help="train the baselines tuned by this Optuna study (made by `sv-bench tune --kind baseline`) "
+                        "with its best lr, batch size and initial accumulator; the study applies to the robot and "
+                        "data size it was made for and must match the grid's epochs and dataset. Repeatable; "
+                        "`auto`: every baseline with a study of the default name baseline-<robot>-n<size>. "
+                        "Other baselines, MT-Nets and transfers keep the paper's values")
+    p.add_argument("--tune-storage", default=None, metavar="URL",
+                   help="Optuna storage holding the --tuned studies, e.g. sqlite:///tune.db")
 
 
 def _add_grids(sub) -> None:
@@ -136,6 +150,7 @@ def _add_tasks(sub) -> None:
     p = sub.add_parser("tasks", help="list a grid's tasks and their status (done/pending/failed/...)")
     _grid_common(p)
     p.add_argument("--max-attempts", type=int, default=2, help="attempts before a failed task is final (default 2)")
+    _tuned_args(p)
     p.set_defaults(func=_cmd_tasks)
 
 
@@ -147,7 +162,8 @@ def _cmd_tasks(args) -> int:
 
     rows, selection, note = task_table(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
                                        experiment=args.experiment, robots_dir=args.robots_dir,
-                                       max_attempts=args.max_attempts)
+                                       max_attempts=args.max_attempts, data=args.data, tuned=args.tuned,
+                                       tune_storage=args.tune_storage)
     for r in rows:
         extra = f"  ({r.reason})" if r.reason else ""
         print(f"{r.status:8s} {r.task.key}{extra}")
@@ -178,27 +194,34 @@ def _add_run(sub) -> None:
                         "batched: same-shape tasks trained together in one process (sv/batched.py, for a GPU)")
     p.add_argument("--address", default=None,
                    help="Ray cluster address (auto, host:6379, ray://host:10001); default: start a local Ray instance")
+    p.add_argument("--max-batch", type=int, default=None,
+                   help="--executor batched: at most this many tasks trained together (default 16; more on a big GPU)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="start no task after this many seconds (local, batched); the rest is left for the next "
+                        "invocation, which resumes (exit status 3)")
+    _tuned_args(p)
     p.set_defaults(func=_cmd_run)
 
 
 def _cmd_run(args) -> int:
-    from .executor import make_executor, run_grid
+    from .executor import GRID_STATUSES, make_executor, run_grid
     from .grids import get
 
     grid = get(args.grid)
     executor = None
-    if getattr(args, "executor", "local") != "local" or getattr(args, "address", None):
+    if args.executor != "local" or args.address or args.time_limit is not None or args.max_batch is not None:
         executor = make_executor(args.executor, workers=args.workers, threads=args.threads, device=args.device,
-                                 address=args.address)
+                                 address=args.address, max_batch=args.max_batch, time_limit=args.time_limit)
     try:
         res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device,
                        tracking_uri=args.tracking_uri, experiment=args.experiment, robots_dir=args.robots_dir,
                        data_dir=args.data_dir, threads=args.threads, max_attempts=args.max_attempts,
-                       reclaim=args.reclaim, progress=not args.quiet, executor=executor)
+                       reclaim=args.reclaim, progress=not args.quiet, executor=executor, data=args.data,
+                       tuned=args.tuned, tune_storage=args.tune_storage)
     finally:
         if executor is not None:
             executor.close()
-    counts = {s: res.count(s) for s in ("finished", "done", "failed", "blocked", "busy")}
+    counts = {s: res.count(s) for s in GRID_STATUSES}
     print(f"grid {grid.name}: {len(res.outcomes)} tasks: " + ", ".join(f"{v} {k}" for k, v in counts.items())
           + f" in {res.seconds:.0f} s (parent run {res.parent_run_id})")
     if res.stale_marked:
@@ -207,15 +230,20 @@ def _cmd_run(args) -> int:
         print("selection: " + (", ".join(f"{n} src -> SL{sl} HL{hl}" for n, (sl, hl) in sorted(res.selection.items()))
                                or "none"))
     for key, out in res.outcomes.items():
-        if not out.ok:
+        if not out.ok and out.status != "stopped":
             print(f"sv-bench: {out.status}: {key}: {out.reason}", file=sys.stderr)
+    if counts["stopped"]:
+        print(f"sv-bench: --time-limit reached: {counts['stopped']} task(s) not started (stage 2 waits for stage 1); "
+              "rerun the same command to resume", file=sys.stderr)
+        return 3
     return 1 if counts["failed"] or counts["blocked"] or counts["busy"] else 0
 
 
 def _add_report(sub) -> None:
     p = sub.add_parser("report", help="write reports/<grid>/ (tables, figures, claims) from the MLflow runs")
     _grid_common(p)
-    p.add_argument("--out", default=None, help="report folder (default reports/<grid>)")
+    p.add_argument("--out", default=None, help="report folder (default reports/<grid>; with --tuned reports/<grid>-tuned)")
+    _tuned_args(p)
     p.set_defaults(func=_cmd_report)
 
 
@@ -224,7 +252,8 @@ def _cmd_report(args) -> int:
     from .report import build_report
 
     folder = build_report(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
-                          experiment=args.experiment, robots_dir=args.robots_dir, out=args.out)
+                          experiment=args.experiment, robots_dir=args.robots_dir, out=args.out, data=args.data,
+                          tuned=args.tuned, tune_storage=args.tune_storage)
     print(folder / "README.md")
     return 0
 
@@ -265,6 +294,23 @@ def _cmd_tune(args) -> int:
     return 0
 
 
+def _add_compare_tuned(sub) -> None:
+    p = sub.add_parser("compare-tuned", help="Tables III/IV of an untuned and a --tuned report of one grid, side by side")
+    p.add_argument("untuned", help="report folder of the grid run untuned (e.g. reports/smoke)")
+    p.add_argument("tuned", help="report folder of the same grid run with --tuned (e.g. reports/smoke-tuned)")
+    p.add_argument("--out", default="reports/tuned_vs_untuned/grid", help="output folder (default %(default)s)")
+    p.add_argument("--datasize", type=int, action="append", default=None,
+                   help="data size(s) to compare (default: every size with a tuned baseline)")
+    p.set_defaults(func=_cmd_compare_tuned)
+
+
+def _cmd_compare_tuned(args) -> int:
+    from .tune import compare_grid
+
+    print(compare_grid(args.untuned, args.tuned, out=args.out, datasizes=args.datasize) / "README.md")
+    return 0
+
+
 def _add_analyze(sub) -> None:
     p = sub.add_parser("analyze", help="network analysis of the full-data baselines (paper Sec. V-D: Table V, Figs. 5, 6)")
     _grid_common(p)
@@ -284,7 +330,8 @@ def _cmd_analyze(args) -> int:
 
     folder = run_analysis(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri, experiment=args.experiment,
                           robots_dir=args.robots_dir, out=args.out, increments=args.increments, fixed=args.fixed,
-                          sequence=args.sequence, device=None if args.device == "auto" else args.device)
+                          sequence=args.sequence, device=None if args.device == "auto" else args.device,
+                          data=args.data)
     print(folder / "README.md")
     return 0
 
@@ -297,7 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze]
+ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze,
+          _add_compare_tuned]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,6 +33,17 @@ still finish a run behind its back.
   runs do not count as attempts.
 
 So kill -9 at any point and rerun gives exactly one FINISHED run per task.
+
+One live invocation per grid and store, claimed atomically with any MLflow store
+(sqlite file or tracking server, any number of hosts; ``_claim``): an invocation
+creates its parent run first, then lists the grid's RUNNING invocation runs whose
+owner is not known dead. If one is ordered before its own (start_time, then
+run_id), or a later one has not withdrawn within ``CLAIM_WAIT_S`` (it listed before
+ours was stored and went ahead), it ends its parent run KILLED ("another invocation
+claimed grid X first: run ID") and raises the one-line "grid X is already being
+run by ..." error. Task runs are not claimed one by one: within a grid the grid
+claim makes them exclusive, a task that another grid's live invocation is running
+is ``busy``, and ``reclaim=True`` is a forced take-over, for a dead invocation only.
 """
 
 from __future__ import annotations
@@ -97,6 +108,21 @@ def _deps(task: Task, outcomes: Mapping[str, Outcome]) -> dict[str, Outcome]:
     return {k: outcomes[k] for k in task.needs}
 
 
+GRID_STATUSES = ("finished", "done", "failed", "blocked", "busy", "stopped")
+STOPPED_REASON = "not started: the --time-limit was reached (rerun to resume)"
+
+
+def past(deadline: float | None) -> bool:
+    return deadline is not None and time.monotonic() >= deadline
+
+
+def stop_pending(pending: list, finish) -> None:
+    """Give every task not started a ``stopped`` outcome (``--time-limit``); they run on the next invocation."""
+    for task in list(pending):
+        pending.remove(task)
+        finish(task, Outcome(task.key, "stopped", reason=STOPPED_REASON))
+
+
 def _blocked(task: Task, outcomes: Mapping[str, Outcome]) -> Outcome | None:
     bad = [outcomes[k] for k in task.needs if not outcomes[k].ok]
     if not bad:
@@ -114,6 +140,7 @@ class LocalExecutor:
 
     workers: int = 1
     threads: int = 1
+    deadline: float | None = None  # time.monotonic() after which no task is started (--time-limit)
     _pool: cf.ProcessPoolExecutor | None = field(default=None, init=False, repr=False)
 
     def _get_pool(self) -> cf.ProcessPoolExecutor:
@@ -162,6 +189,9 @@ class LocalExecutor:
             torch.set_num_threads(self.threads)
             try:
                 while pending:
+                    if past(self.deadline):
+                        stop_pending(pending, finish)
+                        break
                     task = ready()[0]
                     pending.remove(task)
                     finish(task, _blocked(task, outcomes) or fn(task, _deps(task, outcomes)))
@@ -173,6 +203,8 @@ class LocalExecutor:
         running: dict[cf.Future, Task] = {}
         try:
             while pending or running:
+                if past(self.deadline):
+                    stop_pending(pending, finish)
                 for task in ready():
                     if len(running) >= self.workers:
                         break
@@ -211,15 +243,26 @@ EXECUTORS = ("local", "ray", "batched")
 
 
 def make_executor(name: str = "local", *, workers: int | None = None, threads: int = 1, device: str = "auto",
-                  address: str | None = None):
+                  address: str | None = None, max_batch: int | None = None, time_limit: float | None = None):
     """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``sv.ray_executor.RayExecutor``;
     ``address`` None starts a local Ray instance) or ``batched`` (``sv.batched.BatchedExecutor``: ready
-    tasks of one shape trained together in this process, for a GPU). The caller closes it."""
+    tasks of one shape trained together in this process, for a GPU; at most ``max_batch`` at once).
+    ``time_limit`` (seconds from now; local and batched): no task or group is started after it, the
+    rest get status ``stopped`` and run on the next invocation. The caller closes it."""
+    if time_limit is not None and not time_limit > 0:
+        raise ConfigError(f"--time-limit must be > 0 seconds, got {time_limit}")
+    if max_batch is not None and max_batch < 1:
+        raise ConfigError(f"--max-batch must be >= 1, got {max_batch}")
+    if max_batch is not None and name != "batched":
+        raise ConfigError("--max-batch is for --executor batched")
+    deadline = None if time_limit is None else time.monotonic() + time_limit
     if name == "local":
         if address:
             raise ConfigError("--address is for --executor ray")
-        return LocalExecutor(workers=workers or default_workers(device), threads=threads)
+        return LocalExecutor(workers=workers or default_workers(device), threads=threads, deadline=deadline)
     if name == "ray":
+        if time_limit is not None:
+            raise ConfigError("--time-limit is for --executor local or batched (a Ray job has its own limits)")
         from .ray_executor import RayExecutor
 
         return RayExecutor(address=address, workers=workers, threads=threads,
@@ -229,7 +272,7 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
             raise ConfigError("--address is for --executor ray")
         from .batched import BatchedExecutor
 
-        return BatchedExecutor(threads=threads)
+        return BatchedExecutor(max_batch=max_batch or 16, threads=threads, deadline=deadline)
     raise ConfigError(f"unknown executor {name!r}; known: {', '.join(EXECUTORS)}")
 
 
@@ -254,12 +297,15 @@ def default_workers(device: str = "auto") -> int:
     return max(1, min(os.cpu_count() or 1, 8))
 
 
-def _dataset_path(tracker, task: Task, run, robots_dir, data_dir, device) -> str:
-    """The dataset of a data task done earlier: its recorded folder if intact, else regenerate (cache)."""
-    from .datasets.generate import generate
+def _dataset_path(tracker, task: Task, run, robots_dir, data_dir, device, data=None) -> str:
+    """The dataset of a data task done earlier: the pinned (--data) folder, else its recorded folder if
+    intact, else regenerate (cache)."""
+    from .datasets.generate import generate, pinned
     from .datasets.store import verify
     from .errors import DatasetError
 
+    if data:
+        return str(pinned(task.data, data)[0])
     recorded = run.tags.get("dataset_path") if run is not None else None
     if recorded:
         try:
@@ -272,7 +318,7 @@ def _dataset_path(tracker, task: Task, run, robots_dir, data_dir, device) -> str
 
 
 def _prepare(tracker, tasks: Sequence[Task], outcomes: dict[str, Outcome], *, max_attempts: int, reclaim: bool,
-             robots_dir, data_dir, device, stale_marked: list[str]) -> list[Task]:
+             robots_dir, data_dir, device, stale_marked: list[str], data=None) -> list[Task]:
     """Sort tasks into skip (outcome now) and todo; mark stale runs FAILED."""
     states = scan(tracker, [t.key for t in tasks], reclaim=reclaim)
     todo = []
@@ -286,7 +332,7 @@ def _prepare(tracker, tasks: Sequence[Task], outcomes: dict[str, Outcome], *, ma
             run = st.finished[0]
             info = {}
             if task.kind == "data":
-                info["dataset"] = _dataset_path(tracker, task, run, robots_dir, data_dir, device)
+                info["dataset"] = _dataset_path(tracker, task, run, robots_dir, data_dir, device, data)
             outcomes[task.key] = Outcome(task.key, "done", run.run_id, info=info)
         elif status == "running":
             outcomes[task.key] = Outcome(task.key, "busy", st.running[0].run_id,
@@ -320,11 +366,11 @@ class _Progress:
 
     def __call__(self, task: Task, out: Outcome) -> None:
         self.n += 1
-        self.failed += not out.ok
+        self.failed += not out.ok and out.status != "stopped"
         if self.bar is not None:
             self.bar.update(self._cost(task))
             self._post()
-            if not out.ok:
+            if not out.ok and out.status != "stopped":
                 self.bar.write(f"sv-bench: {out.status}: {task.key}: {out.reason}", file=sys.stderr)
 
     def close(self):
@@ -332,11 +378,70 @@ class _Progress:
             self.bar.close()
 
 
+CLAIM_WAIT_S = 30.0  # how long the first claimant waits for a later one to withdraw (see _claim)
+
+
+def _already_running(grid_name: str, r) -> ConfigError:
+    return ConfigError(f"grid {grid_name} is already being run by {r.tags.get('sv_host')} pid {r.tags.get('sv_pid')} "
+                       f"(parent run {r.run_id}); wait for it, or pass --reclaim if that process is gone")
+
+
+def _claim(tracker, parent, grid_name: str, wait_s: float | None = None, poll_s: float = 0.2) -> None:
+    """Make ``parent`` (a RUNNING invocation run, just created) the only live invocation of the grid,
+    or end it KILLED and raise the one-line ``ConfigError``.
+
+    Create-then-check, with nothing but run creation and search (so any MLflow store, any number of
+    hosts): list the grid's RUNNING invocation runs whose owner is not known dead. Alone: go. A run
+    ordered before ours by (start_time, run_id): withdraw. Only later ones: wait (``wait_s``, default
+    ``CLAIM_WAIT_S``) for them to withdraw, as they do when they see ours; one still live after that
+    listed before ours was stored and went ahead (a start_time is taken by the client before the run
+    is stored, so the order can disagree with the store's), so withdraw. Safe on any store whose
+    searches see every run already created: an invocation goes ahead only on a listing with no other
+    live claim, and of two claims, the listing made after the later one was stored sees both."""
+    order = lambda r: (r.start_time or 0, r.run_id)  # noqa: E731
+    deadline = time.monotonic() + (CLAIM_WAIT_S if wait_s is None else wait_s)
+    try:
+        while True:
+            runs = tracker.find_runs({"sv_role": "invocation", "sv_grid": grid_name}, status="RUNNING")
+            mine = next((r for r in runs if r.run_id == parent.run_id), None)
+            others = [r for r in runs if r.run_id != parent.run_id and owner_alive(r.tags) is not False]
+            if mine is None:  # ours was ended behind our back (another invocation's --reclaim)
+                if others:
+                    raise _already_running(grid_name, min(others, key=order))
+                raise ConfigError(f"grid {grid_name}: this invocation's parent run {parent.run_id} was ended by "
+                                  f"another invocation (--reclaim?); check `sv-bench tasks --grid {grid_name}`")
+            if not others:
+                return
+            earlier = [r for r in others if order(r) < order(mine)]
+            if earlier or time.monotonic() >= deadline:
+                first = min(earlier or others, key=order)
+                parent.end("killed", f"another invocation claimed grid {grid_name} first: run {first.run_id}")
+                raise _already_running(grid_name, first)
+            time.sleep(poll_s)
+    except KeyboardInterrupt:
+        parent.end("killed", "interrupted")
+        raise
+    except ConfigError:
+        raise
+    except Exception as exc:  # e.g. the store went away: end ours rather than leave it for the stale rule
+        parent.end("failed", f"{type(exc).__name__}: {exc}"[:2000])
+        raise
+
+
 def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = "auto", tracking_uri=None,
              experiment: str | None = None, robots_dir=None, data_dir=None, threads: int = 1,
              max_attempts: int = DEFAULT_MAX_ATTEMPTS, reclaim: bool = False, progress: bool = True,
-             executor: Executor | None = None) -> GridRun:
-    """Run both stages of ``grid`` (``sv.grids.Grid``); see the module docstring."""
+             executor: Executor | None = None, data=None, tuned=(), tune_storage: str | None = None) -> GridRun:
+    """Run both stages of ``grid`` (``sv.grids.Grid``); see the module docstring.
+
+    ``tuned``/``tune_storage``: Optuna baseline studies (names, or ``auto``) and their storage
+    (``sv-bench run --tuned``): the baselines they tune use the studies' best hyperparameters, as
+    tasks of their own (``sv.tune.tuned_baselines``); a study made for another config is refused
+    before anything is written.
+
+    ``data``: a finished dataset folder to train on (``--data``, e.g. data/paper) instead of
+    generating; it must have been made with the grid's data config (``sv.datasets.generate.pinned``).
+    """
     from .report import collect_runs
     from .tables import compute_table2, select_triplets
     from .tracking import DEFAULT_EXPERIMENT, Tracker
@@ -352,16 +457,18 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     executor = executor or LocalExecutor(workers=workers, threads=threads)
     t0 = time.perf_counter()
     robots_dir = grid.robots_source(robots_dir)
-    data_id = grid.data_id(robots_dir)
+    data_id = grid.data_id(robots_dir, data)
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT)
-    stage1 = grid.stage1(seeds, data_id)
+    from .tune import resolve_tuned, tuned_tag
+
+    tuning = resolve_tuned(grid, tuned, tune_storage, tracker, data_id, robots_dir=robots_dir, data_dir=data_dir,
+                           data=data)
+    stage1 = grid.stage1(seeds, data_id, tuning)
     result = GridRun(parent_run_id="")
     live = [r for r in tracker.find_runs({"sv_role": "invocation", "sv_grid": grid.name}, status="RUNNING")
             if not reclaim and owner_alive(r.tags) is not False]
-    if live:
-        r = live[0]
-        raise ConfigError(f"grid {grid.name} is already being run by {r.tags.get('sv_host')} pid {r.tags.get('sv_pid')} "
-                          f"(parent run {r.run_id}); wait for it, or pass --reclaim if that process is gone")
+    if live:  # the common case, refused before anything is written; the atomic claim is _claim below
+        raise _already_running(grid.name, live[0])
     for r in stale_invocations(tracker, grid.name, reclaim=reclaim):
         mark_failed(tracker, r.run_id)
         result.stale_marked.append(r.run_id)
@@ -370,15 +477,18 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     parent = tracker.start_run(params, tags={"sv_role": "invocation", "sv_grid": grid.name, **owner_tags()},
                                run_name=f"grid-{grid.name}")
     result.parent_run_id = parent.run_id
+    _claim(tracker, parent, grid.name)  # two invocations started at once: one goes on, the other raises
+    if tuning:
+        parent.set_tags({"sv_tuned": tuned_tag(tuning)})
     ctx = Context(tracker.uri, tracker.experiment, grid.name, parent.run_id,
                   None if robots_dir is None else str(robots_dir), None if data_dir is None else str(data_dir),
-                  device, threads, progress)
+                  device, threads, progress, None if data is None else str(data))
     fn = functools.partial(_call, ctx=ctx)
     outcomes: dict[str, Outcome] = {}
 
     def run_stage(tasks, label: str) -> None:
         todo = _prepare(tracker, tasks, outcomes, max_attempts=max_attempts, reclaim=reclaim, robots_dir=robots_dir,
-                        data_dir=data_dir, device=device, stale_marked=result.stale_marked)
+                        data_dir=data_dir, device=device, stale_marked=result.stale_marked, data=data)
         bar = _Progress(todo, progress, f"{grid.name} {label}")
         try:
             outcomes.update(executor.run(todo, fn, done=outcomes, on_done=bar))
@@ -387,6 +497,10 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
 
     try:
         run_stage(stage1, "stage 1")
+        if any(outcomes[t.key].status == "stopped" for t in stage1):
+            # --time-limit: the selection needs every stage-1 run; stage 2 waits for the next invocation.
+            result.outcomes = {t.key: outcomes[t.key] for t in stage1}
+            return _end_grid(parent, result, t0, stopped=True)
         # Selection: from the stage-1 runs as recorded in MLflow (not from memory).
         rows = collect_runs(tracker, [t for t in stage1 if t.kind in ("baseline", "transfer")])
         table2 = compute_table2(rows, grid.spec(seeds))
@@ -406,10 +520,18 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     finally:
         if own:
             executor.close()
+    return _end_grid(parent, result, t0)
+
+
+def _end_grid(parent, result: GridRun, t0: float, stopped: bool = False) -> GridRun:
+    """Log the invocation's counts and end its parent run (KILLED when stopped by --time-limit)."""
     result.seconds = time.perf_counter() - t0
-    counts = {s: result.count(s) for s in ("finished", "done", "failed", "blocked", "busy")}
+    counts = {s: result.count(s) for s in GRID_STATUSES}
     parent.log_metrics(0, {**{f"n_{k}": v for k, v in counts.items()}, "seconds": result.seconds})
-    parent.end("finished")
+    if stopped:
+        parent.end("killed", f"--time-limit reached: {counts['stopped']} task(s) not started")
+    else:
+        parent.end("finished")
     return result
 
 
@@ -427,7 +549,8 @@ class TaskRow:
 
 
 def task_table(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | None = None, robots_dir=None,
-               max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> tuple[list[TaskRow], dict | None, str]:
+               max_attempts: int = DEFAULT_MAX_ATTEMPTS, data=None, tuned=(),
+               tune_storage: str | None = None) -> tuple[list[TaskRow], dict | None, str]:
     """Every task of the grid with its status (``sv-bench tasks``); stage 2 once selectable.
 
     Returns (rows, selection or None, note about stage 2)."""
@@ -435,9 +558,12 @@ def task_table(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | Non
     from .tables import compute_table2, select_triplets
     from .tracking import DEFAULT_EXPERIMENT, Tracker
 
-    data_id = grid.data_id(robots_dir)
+    data_id = grid.data_id(grid.robots_source(robots_dir), data)
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT)
-    stage1 = grid.stage1(seeds, data_id)
+    from .tune import resolve_tuned
+
+    stage1 = grid.stage1(seeds, data_id, resolve_tuned(grid, tuned, tune_storage, tracker, data_id,
+                                                       robots_dir=grid.robots_source(robots_dir), data=data))
     rows = _rows(tracker, stage1, max_attempts)
     needed = [r for r in rows if r.task.kind in ("baseline", "transfer")]
     open_ = [r for r in needed if r.status not in ("done", "failed")]

@@ -79,10 +79,15 @@ class Grid:
         """The robots folder to use: an explicit --robots-dir, else the grid's own choice, else the settings."""
         return explicit if explicit not in (None, "") else self.robots_dir
 
-    def data_id(self, robots_dir=None) -> str:
-        """Short dataset identity (robot files and their hashes, ranges, h, sizes, seed)."""
-        from .datasets.generate import plan
+    def data_id(self, robots_dir=None, data=None) -> str:
+        """Short dataset identity (robot files and their hashes, ranges, h, sizes, seed).
 
+        ``data``: a dataset folder pinned with ``--data``; its recorded key is used (no robots needed).
+        """
+        from .datasets.generate import pinned, plan
+
+        if data:
+            return pinned(self.data, data)[1]["key"][:10]
         return plan(self.data, self.robots_source(robots_dir)).key[:10]
 
     def data_task(self, data_id: str) -> Task:
@@ -96,8 +101,12 @@ class Grid:
                         batch_size=self.batch_size(self.full_size))
                 for n in sorted(self.n_sources, reverse=True) for src in self.source_sets(n) for sl in self.sls]
 
-    def stage1(self, seeds: int, data_id: str) -> list[Task]:
-        """Data, MT-Nets, full-data transfers, baselines; in priority order (long tasks that gate others first)."""
+    def stage1(self, seeds: int, data_id: str, tuned=None) -> list[Task]:
+        """Data, MT-Nets, full-data transfers, baselines; in priority order (long tasks that gate others first).
+
+        ``tuned``: {(robot, datasize): hyperparameters (``lr``, ``batch_size``, ``adagrad_init``, ``study``
+        attributes: ``sv.tune.TunedBaseline``)}; those baselines (every seed) use them instead of the
+        paper's, as other tasks (``sv.tasks.Task.key``). None or {}: the paper's protocol, keys unchanged."""
         data = self.data_task(data_id)
         mts, transfers, baselines = [], [], []
         for seed in range(seeds):
@@ -108,10 +117,15 @@ class Grid:
                                                    batch_size=self.batch_size(self.full_size))
                                      for tgt in sorted(self.robots) if tgt not in mt.sources)
             for size in (self.full_size, *sorted(self.small_sizes, reverse=True)):
-                baselines.extend(baseline_task(r, size, epochs=self.epochs, seed=seed, data=data,
-                                               batch_size=self.batch_size(size))
+                baselines.extend(self._baseline(r, size, seed, data, (tuned or {}).get((r, size)))
                                  for r in sorted(self.robots))
         return [data, *mts, *baselines, *transfers]
+
+    def _baseline(self, robot: str, size: int, seed: int, data: Task, hp=None) -> Task:
+        if hp is None:
+            return baseline_task(robot, size, epochs=self.epochs, seed=seed, data=data, batch_size=self.batch_size(size))
+        return baseline_task(robot, size, epochs=self.epochs, seed=seed, data=data, batch_size=int(hp.batch_size),
+                             lr=float(hp.lr), adagrad_init=float(hp.adagrad_init), tuned_study=hp.study)
 
     def stage2(self, selection: dict[int, tuple[int, int]], seeds: int, data_id: str) -> list[Task]:
         """Reduced-data transfers of the selected triplets ({n_src: (sl, hl)}) to every unseen target."""

@@ -352,13 +352,16 @@ def _md_table4(t4: pd.DataFrame, spec: dict) -> str:
     return _md_table(header, rows)
 
 
-def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row) -> str:
+def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row, tuned_rows=None,
+              tuned_options=((), None)) -> str:
     spec = grid.spec(seeds)
     t2, t3, t4, claims, sel = (tables[k] for k in ("table2", "table3", "table4", "claims", "selection"))
     counts = raw["status"].value_counts().to_dict()
     approx = [r for r in (data_row.get("approximate_robots", "") or "").split(",") if r and r != "none"]
-    lines = [f"# sv-bench report: grid `{grid.name}`", "",
-             f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}` (sv-bench {__version__}) from the "
+    tuned_cli = "".join(f" --tuned {s}" for s in tuned_options[0]) + (
+        f" --tune-storage {tuned_options[1]}" if tuned_rows is not None else "")
+    lines = [f"# sv-bench report: grid `{grid.name}`" + (" with tuned baselines" if tuned_rows is not None else ""), "",
+             f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}{tuned_cli}` (sv-bench {__version__}) from the "
              f"MLflow runs at `{tracker_uri}` (experiment `{experiment}`). Every number below is computed by "
              f"`sv/tables.py` from [`{RAW_FILE}`]({RAW_FILE}) and [`{SPEC_FILE}`]({SPEC_FILE}); "
              "`sv.tables.recompute(<this folder>)` rebuilds the table CSVs exactly.", ""]
@@ -376,7 +379,8 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row)
         ["dataset", f"robots {', '.join(spec['robots'])}; {d['n_train']} train / {d['n_eval']} eval pairs; "
                     f"h = {d['h']} m; data seed {d['seed']}; content hash `{str(data_row.get('dataset_hash', ''))[:16]}`"],
         ["training", f"{spec['epochs']} epochs; Adagrad lr 0.1, initial accumulator 0.1; batch max(1, n // {spec.get('steps_per_epoch') or 100})"
-                     f"{'' if spec.get('steps_per_epoch') else ' (the paper)'}; seeds 0..{seeds - 1}"],
+                     f"{'' if spec.get('steps_per_epoch') else ' (the paper)'}; seeds 0..{seeds - 1}"
+                     f"{'' if tuned_rows is None else f'; except {len(tuned_rows)} tuned baseline(s), below'}"],
         ["MT-Nets", f"SL in {spec['sls']}; source sets of {spec['n_sources']} robots"],
         ["data sizes", f"full {spec['full_size']} (paper 100k); reduced {spec['small_sizes']} (paper 100, 1000)"],
         ["speedup thresholds", f"{spec['thresholds'][0]:g} .. {spec['thresholds'][-1]:g} % in steps of 1 "
@@ -384,6 +388,7 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row)
     ]), "", "## Runs", "",
         f"{len(raw)} tasks: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + ". "
         "Failed runs are counted in the tables' `n_failed` and listed at the end; they are never averaged.", ""]
+    lines += _md_tuned(tuned_rows, tuned_options)
     lines += ["## Selection of the best triplets", "",
               "Rule (`sv.tables.select_triplets`): for each number of source robots, the (SL, HL) cell of Table II with "
               "the highest speedup transferability + accuracy-gain transferability; ties go to the higher "
@@ -436,18 +441,28 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row)
 
 # ---------------------------------------------------------------- entry point
 def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | None = None, robots_dir=None,
-                 out=None) -> Path:
-    """Read the grid's runs from MLflow and write the report folder; returns it."""
+                 out=None, data=None, tuned=(), tune_storage: str | None = None) -> Path:
+    """Read the grid's runs from MLflow and write the report folder; returns it.
+
+    ``data``: the dataset folder the grid was run with ``--data`` (its key names the tasks).
+    ``tuned``/``tune_storage``: the grid was run with ``--tuned`` (its tuned baselines are other
+    tasks); the report (default folder reports/<grid>-tuned) lists them in README.md,
+    ``tuned_baselines.csv`` and spec.json (``tuned``)."""
     from .tracking import DEFAULT_EXPERIMENT, Tracker
+    from .tune import resolve_tuned
 
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT)
-    data_id = grid.data_id(robots_dir)
+    data_id = grid.data_id(robots_dir, data)
+    tuning = resolve_tuned(grid, tuned, tune_storage, tracker, data_id, robots_dir=grid.robots_source(robots_dir),
+                           data=data)
     spec = grid.spec(seeds)
-    stage1 = grid.stage1(seeds, data_id)
+    if tuning:
+        spec["tuned"] = [t.row() for _, t in sorted(tuning.items())]
+    stage1 = grid.stage1(seeds, data_id, tuning)
     raw1 = collect_runs(tracker, stage1)
     selection = select_triplets(compute_table2(raw1, spec))
     raw = pd.concat([raw1, collect_runs(tracker, grid.stage2(selection, seeds, data_id))], ignore_index=True)
-    folder = Path(out) if out else Path("reports") / grid.name
+    folder = Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuning else ""))
     folder.mkdir(parents=True, exist_ok=True)
     (folder / RAW_FILE).write_text(to_csv_text(raw))
     (folder / SPEC_FILE).write_text(json.dumps(spec, indent=2) + "\n")
@@ -461,9 +476,52 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
             "fig4": figure4(tables["occurrences"], spec, selection, folder / FIG4)}
     data_rows = raw[raw["kind"] == "data"]
     data_row = data_rows.iloc[0].to_dict() if len(data_rows) else {}
+    tuned_rows = tuned_frame(tuning, raw, grid) if tuning else None
+    if tuned_rows is not None:
+        (folder / TUNED_FILE).write_text(to_csv_text(tuned_rows))  # full precision: the values trained with
     (folder / "README.md").write_text(_markdown(grid, seeds, tracker.uri, tracker.experiment, raw, tables, figs,
-                                                data_row) + "\n")
+                                                data_row, tuned_rows, (tuned, tune_storage)) + "\n")
     return folder
+
+
+TUNED_FILE = "tuned_baselines.csv"
+
+
+def tuned_frame(tuning, raw: pd.DataFrame, grid) -> pd.DataFrame:
+    """One row per tuned (robot, datasize): the study, its best hyperparameters next to the paper's, and the
+    mean final accuracy of the grid's tuned baseline runs (over seeds)."""
+    from .tables import final_accuracy
+    from .train import default_batch_size
+
+    rows = []
+    for (robot, size), t in sorted(tuning.items()):
+        runs = raw[(raw["kind"] == "baseline") & (raw["target"] == robot) & (raw["datasize"] == str(size))
+                   & (raw["status"] == "finished")]
+        acc = [final_accuracy(r) for _, r in runs.iterrows()]
+        rows.append({**t.row(), "paper_lr": 0.1, "paper_batch_size": grid.batch_size(size) or default_batch_size(size),
+                     "paper_adagrad_init": 0.1, "n_runs": len(acc),
+                     "final_accuracy_mean": sum(acc) / len(acc) if acc else math.nan})
+    return pd.DataFrame(rows)
+
+
+def _md_tuned(tuned_rows, options) -> list[str]:
+    if tuned_rows is None:
+        return []
+    rows = [[r["robot"], str(r["datasize"]), f"`{r['study']}`", f"{float(r['lr']):.4g} (0.1)",
+             f"{r['batch_size']} ({r['paper_batch_size']})", f"{float(r['adagrad_init']):.4g} (0.1)",
+             f"{_cell_md(r['best_value'], nd=2)} ({r['n_trials']} trials, seed {r['tuning_seed']})",
+             f"{_cell_md(r['final_accuracy_mean'], nd=2)} (n={r['n_runs']})"] for _, r in tuned_rows.iterrows()]
+    return ["## Tuned baselines", "",
+            f"Run with `--tuned {' --tuned '.join(options[0])} --tune-storage {options[1]}`. These baselines (every "
+            "seed) are trained with the best hyperparameters of an Optuna study (`sv-bench tune`); they are tasks of "
+            "their own (keys with `lr=`/`ai=`, tag `sv_tuned_study`). Every other baseline, every MT-Net and every "
+            "transfer keeps the paper's protocol, so Tables II-IV below compare the unchanged transfers with the "
+            f"tuned baselines of their target, size and seed. [`{TUNED_FILE}`]({TUNED_FILE})", "",
+            _md_table(["robot", "n", "study", "lr (paper)", "batch size (paper)", "initial accumulator (paper)",
+                       "study's best eval accuracy", "final eval accuracy here"], rows), "",
+            "> The studies select on the eval split, the split every table here is computed on: the tuned baselines "
+            "are optimistically biased (at the tuning seed, a tuned baseline is the study's best trial trained again). "
+            "A transfer gain that survives them is a conservative finding.", ""]
 
 
 __all__ = ["build_report", "collect_runs"]

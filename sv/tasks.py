@@ -13,6 +13,9 @@ that computes it, e.g.::
 and their sha256, sampling ranges, h, sizes, seed: ``sv.datasets.generate.plan``),
 so the same task on another dataset (built-in vs CAD arms, another h) is another
 task. Source robots are sorted, so ``kuka+wam`` and ``wam+kuka`` are one task.
+A baseline with tuned hyperparameters (``sv-bench run --tuned``) has them in its key,
+``baseline/tgt=kuka/n=100/ep=12/bs=8/lr=0.0312/ai=0.0047/seed=0/data=3fa2c1d0e9``
+(``repr`` of the floats), and the tag ``sv_tuned_study``; untuned keys have neither.
 
 Dependencies are explicit keys in ``needs``: every training task needs its dataset
 task; a transfer also needs its MT-Net task (same sources, SL, seed, epochs and
@@ -66,6 +69,11 @@ class Task:
     stage: int = 1
     selection: str | None = None
     data: object | None = field(default=None, compare=False)  # DataConfig of a data task
+    # Tuned hyperparameters (``sv-bench run --tuned``): None = the paper's (lr 0.1, initial accumulator 0.1).
+    # Set, they are part of the key (``/lr=../ai=..``), so a tuned task is never the untuned one.
+    lr: float | None = None
+    adagrad_init: float | None = None
+    tuned_study: str | None = field(default=None, compare=False)  # the Optuna study they came from (a tag)
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -88,6 +96,7 @@ class Task:
             return (f"data/robots={_join(sorted(d.robots))}/train={d.n_train}/eval={d.n_eval}"
                     f"/h={d.h:g}/seed={d.seed}/id={self.data_id}")
         bs = f"/bs={self.batch_size}" if self.batch_size else ""
+        bs += "".join(f"/{k}={float(v)!r}" for k, v in (("lr", self.lr), ("ai", self.adagrad_init)) if v is not None)
         tail = f"n={self.datasize}/ep={self.epochs}{bs}/seed={self.seed}/data={self.data_id}"
         if self.kind == "baseline":
             return f"baseline/tgt={self.target}/{tail}"
@@ -110,7 +119,8 @@ class Task:
             return f"data-{self.data_id}"
         parts = {"baseline": [self.target], "mt": [_join(self.sources), f"sl{self.sl}"],
                  "transfer": [self.target, f"hl{self.hl}", "from", _join(self.sources), f"sl{self.sl}"]}
-        return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}"])
+        return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}",
+                         *(["tuned"] if self.lr is not None or self.adagrad_init is not None else [])])
 
     def cost(self) -> float:
         """Rough relative run time (for the progress bar's ETA): optimiser steps x heads."""
@@ -126,8 +136,9 @@ class Task:
         from .train import TrainConfig
 
         if self.kind == "baseline":
+            hp = {k: v for k, v in (("lr", self.lr), ("adagrad_init", self.adagrad_init)) if v is not None}
             return TrainConfig("baseline", target=self.target, datasize=self.datasize, epochs=self.epochs,
-                               batch_size=self.batch_size, seed=self.seed, device=device)
+                               batch_size=self.batch_size, seed=self.seed, device=device, **hp)
         if self.kind == "mt":
             return TrainConfig("mt", robots=self.sources, sl=self.sl, datasize=self.datasize, epochs=self.epochs,
                                batch_size=self.batch_size, seed=self.seed, device=device)
@@ -140,6 +151,8 @@ class Task:
     def tags(self) -> dict[str, str]:
         """Extra MLflow tags for the run (the key itself goes in ``task_key``)."""
         out = {"sv_kind": self.kind, "sv_stage": str(self.stage)}
+        if self.tuned_study:
+            out["sv_tuned_study"] = self.tuned_study
         if self.selection:
             out["sv_selection"] = self.selection
         return out
@@ -150,9 +163,11 @@ def data_task(cfg, data_id: str) -> Task:
 
 
 def baseline_task(target: str, datasize: int, *, epochs: int, seed: int, data: Task, batch_size: int | None = None,
-                  stage: int = 1, selection: str | None = None) -> Task:
+                  stage: int = 1, selection: str | None = None, lr: float | None = None,
+                  adagrad_init: float | None = None, tuned_study: str | None = None) -> Task:
     return Task("baseline", target=target, datasize=datasize, epochs=epochs, batch_size=batch_size, seed=seed,
-                data_id=data.data_id, needs=(data.key,), stage=stage, selection=selection)
+                data_id=data.data_id, needs=(data.key,), stage=stage, selection=selection, lr=lr,
+                adagrad_init=adagrad_init, tuned_study=tuned_study)
 
 
 def mt_task(sources: Sequence[str], sl: int, datasize: int, *, epochs: int, seed: int, data: Task,
@@ -236,6 +251,7 @@ class Context:
     device: str = "auto"
     threads: int = 1
     progress: bool = False  # the data task's own progress bar (it runs alone: nothing else is ready)
+    data_path: str | None = None  # a dataset pinned with --data: used instead of generating
 
 
 # Per-process caches: a worker opens the tracking store and each dataset once.
@@ -262,7 +278,7 @@ def dataset_at(path: str):
 
 
 def _run_data(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outcome:
-    from .datasets.generate import generate
+    from .datasets.generate import generate, pinned
     from .datasets.store import read_meta
 
     tracker = tracker_for(ctx)
@@ -273,7 +289,10 @@ def _run_data(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outcome:
     tags = {"task_key": task.key, "sv_grid": ctx.grid, **task.tags()}
     with tracker.start_run(params, tags=tags, parent_run_id=ctx.parent_run_id, run_name=task.label()) as run:
         device = None if ctx.device == "auto" else ctx.device
-        path = generate(cfg, robots_dir=ctx.robots_dir, data_dir=ctx.data_dir, device=device, progress=ctx.progress)
+        if ctx.data_path:
+            path = pinned(cfg, ctx.data_path)[0]
+        else:
+            path = generate(cfg, robots_dir=ctx.robots_dir, data_dir=ctx.data_dir, device=device, progress=ctx.progress)
         meta = read_meta(path)
         run.set_tags({"dataset_path": str(path.resolve()), "dataset_hash": meta["content_hash"],
                       "approximate_robots": ",".join(meta.get("approximate_robots", [])) or "none"})

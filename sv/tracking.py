@@ -34,6 +34,8 @@ DEFAULT_EXPERIMENT = "sv-bench"
 MODEL_ARTIFACT = "model.pt"
 CURVES_ARTIFACT = "curves.png"
 PARENT_TAG = "mlflow.parentRunId"
+FLUSH_SECONDS = 5.0  # how often buffered per-epoch metrics are written (TrackedRun.log_metrics)
+MAX_BATCH_METRICS = 1000  # MLflow's limit per log_batch call
 
 # Schema-migration chatter and download progress bars are noise on a CLI's stderr.
 for _name in ("alembic", "mlflow.store.db.utils"):
@@ -79,15 +81,33 @@ def _now_ms() -> int:
 class TrackedRun:
     """One MLflow run. Use as a context manager: an exception ends it FAILED with the reason."""
 
-    def __init__(self, client: MlflowClient, run_id: str):
+    def __init__(self, client: MlflowClient, run_id: str, flush_seconds: float = FLUSH_SECONDS):
         self.client = client
         self.run_id = run_id
         self.ended = False
+        self.flush_seconds = flush_seconds
+        self._pending: list[Metric] = []
+        self._flushed = time.monotonic()
 
     def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
-        """One batch per epoch; non-finite values are logged as is (MLflow stores NaN)."""
+        """Per-epoch metrics (step = epoch); non-finite values are logged as is (MLflow stores NaN).
+
+        Buffered and written in one batch every ``flush_seconds`` (and at ``end``): one store
+        write per epoch costs ~4 ms on SQLite, which on a GPU is longer than the epoch itself.
+        The UI lags by at most that long; a killed run loses only its unwritten tail, and a
+        killed run is retrained anyway.
+        """
         ts = _now_ms()
-        self.client.log_batch(self.run_id, metrics=[Metric(k, float(v), ts, int(step)) for k, v in metrics.items()])
+        self._pending.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items())
+        if time.monotonic() - self._flushed >= self.flush_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write buffered metrics (MLflow takes at most 1000 per batch)."""
+        while self._pending:
+            chunk, self._pending = self._pending[:MAX_BATCH_METRICS], self._pending[MAX_BATCH_METRICS:]
+            self.client.log_batch(self.run_id, metrics=chunk)
+        self._flushed = time.monotonic()
 
     def set_tags(self, tags: dict[str, str | None]) -> None:
         tags = [RunTag(k, str(v)) for k, v in tags.items() if v is not None]
@@ -113,7 +133,7 @@ class TrackedRun:
         """Losses (log scale) left, accuracies right; made with the Agg canvas, no pyplot state."""
         from matplotlib.figure import Figure
 
-        fig = Figure(figsize=(10, 4), layout="constrained")
+        fig = Figure(figsize=(10, 4))  # fixed margins: constrained layout triples the time per run
         ax_loss, ax_acc = fig.subplots(1, 2)
         for key, values in curves.items():
             if "loss" in key:
@@ -125,15 +145,17 @@ class TrackedRun:
         for ax in (ax_loss, ax_acc):
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize="small")
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.91, wspace=0.22)
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
-            fig.savefig(path, dpi=100)
+            fig.savefig(path, dpi=80)
             self.client.log_artifact(self.run_id, str(path))
 
     def end(self, status: str = "finished", reason: str | None = None) -> None:
         """status: finished | failed | killed (MLflow FINISHED/FAILED/KILLED)."""
         if self.ended:
             return
+        self.flush()
         self.set_tags({"status": status, "failure_reason": reason})
         self.client.set_terminated(self.run_id, status=status.upper())
         self.ended = True

@@ -30,13 +30,20 @@ Every trial is one MLflow run in experiment ``sv-bench-tune/<study>`` (tags
 ``optuna_study``, ``optuna_trial``, ``optuna_state``; the usual params and per-epoch
 metrics). ``best_params(study)`` gives the best trial's values as TrainConfig
 keywords.
+
+Grids (``sv-bench run --grid G --tuned STUDY|auto --tune-storage URL``): ``tuned_baselines``
+checks each study against the grid's baselines (kind, robot, data size, epochs and
+dataset hash recorded in its ``sv_config``) and gives ``TunedBaseline`` values that
+``sv.grids.Grid.stage1`` turns into baselines with those hyperparameters (other task
+keys, tag ``sv_tuned_study``); ``compare_grid`` puts an untuned and a tuned report's
+Tables III and IV side by side (``sv-bench compare-tuned``).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from .errors import ConfigError
@@ -391,6 +398,8 @@ are two draws of the same quantity. (Before the fix in `sv.train.build_model`, w
 init stream of their own, a transfer's "fresh" layers started from its MT-Net's initial weights when
 both had the same seed, and the seed-0 gains of HL >= 2 transfers were inflated by that coupling.)
 
+The same question on the grid itself (`sv-bench run --grid smoke --tuned auto`: the grid's seed-0 transfers against tuned seed-0 baselines, Tables III and IV side by side) is answered in [`grid/`](grid/README.md).
+
 ## Best hyperparameters per study (on seed 0)
 
 {_md(studies)}
@@ -414,5 +423,442 @@ compare(grid_tracking_uri="sqlite:///<smoke store>/mlflow.db", dataset="<smoke d
         batch_size={setup['batch_size']}, storage="sqlite:///tune.db", tune_tracking_uri="sqlite:///tune-mlflow.db",
         trials={setup['trials']}, seeds={tuple(setup['seeds'])!r}, out="reports/tuned_vs_untuned")
 ```
+"""
+    (out / "README.md").write_text(text)
+
+
+# ---------------------------------------------------------------- grids: sv-bench run --tuned
+AUTO = "auto"  # --tuned auto: every grid baseline with a study under its default name
+
+
+@dataclass(frozen=True)
+class TunedBaseline:
+    """A grid baseline (robot, datasize) trained with the best hyperparameters of ``study``."""
+
+    study: str
+    robot: str
+    datasize: int
+    lr: float
+    batch_size: int
+    adagrad_init: float
+    best_value: float | None = None  # the study's best final eval accuracy (on its tuning seed)
+    best_trial: int | None = None
+    n_trials: int = 0  # complete + pruned
+    tuning_seed: int | None = None
+
+    def row(self) -> dict:
+        return asdict(self)
+
+
+def _open_storage(url: str):
+    """The study storage; a sqlite file that does not exist is refused (nothing is created)."""
+    path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else (url if "://" not in url else None)
+    if path is not None and not Path(path).expanduser().is_file():
+        raise ConfigError(f"--tune-storage {url}: no such file (the storage `sv-bench tune --storage` wrote)")
+    try:
+        return storage_for(url)
+    except Exception as exc:  # noqa: BLE001 - a bad URL or an unreadable database: one line
+        raise ConfigError(f"--tune-storage {url}: cannot open it ({type(exc).__name__}: {exc})"[:500]) from None
+
+
+def grid_dataset_hash(grid, tracker=None, data_id: str | None = None, *, robots_dir=None, data_dir=None,
+                      data=None) -> str | None:
+    """Content hash of the dataset the grid trains on, without making it: the pinned ``--data`` folder,
+    else the grid's finished data run in ``tracker``, else a finished copy under ./data or ``data_dir``;
+    None when there is none yet."""
+    from . import settings
+    from .datasets.generate import find_committed, plan
+    from .datasets.store import read_meta
+    from .errors import DatasetError
+
+    if data:
+        from .datasets.generate import pinned
+
+        return pinned(grid.data, data)[1]["content_hash"]
+    if tracker is not None:
+        run = tracker.find_run(grid.data_task(data_id or grid.data_id(robots_dir)).key)
+        if run is not None and run.tags.get("dataset_hash"):
+            return run.tags["dataset_hash"]
+    key = plan(grid.data, grid.robots_source(robots_dir)).key
+    for folder in (find_committed(key), settings.data_dir(data_dir) / f"sv-{key[:16]}"):
+        try:
+            meta = read_meta(folder) if folder is not None else None
+        except DatasetError:
+            continue
+        if meta is not None and meta.get("key") == key:
+            return meta["content_hash"]
+    return None
+
+
+def tuned_baselines(grid, studies, storage: str | None, *, dataset_hash: str | None) -> dict[tuple[str, int], TunedBaseline]:
+    """{(robot, datasize): TunedBaseline} for the grid's baselines tuned by ``studies``.
+
+    ``studies``: study names (each applies to the robot and data size it was made for) and/or
+    ``auto`` (every (robot, size) of the grid's baselines with a study named
+    ``default_study_name("baseline", robot, size)`` in ``storage``). A study is refused (one-line
+    ConfigError naming it and the field) unless its recorded config is a baseline of one of the
+    grid's robots at one of its baseline sizes, with the grid's epochs, on the grid's dataset."""
+    studies = [s for s in (studies or ()) if s]
+    if not studies:
+        if storage:
+            raise ConfigError(f"--tune-storage {storage} needs --tuned STUDY (repeatable) or --tuned {AUTO}")
+        return {}
+    if not storage:
+        raise ConfigError("--tuned needs --tune-storage URL (the Optuna storage `sv-bench tune --storage` wrote)")
+    optuna = _optuna()
+    rdb = _open_storage(storage)
+    sizes = sorted({grid.full_size, *grid.small_sizes})
+    names: list[str] = []
+    for s in studies:
+        if s != AUTO:
+            names.append(s)
+            continue
+        have = set(optuna.get_all_study_names(storage=rdb))
+        found = [n for r in sorted(grid.robots) for size in sizes
+                 if (n := default_study_name("baseline", r, size)) in have]
+        if not found:
+            raise ConfigError(f"--tuned {AUTO}: no study named baseline-<robot>-n<size> for a baseline of grid "
+                              f"{grid.name} (robots {', '.join(sorted(grid.robots))}; sizes {sizes}) in {storage}")
+        names.extend(found)
+    out: dict[tuple[str, int], TunedBaseline] = {}
+    for name in dict.fromkeys(names):
+        study = load_study(name, rdb)
+        cfg = study.user_attrs.get("sv_config")
+        if not isinstance(cfg, dict):
+            raise ConfigError(f"study {name}: no sv_config in its user_attrs (it was not made by `sv-bench tune`)")
+        robot, size = cfg.get("robot"), cfg.get("datasize")
+        if cfg.get("kind") != "baseline":
+            raise ConfigError(f"study {name}: kind is {cfg.get('kind')!r}; --tuned takes baseline studies "
+                              f"(`sv-bench tune --kind baseline`)")
+        if robot not in grid.robots:
+            raise ConfigError(f"study {name}: robot is {robot!r}, not a robot of grid {grid.name} "
+                              f"({', '.join(sorted(grid.robots))})")
+        if size not in sizes:
+            raise ConfigError(f"study {name}: datasize is {size!r}; grid {grid.name} trains baselines at n = "
+                              f"{', '.join(map(str, sizes))}")
+        if cfg.get("epochs") != grid.epochs:
+            raise ConfigError(f"study {name}: epochs is {cfg.get('epochs')!r}; grid {grid.name} trains for "
+                              f"{grid.epochs} epochs (tune with --epochs {grid.epochs})")
+        if dataset_hash is None:
+            raise ConfigError(f"study {name}: cannot check its dataset_hash: grid {grid.name}'s dataset is not made "
+                              f"yet (run `sv-bench run --grid {grid.name}` untuned, or `sv-bench data`, first)")
+        if cfg.get("dataset_hash") != dataset_hash:
+            raise ConfigError(f"study {name}: dataset_hash is {str(cfg.get('dataset_hash'))[:16]}, grid {grid.name}'s "
+                              f"dataset is {dataset_hash[:16]} (tune with --dataset <the grid's dataset folder>)")
+        if (robot, size) in out:
+            raise ConfigError(f"studies {out[robot, size].study} and {name} both tune the {robot} baseline at "
+                              f"n={size}; pass one of them")
+        hp = best_params(study)
+        s = summary(study)
+        out[robot, size] = TunedBaseline(name, robot, int(size), hp["lr"], hp["batch_size"], hp["adagrad_init"],
+                                         s.get("best_value"), s.get("best_trial"),
+                                         sum(s["trials"].get(k, 0) for k in ("COMPLETE", "PRUNED")), cfg.get("seed"))
+    return out
+
+
+def resolve_tuned(grid, studies, storage, tracker=None, data_id: str | None = None, *, robots_dir=None,
+                  data_dir=None, data=None) -> dict[tuple[str, int], TunedBaseline]:
+    """``tuned_baselines`` with the grid's dataset hash looked up (``grid_dataset_hash``); {} untuned."""
+    if not studies and not storage:
+        return {}
+    dataset_hash = None
+    if studies and storage:
+        dataset_hash = grid_dataset_hash(grid, tracker, data_id, robots_dir=robots_dir, data_dir=data_dir, data=data)
+    return tuned_baselines(grid, studies, storage, dataset_hash=dataset_hash)
+
+
+def tuned_tag(tuned) -> str:
+    """One-line summary of a grid's tuned baselines (a parent run tag)."""
+    return ";".join(f"{t.robot}:n{t.datasize}={t.study}" for _, t in sorted(tuned.items())) or "none"
+
+
+# ---------------------------------------------------------------- grids: untuned vs --tuned reports
+def _report_tables(folder: Path):
+    from .tables import RAW_FILE, SPEC_FILE, compute_all, read_raw
+
+    folder = Path(folder)
+    if not (folder / RAW_FILE).is_file() or not (folder / SPEC_FILE).is_file():
+        raise ConfigError(f"{folder}: not a report folder (no {RAW_FILE} / {SPEC_FILE}; write one with `sv-bench report`)")
+    spec = json.loads((folder / SPEC_FILE).read_text())
+    return spec, read_raw(folder / RAW_FILE), compute_all(read_raw(folder / RAW_FILE), spec)
+
+
+def _verdict(final_gain: float, asym_gain: float) -> str:
+    """'survives' when the transfers beat the (tuned) baseline on both gain measures, else 'mixed' or 'no'."""
+    usable = [g for g in (final_gain, asym_gain) if math.isfinite(g)]
+    if not usable:
+        return "not testable"
+    pos = sum(g > 0 for g in usable)
+    return "yes" if pos == len(usable) else ("no" if pos == 0 else "mixed")
+
+
+def compare_grid(untuned, tuned, *, out="reports/tuned_vs_untuned/grid", datasizes=None) -> Path:
+    """Tables III and IV of one grid run untuned and run with ``--tuned``, side by side (``sv-bench compare-tuned``).
+
+    ``untuned``, ``tuned``: report folders (``sv-bench report``; the tuned one's spec.json lists its tuned
+    baselines). Every number is recomputed from the two folders' raw_runs.csv and spec.json by
+    ``sv.tables.compute_all``. ``datasizes``: the sizes compared (default: every size with a tuned
+    baseline). Writes ``out``/table3.csv, table4.csv, occurrences.csv, baselines.csv and README.md."""
+    import pandas as pd
+
+    from .tables import final_accuracy, format_table, to_csv_text
+
+    spec_u, raw_u, tab_u = _report_tables(untuned)
+    spec_t, raw_t, tab_t = _report_tables(tuned)
+    tuned_rows = spec_t.get("tuned") or []
+    if not tuned_rows:
+        raise ConfigError(f"{tuned}: its spec.json lists no tuned baselines (write it with `sv-bench report --tuned ...`)")
+    if spec_u.get("tuned"):
+        raise ConfigError(f"{untuned}: a report with tuned baselines; pass the untuned grid's report first")
+    other = {k: v for k, v in spec_t.items() if k != "tuned"}
+    for k in sorted(set(spec_u) | set(other)):
+        if spec_u.get(k) != other.get(k):
+            raise ConfigError(f"{untuned} and {tuned} are not reports of one grid: {k} is {spec_u.get(k)!r} vs "
+                              f"{other.get(k)!r}")
+    sizes = sorted({int(s) for s in datasizes} if datasizes else {int(r["datasize"]) for r in tuned_rows})
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    sel_u, sel_t = tab_u["_selection"], tab_t["_selection"]
+
+    def cell(tab, table, **eq):
+        df = tab[table]
+        for k, v in eq.items():
+            df = df[df[k].astype(str) == str(v)]
+        return (float(df["value"].iloc[0]), df.iloc[0]) if len(df) else (math.nan, None)
+
+    t3 = []
+    for measure in ("accuracy_transferability", "avg_accuracy_gain", "speedup_transferability", "avg_speedup"):
+        for size in sizes:
+            for n in spec_u["n_sources"]:
+                u, ru = cell(tab_u, "table3", measure=measure, datasize=size, n_src=n)
+                t, rt = cell(tab_t, "table3", measure=measure, datasize=size, n_src=n)
+                if ru is None and rt is None:
+                    continue
+                t3.append({"measure": measure, "datasize": size, "n_src": n,
+                           "triplet_untuned": f"SL{sel_u[n][0]} HL{sel_u[n][1]}" if n in sel_u else "",
+                           "triplet_tuned": f"SL{sel_t[n][0]} HL{sel_t[n][1]}" if n in sel_t else "",
+                           "untuned": u, "tuned": t, "change": t - u,
+                           "n_occurrences": int(rt["n_occurrences"]) if rt is not None else 0,
+                           "paper": float(ru["paper"]) if ru is not None else math.nan})
+    t3 = pd.DataFrame(t3)
+    t4 = []
+    for size in sizes:
+        bu, _ = cell(tab_u, "table4", model="baseline", datasize=size)
+        bt, _ = cell(tab_t, "table4", model="baseline", datasize=size)
+        t4.append({"datasize": size, "row": "baseline (all robots)", "n_src": "", "untuned": bu, "tuned": bt,
+                   "change": bt - bu})
+        for n in spec_u["n_sources"]:
+            tu, _ = cell(tab_u, "table4", model="transfer", datasize=size, n_src=n)
+            tt, _ = cell(tab_t, "table4", model="transfer", datasize=size, n_src=n)
+            if not (math.isfinite(tu) or math.isfinite(tt)):
+                continue
+            t4.append({"datasize": size, "row": "transfer", "n_src": n, "untuned": tu, "tuned": tt, "change": tt - tu})
+            t4.append({"datasize": size, "row": "transfer - baseline", "n_src": n, "untuned": tu - bu, "tuned": tt - bt,
+                       "change": (tt - bt) - (tu - bu)})
+    t4 = pd.DataFrame(t4)
+
+    occ_u, occ_t = tab_u["occurrences"], tab_t["occurrences"]
+    occ_u = occ_u[occ_u["datasize"].isin([str(s) for s in sizes])].set_index("task_key")
+    occ_t = occ_t[occ_t["datasize"].isin([str(s) for s in sizes])].set_index("task_key")
+    num = lambda v: float(v) if v not in ("", None) else math.nan  # noqa: E731
+    occ = []
+    for key, rt in occ_t.iterrows():
+        ru = occ_u.loc[key] if key in occ_u.index else None
+        get = lambda r, c: num(r[c]) if r is not None else math.nan  # noqa: E731
+        occ.append({"transfer_task_key": key, "target": rt["target"], "datasize": int(rt["datasize"]),
+                    "n_src": int(rt["n_src"]), "sources": rt["sources"], "sl": rt["sl"], "hl": rt["hl"],
+                    "seed": rt["seed"], "same_transfer_run": ru is not None and ru["transfer_run_id"] == rt["transfer_run_id"],
+                    "transfer_final": get(rt, "transfer_final"),
+                    "baseline_final_untuned": get(ru, "baseline_final"), "baseline_final_tuned": get(rt, "baseline_final"),
+                    "final_gain_untuned": get(ru, "transfer_final") - get(ru, "baseline_final"),
+                    "final_gain_tuned": get(rt, "transfer_final") - get(rt, "baseline_final"),
+                    "asymptote_gain_untuned": get(ru, "accuracy_gain"), "asymptote_gain_tuned": get(rt, "accuracy_gain"),
+                    "speedup_positive_untuned": get(ru, "n_speedup_pos"), "speedup_positive_tuned": get(rt, "n_speedup_pos"),
+                    "n_thresholds": int(rt["n_thresholds"])})
+    occ = pd.DataFrame(occ)
+
+    base = []
+    hp = {(r["robot"], int(r["datasize"])): r for r in tuned_rows}
+    for size in sizes:
+        for robot in spec_u["robots"]:
+            for seed in sorted(set(raw_t["seed"][raw_t["kind"] == "baseline"])):
+                pick = lambda raw: raw[(raw["kind"] == "baseline") & (raw["target"] == robot)  # noqa: E731
+                                       & (raw["datasize"] == str(size)) & (raw["seed"] == seed)]
+                ru, rt = pick(raw_u), pick(raw_t)
+                fin = lambda rows: final_accuracy(rows.iloc[0]) if len(rows) and rows.iloc[0]["status"] == "finished" \
+                    else math.nan  # noqa: E731
+                h = hp.get((robot, size))
+                base.append({"robot": robot, "datasize": size, "seed": seed, "tuned": h is not None,
+                             "study": h["study"] if h else "", "lr": h["lr"] if h else 0.1,
+                             "batch_size": h["batch_size"] if h else "", "adagrad_init": h["adagrad_init"] if h else 0.1,
+                             "study_best_value": h["best_value"] if h else math.nan,
+                             "untuned_final": fin(ru), "tuned_final": fin(rt), "change": fin(rt) - fin(ru),
+                             "untuned_task_key": ru.iloc[0]["task_key"] if len(ru) else "",
+                             "tuned_task_key": rt.iloc[0]["task_key"] if len(rt) else ""})
+    base = pd.DataFrame(base)
+    for col in ("lr", "adagrad_init"):  # full precision: the values the tuned baselines were trained with
+        base[col] = [repr(float(x)) for x in base[col]]
+    for name, df in (("table3", t3), ("table4", t4), ("occurrences", occ), ("baselines", base)):
+        (out / f"{name}.csv").write_text(to_csv_text(format_table(df)))
+    _write_grid_readme(out, Path(untuned), Path(tuned), spec_u, sizes, t3, t4, occ, base, sel_u, sel_t, tuned_rows)
+    return out
+
+
+def _write_grid_readme(out, untuned, tuned, spec, sizes, t3, t4, occ, base, sel_u, sel_t, spec_t_tuned) -> None:
+    def v(df, **eq):
+        for k, val in eq.items():
+            df = df[df[k].astype(str) == str(val)]
+        return df.iloc[0] if len(df) else None
+
+    def pp(x, nd=2):
+        return "–" if x is None or not math.isfinite(float(x)) else f"{float(x):+.{nd}f}"
+
+    def pct(x):
+        return "–" if x is None or not math.isfinite(float(x)) else f"{float(x):.0f} %"
+
+    verdicts, rows = [], []
+    for size in sizes:
+        for n in spec["n_sources"]:
+            g4 = v(t4, datasize=size, row="transfer - baseline", n_src=n)
+            a3 = v(t3, measure="avg_accuracy_gain", datasize=size, n_src=n)
+            at = v(t3, measure="accuracy_transferability", datasize=size, n_src=n)
+            st = v(t3, measure="speedup_transferability", datasize=size, n_src=n)
+            sp = v(t3, measure="avg_speedup", datasize=size, n_src=n)
+            if g4 is None or a3 is None:
+                continue
+            before = _verdict(float(g4["untuned"]), float(a3["untuned"]))
+            after = _verdict(float(g4["tuned"]), float(a3["tuned"]))
+            o = occ[(occ["datasize"] == size) & (occ["n_src"] == n)]
+            wins_u, wins_t = int((o["final_gain_untuned"] > 0).sum()), int((o["final_gain_tuned"] > 0).sum())
+            rows.append([str(size), str(n), a3["triplet_tuned"],
+                         f"{pp(g4['untuned'])} → **{pp(g4['tuned'])}**", f"{pp(a3['untuned'])} → **{pp(a3['tuned'])}**",
+                         f"{pct(at['untuned'])} → {pct(at['tuned'])}", f"{pct(st['untuned'])} → {pct(st['tuned'])}",
+                         f"{pp(sp['untuned'])} → {pp(sp['tuned'])}", f"{wins_u}/{len(o)} → {wins_t}/{len(o)}",
+                         f"{before} → **{after}**"])
+            verdicts.append((size, n, before, after, float(g4["untuned"]), float(g4["tuned"]),
+                             float(a3["untuned"]), float(a3["tuned"])))
+    words = []
+    for size, n, before, after, gu, gt, au, at_ in verdicts:
+        if before == "no":
+            s = (f"at n = {size} with {n} source robots there was no transfer gain to survive even against the "
+                 f"paper-hyperparameter baseline (final {gu:+.2f} pp, asymptote {au:+.2f} pp)")
+        elif after == "yes":
+            s = (f"at n = {size} with {n} source robots the gain **survives** the tuned baseline: the transfers' mean "
+                 f"final accuracy is {gt:+.2f} pp above it (was {gu:+.2f}) and their fitted asymptote {at_:+.2f} pp "
+                 f"(was {au:+.2f})")
+        elif after == "no":
+            s = (f"at n = {size} with {n} source robots the gain **does not survive**: against the tuned baseline "
+                 f"the final-accuracy gain is {gt:+.2f} pp (was {gu:+.2f}) and the asymptote gain {at_:+.2f} pp "
+                 f"(was {au:+.2f})")
+        else:
+            s = (f"at n = {size} with {n} source robots the gain **partly survives**: final-accuracy gain {gt:+.2f} pp "
+                 f"(was {gu:+.2f}), asymptote gain {at_:+.2f} pp (was {au:+.2f}); the two measures disagree")
+        words.append(s)
+    tb = base[base["tuned"].astype(str) == "True"]
+    hp_rows = [[r["robot"], str(r["datasize"]), str(r["seed"]), f"`{r['study']}`", f"{float(r['lr']):.4g}",
+                str(r["batch_size"]), f"{float(r['adagrad_init']):.4g}", f"{float(r['study_best_value']):.2f}",
+                f"{float(r['untuned_final']):.2f}", f"{float(r['tuned_final']):.2f}", pp(r["change"])]
+               for _, r in tb.iterrows()]
+    seeds_tuned = {str(t.get("tuning_seed")) for t in spec_t_tuned}
+    at_tuning_seed = tb[tb["seed"].astype(str).isin(seeds_tuned)]
+    replay = bool(len(at_tuning_seed)) and bool(
+        ((at_tuning_seed["tuned_final"].astype(float) - at_tuning_seed["study_best_value"].astype(float)).abs() < 1e-3).all())
+    bias = ("Worse, the grid's seed " + ", ".join(sorted(seeds_tuned)) + " is the studies' tuning seed, so each tuned "
+            "baseline of that seed is its study's best trial trained again"
+            + (" (its final accuracy equals the study's best value, table above)" if replay else "")
+            + ": the maximum over the study's trials on the very data and seed it is reported on."
+            if len(at_tuning_seed) else "The grid's seeds are not the studies' tuning seed, which limits the bias.")
+    t3_rows = [[r["measure"], str(r["datasize"]), str(r["n_src"]), r["triplet_untuned"], r["triplet_tuned"],
+                f"{float(r['untuned']):.2f}", f"{float(r['tuned']):.2f}", pp(r["change"])] for _, r in t3.iterrows()]
+    t4_rows = [[str(r["datasize"]), r["row"] + (f", {r['n_src']} src" if str(r["n_src"]) else ""),
+                f"{float(r['untuned']):.2f}", f"{float(r['tuned']):.2f}", pp(r["change"])] for _, r in t4.iterrows()]
+    same = bool(occ["same_transfer_run"].astype(str).eq("True").all()) if len(occ) else False
+    mean_change = float(tb["change"].astype(float).mean()) if len(tb) else math.nan
+    tuned_list = ", ".join(sorted({f"{r['robot']} n={r['datasize']}" for _, r in tb.iterrows()}))
+    g, steps = spec["grid"], spec.get("steps_per_epoch")
+    studies = sorted({(t["study"], t["robot"], int(t["datasize"]), t["n_trials"], t["tuning_seed"]) for t in spec_t_tuned})
+    auto = all(name == default_study_name("baseline", r, n) for name, r, n, _, _ in studies)
+    opts = " --tuned auto" if auto else "".join(f" --tuned {name}" for name, *_ in studies)
+    how = "\n".join([f"sv-bench run --grid {g}                      # untuned; makes the dataset sv-data/sv-<hash>",
+                      *(f"sv-bench tune --kind baseline --robot {r} --datasize {n} --trials {k} --storage sqlite:///tune.db "
+                        f"--dataset sv-data/sv-<hash> --epochs {spec['epochs']}"
+                        + (f" --batch-size {max(1, n // steps)}" if steps else "") + f" --seed {seed}"
+                        + ("" if auto else f" --study {name}")
+                        for name, r, n, k, seed in studies),
+                      f"sv-bench run --grid {g}{opts} --tune-storage sqlite:///tune.db",
+                      f"sv-bench report --grid {g} --out {untuned}",
+                      f"sv-bench report --grid {g}{opts} --tune-storage sqlite:///tune.db --out {tuned}",
+                      f"sv-bench compare-tuned {untuned} {tuned} --out {out}"])
+    table = "\n".join(["| " + " | ".join(h) + " |" for h in [[
+        "n", "# src", "triplet", "final-accuracy gain (Table IV, pp)", "asymptote gain (Table III, pp)",
+        "accuracy transferability", "speedup transferability", "avg speedup (epochs)", "transfers above baseline",
+        "gain survives?"]]] + ["|" + "---|" * 10] + ["| " + " | ".join(r) + " |" for r in rows])
+
+    def md(header, body):
+        return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                         + ["| " + " | ".join(r) + " |" for r in body])
+
+    sel_note = ("The selected triplets are the same in both runs." if sel_u == sel_t else
+                f"The selection differs (untuned {sel_u}, tuned {sel_t}): a full-data baseline was tuned, so Table II "
+                "and with it the stage-2 transfers changed.")
+    text = f"""# Does the transfer gain survive a tuned baseline? (grid `{spec['grid']}`, `sv-bench run --tuned`)
+
+Written by `sv-bench compare-tuned {untuned} {tuned} --out {out}` (`sv.tune.compare_grid`). Every number is
+recomputed by `sv.tables` from the `raw_runs.csv` and `spec.json` of the two report folders: `{untuned.name}/`
+(the grid with the paper's hyperparameters) and `{tuned.name}/` (the same grid and MLflow store run again with
+`--tuned`: the baselines {tuned_list} trained with their Optuna study's best hyperparameters; every other
+baseline, MT-Net and transfer unchanged{' (the very same runs)' if same else ''}). Compared here: n =
+{', '.join(map(str, sizes))}. Each transfer is compared with the baseline of its own target, data size and seed, as in
+the grid's Tables III and IV.
+
+## Result
+
+{'; '.join(words)[:1].upper() + '; '.join(words)[1:]}.
+
+{table}
+
+*Final-accuracy gain*: Table IV, mean final eval accuracy of the selected-triplet transfers minus that of the
+baselines (all robots). *Asymptote gain*: Table III's average accuracy gain (fitted asymptote c of the transfer minus
+the baseline's). *Gain survives?*: yes when both gains are positive, no when neither is, mixed otherwise; untuned →
+tuned. *Transfers above baseline*: occurrences whose final accuracy beats their baseline's. {sel_note}
+
+## Tuned baselines
+
+Mean change of the tuned baselines' final accuracy: {pp(mean_change)} pp. Paper values: lr 0.1, initial accumulator
+0.1, the grid's batch n // {spec.get('steps_per_epoch') or 100}. [`baselines.csv`](baselines.csv)
+
+{md(["robot", "n", "seed", "study", "lr", "batch", "init. accumulator", "study's best %", "untuned final %",
+      "tuned final %", "change"], hp_rows)}
+
+## Table III (reduced data, selected triplets): untuned vs tuned baselines
+
+[`table3.csv`](table3.csv)
+
+{md(["measure", "n", "# src", "triplet (untuned)", "triplet (tuned)", "untuned", "tuned", "change"], t3_rows)}
+
+## Table IV (mean final accuracy, %): untuned vs tuned baselines
+
+[`table4.csv`](table4.csv); per occurrence: [`occurrences.csv`](occurrences.csv).
+
+{md(["n", "row", "untuned", "tuned", "change"], t4_rows)}
+
+## How it was made
+
+In a scratch folder (its own `mlflow.db`, `sv-data/` and `tune.db`; the `--out` folders are this repository's):
+
+```bash
+{how}
+```
+
+## Caveats
+
+* **Optimistic tuned baselines.** The studies select on the **eval split** (the only held-out split a dataset has),
+  and the grid reports on the same split. {bias} The bias favours the baseline: a gain that survives is a conservative
+  finding; one that vanishes may partly be this bias. `reports/tuned_vs_untuned/README.md` (`sv.tune.compare`)
+  retrains on seeds that were not tuned on.
+* A tuned batch size changes the number of optimiser steps per epoch (the paper's rule keeps it fixed), so epochs,
+  the speedup's unit, are not the same amount of work for a tuned baseline and a transfer.
+* Smoke scale (built-in approximate arms, 400/100 pairs, 12 epochs, one seed): a pipeline check, not a reproduction;
+  with one seed there are no confidence intervals.
 """
     (out / "README.md").write_text(text)

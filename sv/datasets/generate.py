@@ -132,6 +132,28 @@ def plan(cfg: DataConfig, robots_dir=None) -> Plan:
 COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
 
 
+def pinned(cfg: DataConfig, folder) -> tuple[Path, dict]:
+    """A finished dataset given by path (``--data``), checked to be ``cfg``'s: (folder, verified metadata).
+
+    Lets a grid train on a shipped dataset (e.g. data/paper) where the robots it was made
+    from, or the engine, are not installed. Its recorded key stands in for the plan's, so
+    task keys equal those of a run that generated (or found) the same dataset.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DatasetError(f"--data {folder}: no such folder")
+    meta = verify(folder)
+    if meta.get("synthetic"):
+        raise DatasetError(f"--data {folder}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
+    recorded = meta.get("config") or {}
+    for name, want in asdict(cfg).items():
+        have = recorded.get(name)
+        have, want = (list(v) if isinstance(v, (list, tuple)) else v for v in (have, want))
+        if have != want:
+            raise DatasetError(f"--data {folder}: {name} is {have!r}, the grid needs {want!r}")
+    return folder.resolve(), meta
+
+
 def find_committed(key: str) -> Path | None:
     """A finished dataset under ./data/ made from exactly this configuration, if any (verified)."""
     for meta in sorted(COMMITTED_DIR.glob(f"*/{META_FILE}")):

@@ -1,0 +1,156 @@
+"""Prediction throughput: SV predictions per second of a trained net vs computing the SVs with the engine.
+
+    python bench/predict_throughput.py --device cpu --robots-dir ROBOTS --engine-pairs 100
+    python bench/predict_throughput.py --device cuda --engine-json reports/perf/engine_h100.json
+
+The net is a baseline SVNet (14-1024-512-256-1) of ``--robot`` trained by sv.train for
+``--epochs`` epochs on the first ``--datasize`` rows of ``--data`` (default: the committed
+paper dataset; the timing does not depend on the weights, the accuracy is printed so the
+net is seen to be a working predictor). Inputs are the dataset's eval pairs, tiled to the
+batch size. For every batch size B of ``--sizes`` the forward pass is timed under
+``torch.inference_mode`` over enough calls to cover at least ``--min-rows`` rows (one
+warm-up pass first), median of ``--repeats``:
+
+* ``resident``: inputs already on the device, predictions left there (one sync at the end);
+* ``from host`` (CUDA only): a numpy batch copied to the GPU and the predictions copied back, per call.
+
+The engine rate is SV/s for the same robot at the dataset's h on the same device: measured
+here (``--robots-dir``, with warp-lang; same method as bench/engine_throughput.py, on
+``--engine-pairs`` Table I pairs) or read from a JSON file written by
+bench/engine_throughput.py ``--json`` (``--engine-json``; then say where it was measured).
+The last column is predictions/s divided by that rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from sv.datasets import load  # noqa: E402
+from sv.train import TrainConfig, pick_device, train  # noqa: E402
+
+
+def sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize(device)
+
+
+def time_calls(fn, calls: int, device: str, repeats: int) -> float:
+    """Median seconds for ``calls`` calls of fn (after one untimed call)."""
+    fn()
+    sync(device)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def engine_rate(args, robot: str, h: float, device: str) -> tuple[float | None, str]:
+    """Engine SV/s for ``robot`` on ``device``: measured here or read from --engine-json."""
+    if args.engine_json:
+        rows = json.loads(Path(args.engine_json).read_text())
+        kind = "cuda" if device.startswith("cuda") else "cpu"
+        for r in rows:
+            if r["robot"] == robot and r["device"].split(":")[0] == kind and abs(r["h"] - h) < 1e-12:
+                return float(r["sv_per_s"]), f"{args.engine_json} ({r['pairs']} pairs)"
+        return None, f"no {robot}/{kind}/h={h} row in {args.engine_json}"
+    if not args.robots_dir:
+        return None, "not measured (give --robots-dir or --engine-json)"
+    from sv.robots.catalogue import resolve
+    from sv.robots.limits import TABLE_I
+    from sv.sweep import SweepConfig, SweptVolumeEngine, _wp
+    from sv.trajectories import sample_pairs
+
+    wp = _wp()
+    engine = SweptVolumeEngine(resolve(robot, robots_dir=args.robots_dir), SweepConfig(h=h, device=device))
+    pairs = sample_pairs(args.engine_pairs, TABLE_I, seed=12345, split="train")
+    engine.volumes(pairs[:4])  # compile + warm-up
+    times = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        engine.volumes(pairs)
+        if device.startswith("cuda"):
+            wp.synchronize_device(device)
+        times.append(time.perf_counter() - t0)
+    return args.engine_pairs / statistics.median(times), f"measured in this run ({args.engine_pairs} pairs)"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    ap.add_argument("--data", default="data/paper", help="dataset folder (default: the committed paper dataset)")
+    ap.add_argument("--robot", default="kuka")
+    ap.add_argument("--datasize", type=int, default=10_000, help="training rows for the net")
+    ap.add_argument("--epochs", type=int, default=5, help="training epochs for the net")
+    ap.add_argument("--sizes", default="1,10,100,1000,10000,100000,1000000", help="batch sizes B")
+    ap.add_argument("--min-rows", type=int, default=1_000_000, help="rows predicted per timing, at least")
+    ap.add_argument("--max-calls", type=int, default=2000, help="cap on calls per timing (small B)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    ap.add_argument("--robots-dir", default=None, help="CAD robots, to time the engine here (needs warp-lang)")
+    ap.add_argument("--engine-pairs", type=int, default=100)
+    ap.add_argument("--engine-json", default=None, help="engine rates from bench/engine_throughput.py --json")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    device = pick_device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    ds = load(args.data)
+    t0 = time.perf_counter()
+    res = train(TrainConfig("baseline", target=args.robot, datasize=args.datasize, epochs=args.epochs, device=device), ds)
+    train_s = time.perf_counter() - t0
+    net = res.model.eval()
+    x_eval = ds.inputs("eval", None).astype(np.float32)
+    h = float(ds.meta["config"]["h"]) if "config" in ds.meta else None
+
+    rows = []
+    for B in (int(s) for s in args.sizes.split(",")):
+        host = np.resize(x_eval, (B, x_eval.shape[1]))  # the eval pairs, tiled
+        calls = max(1, min(args.max_calls, -(-args.min_rows // B)))
+        x_dev = torch.from_numpy(host).to(device)
+        with torch.inference_mode():
+            t = time_calls(lambda: net(x_dev), calls, device, args.repeats)
+            rows.append({"B": B, "mode": "resident", "calls": calls, "seconds": t, "per_s": B * calls / t,
+                         "us_per_call": 1e6 * t / calls})
+            if device.startswith("cuda"):
+                t = time_calls(lambda: net(torch.from_numpy(host).to(device)).cpu(), calls, device, args.repeats)
+                rows.append({"B": B, "mode": "from host", "calls": calls, "seconds": t, "per_s": B * calls / t,
+                             "us_per_call": 1e6 * t / calls})
+        del x_dev
+
+    rate, source = engine_rate(args, args.robot, h, device)
+    dev = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
+    print(f"device {device} ({dev}), torch {torch.__version__}, {torch.get_num_threads()} CPU threads; "
+          f"net: baseline {args.robot}, {args.datasize} rows x {args.epochs} epochs ({train_s:.1f} s), "
+          f"eval accuracy {res.accuracy:.2f} %; median of {args.repeats}")
+    print(f"engine ({args.robot}, h = {h}, {device}): "
+          + (f"{rate:.1f} SV/s, {source}" if rate else source) + "\n")
+    print("| batch B | mode | calls timed | predictions/s | us per call | x engine |")
+    print("| ---: | --- | ---: | ---: | ---: | ---: |")
+    for r in rows:
+        r["x_engine"] = r["per_s"] / rate if rate else None
+        ratio = "-" if rate is None else f"{r['x_engine']:.3g}"
+        print(f"| {r['B']} | {r['mode']} | {r['calls']} | {r['per_s']:.4g} | {r['us_per_call']:.4g} | {ratio} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "device_name": dev, "accuracy": res.accuracy,
+                                               "train_s": train_s, "engine_sv_per_s": rate, "engine_source": source,
+                                               "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
