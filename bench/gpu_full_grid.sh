@@ -3,12 +3,13 @@
 #   bash bench/gpu_full_grid.sh benches OUT        training + prediction throughput (JSON + tables in OUT)
 #   bash bench/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
 #                                                  rerun until it exits 0 (3 = time limit reached, resume)
+#   bash bench/gpu_full_grid.sh timing OUT         start/end of every task run (CSV)
 #   bash bench/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT
 # Tracking store: ./mlflow-full.db (artifacts beside it). Needs torch with CUDA and mlflow.
 set -uo pipefail
 what=$1; out=$2
 export PYTHONUNBUFFERED=1
-uri=sqlite:///$PWD/mlflow-full.db
+uri=${SV_GRID_URI:-sqlite:///$PWD/mlflow-full.db}
 case $what in
   benches)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
@@ -26,6 +27,20 @@ case $what in
       --seeds "$seeds" --max-attempts 3 --time-limit "$limit" --quiet --tracking-uri "$uri" 2>&1 \
       | tail -n 60 | tee -a "$out/grid-$seeds.txt"
     echo "exit ${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s wall" | tee -a "$out/grid-$seeds.txt"
+    ;;
+  timing)  # start/end of every task run (what a partial grid leaves to plan the next one)
+    python - "$uri" "$out/run_times.csv" <<'PY'
+import csv, sys
+from sv.tracking import Tracker
+runs = [r for r in Tracker(sys.argv[1]).find_runs({}, status=None) if "task_key" in r.tags]
+with open(sys.argv[2], "w", newline="") as f:
+    w = csv.writer(f)
+    w.writerow(["task_key", "status", "start_ms", "end_ms", "seconds"])
+    for r in sorted(runs, key=lambda r: r.start_time or 0):
+        sec = (r.end_time - r.start_time) / 1000 if r.end_time and r.start_time else ""
+        w.writerow([r.tags["task_key"], r.status, r.start_time, r.end_time, sec])
+print(f"{len(runs)} task runs -> {sys.argv[2]}")
+PY
     ;;
   report)
     seeds=$3
