@@ -197,27 +197,30 @@ def check_uri(uri: str) -> None:
             raise ConfigError(f"tracking URI {uri}: {db if db.exists() else folder} is not writable")
 
 
-def _create_sqlite_store_atomically(uri: str) -> None:
-    """Create a new SQLite store under a temporary name and link it into place when fully migrated.
-
-    MLflow builds its schema in a few dozen migrations; a process killed in between leaves a
-    half-migrated database that every later run fails to open. Built aside, the store at ``uri``
-    is either absent or complete.
-    """
-    if not uri.startswith("sqlite:///") or uri == "sqlite:///:memory:":
-        return
-    db = Path(uri[len("sqlite:///"):]).expanduser()
+def create_sqlite_atomically(db: Path, init) -> None:
+    """Create a new SQLite database at ``db`` with ``init(url)`` under a temporary name, then link it
+    into place: a process killed mid-way, or two processes creating it at once, never leave a
+    half-built schema (MLflow and Optuna build theirs in many steps). No-op if ``db`` exists."""
+    db = Path(db).expanduser()
     if db.exists():
         return
     tmp = db.with_name(f".{db.name}.{os.getpid()}.tmp")
     try:
-        MlflowClient(tracking_uri=f"sqlite:///{tmp}").search_experiments(max_results=1)  # runs the migrations
+        init(f"sqlite:///{tmp}")
         try:
-            os.link(tmp, db)  # never replaces a store another process linked first
+            os.link(tmp, db)  # never replaces a database another process linked first
         except FileExistsError:
             pass
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _create_sqlite_store_atomically(uri: str) -> None:
+    """A new MLflow SQLite store is either absent or fully migrated (see create_sqlite_atomically)."""
+    if not uri.startswith("sqlite:///") or uri == "sqlite:///:memory:":
+        return
+    create_sqlite_atomically(Path(uri[len("sqlite:///"):]),
+                             lambda url: MlflowClient(tracking_uri=url).search_experiments(max_results=1))
 
 
 class Tracker:

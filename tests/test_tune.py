@@ -102,3 +102,23 @@ def test_transfer_study_and_cli(setup, capsys):
                  "--storage", setup["storage"], "--dataset", setup["dataset"]]) == 2
     assert main(["tune", "--kind", "baseline", "--robot", "baxter", "--datasize", "60", "--trials", "1",
                  "--storage", setup["storage"], "--dataset", setup["dataset"], "--hl", "1"]) == 2
+
+
+def test_tuners_creating_one_new_storage_at_once_all_succeed(tmp_path):
+    """Optuna builds a new SQLite schema in steps; two tuners starting together on a new file used to
+    crash one of them. The storage is now built aside and linked into place."""
+    import subprocess
+    import sys
+
+    for round_ in range(2):  # without the fix, 6 at once failed in 4 of 5 rounds on a 2-core box
+        db = tmp_path / f"tune{round_}.db"
+        code = ("import sys, time; from sv.tune import storage_for, _optuna\n"
+                "t = float(sys.argv[1]); time.sleep(max(0, t - time.time()))\n"
+                f"_optuna().create_study(study_name='s', storage=storage_for({str(db)!r}), load_if_exists=True)\n")
+        start = __import__("time").time() + 4  # import optuna first, then start together
+        procs = [subprocess.Popen([sys.executable, "-c", code, str(start)], stderr=subprocess.PIPE, text=True)
+                 for _ in range(6)]
+        errors = [p.communicate(timeout=120)[1] for p in procs]
+        assert [p.returncode for p in procs] == [0] * 6, errors
+        assert [s.study_name for s in optuna.get_all_study_summaries(f"sqlite:///{db}")] == ["s"]
+    assert not list(tmp_path.glob(".tune*.tmp"))  # no temporary file left behind
