@@ -501,51 +501,30 @@ class BatchedExecutor:
     def run(self, tasks, fn, done=None, on_done=None):
         import time
 
-        from .executor import _blocked, _deps, past, stop_pending
-        from .tasks import TRAIN_KINDS, Outcome, check_graph
+        from .executor import Ledger, torch_threads
+        from .tasks import TRAIN_KINDS, Outcome
 
         ctx = getattr(fn, "keywords", {}).get("ctx")
-        outcomes = dict(done or {})
-        check_graph(tasks, external=list(outcomes))
-        pending = list(tasks)
-        results = {}
-
-        def finish(task, out):
-            outcomes[task.key] = results[task.key] = out
-            if on_done is not None:
-                on_done(task, out)
-
-        old = torch.get_num_threads()
-        torch.set_num_threads(self.threads)
-        try:
-            while pending:
-                if past(self.deadline):
-                    stop_pending(pending, finish)
-                    break
-                ready = [t for t in pending if all(k in outcomes for k in t.needs)]
-                for t in ready:
-                    if (out := _blocked(t, outcomes)) is not None:
-                        pending.remove(t)
-                        finish(t, out)
-                ready = [t for t in ready if t in pending]
+        book = Ledger(tasks, done, on_done)
+        with torch_threads(self.threads):
+            while book.pending and not book.stop_if_past(self.deadline):
+                ready = book.runnable()
                 single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
                 if single:
                     t = single[0]
-                    pending.remove(t)
-                    finish(t, fn(t, _deps(t, outcomes)))
+                    book.pending.remove(t)
+                    book.finish(t, fn(t, book.deps(t)))
                     continue
                 groups: dict[tuple, list] = {}
                 for t in ready:
                     groups.setdefault(_task_group_key(t, ctx.device), []).append(t)
                 group = max(groups.values(), key=len)[: self.max_batch]
                 for t in group:
-                    pending.remove(t)
+                    book.pending.remove(t)
                 t0 = time.perf_counter()
-                for t, out in zip(group, self._train_group(group, outcomes, ctx)):
-                    finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
-        finally:
-            torch.set_num_threads(old)
-        return results
+                for t, out in zip(group, self._train_group(group, book.outcomes, ctx)):
+                    book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
+        return book.results
 
     @staticmethod
     def _train_group(group, outcomes, ctx):

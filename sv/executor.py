@@ -104,23 +104,66 @@ def _worker_init(threads: int, parent_pid: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _deps(task: Task, outcomes: Mapping[str, Outcome]) -> dict[str, Outcome]:
-    return {k: outcomes[k] for k in task.needs}
-
-
 GRID_STATUSES = ("finished", "done", "failed", "blocked", "busy", "stopped")
+class Ledger:
+    """The bookkeeping of one ``Executor.run``: outcomes known so far (``done`` plus this run's),
+    the tasks still pending (priority = list order), and ``finish`` to record one and tell ``on_done``."""
+
+    def __init__(self, tasks: Sequence[Task], done: Mapping[str, Outcome] | None, on_done=None):
+        self.outcomes: dict[str, Outcome] = dict(done or {})
+        check_graph(tasks, external=list(self.outcomes))
+        self.pending = list(tasks)
+        self.results: dict[str, Outcome] = {}
+        self.on_done = on_done
+
+    def finish(self, task: Task, out: Outcome) -> None:
+        self.outcomes[task.key] = self.results[task.key] = out
+        if self.on_done is not None:
+            self.on_done(task, out)
+
+    def ready(self) -> list[Task]:
+        """Pending tasks whose dependencies all have an outcome."""
+        return [t for t in self.pending if all(k in self.outcomes for k in t.needs)]
+
+    def runnable(self) -> list[Task]:
+        """Ready tasks that can run (still pending); ready ones with a dependency not ok are recorded
+        ``blocked`` and dropped. The caller removes from ``pending`` what it starts."""
+        out = []
+        for task in self.ready():
+            if (blocked := _blocked(task, self.outcomes)) is not None:
+                self.pending.remove(task)
+                self.finish(task, blocked)
+            else:
+                out.append(task)
+        return out
+
+    def deps(self, task: Task) -> dict[str, Outcome]:
+        return {k: self.outcomes[k] for k in task.needs}
+
+    def stop_if_past(self, deadline: float | None) -> bool:
+        """``--time-limit``: past ``deadline``, every pending task gets a ``stopped`` outcome (they run next time)."""
+        if deadline is None or time.monotonic() < deadline:
+            return False
+        for task in list(self.pending):
+            self.pending.remove(task)
+            self.finish(task, Outcome(task.key, "stopped", reason=STOPPED_REASON))
+        return True
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op threads set to ``n`` for the block (results must not depend on the machine's cores)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 STOPPED_REASON = "not started: the --time-limit was reached (rerun to resume)"
-
-
-def past(deadline: float | None) -> bool:
-    return deadline is not None and time.monotonic() >= deadline
-
-
-def stop_pending(pending: list, finish) -> None:
-    """Give every task not started a ``stopped`` outcome (``--time-limit``); they run on the next invocation."""
-    for task in list(pending):
-        pending.remove(task)
-        finish(task, Outcome(task.key, "stopped", reason=STOPPED_REASON))
 
 
 def _blocked(task: Task, outcomes: Mapping[str, Outcome]) -> Outcome | None:
@@ -169,50 +212,25 @@ class LocalExecutor:
         self.close(wait=exc[0] is None)
 
     def run(self, tasks, fn, done=None, on_done=None) -> dict[str, Outcome]:
-        outcomes: dict[str, Outcome] = dict(done or {})
-        check_graph(tasks, external=list(outcomes))
-        pending = list(tasks)  # priority = list order
-        results: dict[str, Outcome] = {}
-
-        def finish(task: Task, out: Outcome) -> None:
-            outcomes[task.key] = results[task.key] = out
-            if on_done is not None:
-                on_done(task, out)
-
-        def ready() -> list[Task]:
-            return [t for t in pending if all(k in outcomes for k in t.needs)]
-
+        book = Ledger(tasks, done, on_done)
         if self.workers <= 1:
-            import torch
-
-            old = torch.get_num_threads()
-            torch.set_num_threads(self.threads)
-            try:
-                while pending:
-                    if past(self.deadline):
-                        stop_pending(pending, finish)
-                        break
-                    task = ready()[0]
-                    pending.remove(task)
-                    finish(task, _blocked(task, outcomes) or fn(task, _deps(task, outcomes)))
-            finally:
-                torch.set_num_threads(old)
-            return results
+            with torch_threads(self.threads):
+                while book.pending and not book.stop_if_past(self.deadline):
+                    for task in book.runnable()[:1]:
+                        book.pending.remove(task)
+                        book.finish(task, fn(task, book.deps(task)))
+            return book.results
 
         pool = self._get_pool()
         running: dict[cf.Future, Task] = {}
         try:
-            while pending or running:
-                if past(self.deadline):
-                    stop_pending(pending, finish)
-                for task in ready():
+            while book.pending or running:
+                book.stop_if_past(self.deadline)
+                for task in book.runnable():
                     if len(running) >= self.workers:
                         break
-                    pending.remove(task)
-                    if (out := _blocked(task, outcomes)) is not None:
-                        finish(task, out)
-                        continue
-                    running[pool.submit(fn, task, _deps(task, outcomes))] = task
+                    book.pending.remove(task)
+                    running[pool.submit(fn, task, book.deps(task))] = task
                 if not running:
                     continue
                 finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
@@ -226,17 +244,17 @@ class LocalExecutor:
                         out = Outcome(task.key, "failed", reason=f"worker process died: {exc}")
                     except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable result
                         out = Outcome(task.key, "failed", reason=f"{type(exc).__name__}: {exc}"[:2000])
-                    finish(task, out)
+                    book.finish(task, out)
                 if broken:
                     for fut, task in list(running.items()):  # the pool is gone: its other tasks too
                         running.pop(fut)
-                        finish(task, Outcome(task.key, "failed", reason="worker process died"))
+                        book.finish(task, Outcome(task.key, "failed", reason="worker process died"))
                     self.close(wait=False)
                     pool = self._get_pool()
         except BaseException:
             self.kill()
             raise
-        return results
+        return book.results
 
 
 EXECUTORS = ("local", "ray", "batched")

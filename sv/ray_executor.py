@@ -27,14 +27,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 from .errors import ConfigError
-from .tasks import Outcome, Task, check_graph
-
-
-def _blocked(task: Task, outcomes: Mapping[str, Outcome]) -> Outcome | None:
-    bad = [outcomes[k] for k in task.needs if not outcomes[k].ok]
-    if not bad:
-        return None
-    return Outcome(task.key, "blocked", reason="; ".join(f"{o.key} is {o.status}" for o in bad)[:2000])
+from .executor import Ledger
+from .tasks import Outcome, Task
 
 
 def _ray():
@@ -98,31 +92,19 @@ class RayExecutor:
     def run(self, tasks: Sequence[Task], fn: Callable[[Task, Mapping[str, Outcome]], Outcome],
             done: Mapping[str, Outcome] | None = None,
             on_done: Callable[[Task, Outcome], None] | None = None) -> dict[str, Outcome]:
-        outcomes: dict[str, Outcome] = dict(done or {})
-        check_graph(tasks, external=list(outcomes))
-        pending = list(tasks)
-        results: dict[str, Outcome] = {}
-        if not pending:
-            return results
+        book = Ledger(tasks, done, on_done)
+        if not book.pending:
+            return book.results
         ray = self._init()
         limit = self.workers or 10**9
         running: dict[object, Task] = {}
-
-        def finish(task: Task, out: Outcome) -> None:
-            outcomes[task.key] = results[task.key] = out
-            if on_done is not None:
-                on_done(task, out)
-
         try:
-            while pending or running:
-                for task in [t for t in pending if all(k in outcomes for k in t.needs)]:
+            while book.pending or running:
+                for task in book.runnable():
                     if len(running) >= limit:
                         break
-                    pending.remove(task)
-                    if (out := _blocked(task, outcomes)) is not None:
-                        finish(task, out)
-                        continue
-                    running[self._submit(ray, fn, task, {k: outcomes[k] for k in task.needs})] = task
+                    book.pending.remove(task)
+                    running[self._submit(ray, fn, task, book.deps(task))] = task
                 if not running:
                     continue
                 ready, _ = ray.wait(list(running), num_returns=1)
@@ -132,7 +114,7 @@ class RayExecutor:
                         out = ray.get(ref)
                     except Exception as exc:  # noqa: BLE001 - worker died, task raised past execute()
                         out = Outcome(task.key, "failed", reason=f"ray: {type(exc).__name__}: {exc}"[:2000])
-                    finish(task, out)
+                    book.finish(task, out)
         except BaseException:
             for ref in running:
                 try:
@@ -140,7 +122,7 @@ class RayExecutor:
                 except Exception:  # noqa: BLE001
                     pass
             raise
-        return results
+        return book.results
 
 
 def _run_one(fn, task, deps):
