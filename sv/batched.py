@@ -509,6 +509,8 @@ class BatchedExecutor:
         with torch_threads(self.threads):
             while book.pending and not book.stop_if_past(self.deadline):
                 ready = book.runnable()
+                if not ready:  # every ready task was blocked (e.g. by a failed MT-Net): look again
+                    continue
                 single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
                 if single:
                     t = single[0]

@@ -190,3 +190,23 @@ def test_tiny_grid_with_batched_executor(tmp_path):
         if "/bs=1/" in key:
             continue
         assert abs(got[key] - float(want)) <= 1.0, f"{key}: {got[key]} vs one at a time {want}"
+
+
+def _never_called(task, deps, ctx):
+    raise AssertionError(f"{task.key} should not run")
+
+
+def test_batched_executor_when_every_ready_task_is_blocked():
+    """A failed dataset blocks all its training tasks at once: nothing is ready to train, which the
+    executor must take as "nothing to do", not as an empty group."""
+    import functools
+
+    from sv.batched import BatchedExecutor
+    from sv.datasets.generate import DataConfig
+    from sv.tasks import Context, Outcome, baseline_task, data_task
+
+    data = data_task(DataConfig(robots=("kuka", "wam"), n_train=50, n_eval=10), "abc")
+    tasks = [baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("kuka", "wam")]
+    fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g"))
+    out = BatchedExecutor().run(tasks, fn, done={data.key: Outcome(data.key, "failed", reason="disk full")})
+    assert {o.status for o in out.values()} == {"blocked"} and len(out) == 2
