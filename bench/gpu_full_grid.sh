@@ -4,8 +4,16 @@
 #   bash bench/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
 #                                                  rerun until it exits 0 (3 = time limit reached, resume)
 #   bash bench/gpu_full_grid.sh timing OUT         start/end of every task run (CSV)
-#   bash bench/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT
-# Tracking store: ./mlflow-full.db (artifacts beside it). Needs torch with CUDA and mlflow.
+#   bash bench/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT/full-SEEDS.tgz
+#   bash bench/gpu_full_grid.sh session DIR SEEDS  all of it as one background job: benches, then the grid
+#                                                  with 1, 2 .. SEEDS seeds, a report after each (DIR/steps
+#                                                  logs the steps, DIR/done marks the end)
+#   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
+#                                                  logs, JSONs and latest report into OUT
+# A session outlives one 10-minute device call, so the GPU never waits on a call boundary; start it
+# with setsid and watch it from back-to-back calls on the same warm machine.
+# Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
+# Needs torch with CUDA and mlflow.
 set -uo pipefail
 what=$1; out=$2
 export PYTHONUNBUFFERED=1
@@ -21,12 +29,14 @@ case $what in
       --json "$out/predict.json"
     ;;
   grid)
-    seeds=$3; limit=$4
+    seeds=$3; limit=${4:-}  # no LIMIT: run to the end
     t0=$(date +%s)
     python -m sv.cli run --grid full --data data/paper --executor batched --max-batch 48 --device cuda \
-      --seeds "$seeds" --max-attempts 3 --time-limit "$limit" --quiet --tracking-uri "$uri" 2>&1 \
+      --seeds "$seeds" --max-attempts 3 ${limit:+--time-limit "$limit"} --quiet --tracking-uri "$uri" 2>&1 \
       | tail -n 60 | tee -a "$out/grid-$seeds.txt"
-    echo "exit ${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s wall" | tee -a "$out/grid-$seeds.txt"
+    rc=${PIPESTATUS[0]}
+    echo "exit $rc after $(( $(date +%s) - t0 )) s wall" | tee -a "$out/grid-$seeds.txt"
+    exit "$rc"
     ;;
   timing)  # start/end of every task run (what a partial grid leaves to plan the next one)
     python - "$uri" "$out/run_times.csv" <<'PY'
@@ -44,7 +54,40 @@ PY
     ;;
   report)
     seeds=$3
-    python -m sv.cli report --grid full --data data/paper --seeds "$seeds" --tracking-uri "$uri" --out reports/full \
-      && tar czf "$out/full.tgz" reports/full
+    rm -rf "$out/report-$seeds"
+    python -m sv.cli report --grid full --data data/paper --seeds "$seeds" --tracking-uri "$uri" \
+      --out "$out/report-$seeds/full" && tar czf "$out/full-$seeds.tgz" -C "$out/report-$seeds" full
     ;;
+  session)
+    seeds=$3; mkdir -p "$out"; rm -f "$out/done"
+    export SV_GRID_URI=${SV_GRID_URI:-sqlite:///$out/mlflow.db}
+    step() { echo "$(date +%T) start $*" >>"$out/steps"; bash "$0" "$@"; echo "$(date +%T) end $1 rc=$?" >>"$out/steps"; }
+    step benches "$out"
+    for s in $(seq 1 "$seeds"); do
+      step grid "$out" "$s"
+      step timing "$out"
+      step report "$out" "$s"
+    done
+    touch "$out/done"
+    ;;
+  watch)
+    dir=$2; out=$3; secs=$4; t0=$(date +%s)
+    while [ ! -e "$dir/done" ] && [ $(( $(date +%s) - t0 )) -lt "$secs" ]; do sleep 5; done
+    cat "$dir/steps" 2>/dev/null
+    python - "$dir/mlflow.db" <<'PY'
+import sqlite3, sys
+try:
+    con = sqlite3.connect(f"file:{sys.argv[1]}?mode=ro", uri=True, timeout=30)
+    print("runs by status:", dict(con.execute("select status, count(*) from runs group by status").fetchall()))
+except sqlite3.Error as e:
+    print("no store yet:", e)
+PY
+    tail -n 25 "$dir/session.log" 2>/dev/null
+    latest=$(ls -t "$dir"/full-*.tgz 2>/dev/null | head -n 1)
+    [ -n "$latest" ] && cp "$latest" "$out/"
+    tar czf "$out/logs.tgz" -C "$dir" --exclude=mlflow.db --exclude=mlartifacts --exclude='report-*' \
+      --exclude='full-*.tgz' .
+    ls -la "$out"
+    ;;
+  *) echo "gpu_full_grid.sh: unknown mode '$what' (benches|grid|timing|report|session|watch)" >&2; exit 2 ;;
 esac
