@@ -364,8 +364,9 @@ def _prepare(tracker, tasks: Sequence[Task], outcomes: dict[str, Outcome], *, ma
 
 
 class _Progress:
-    def __init__(self, tasks: Sequence[Task], enabled: bool, desc: str):
+    def __init__(self, tasks: Sequence[Task], enabled: bool, desc: str, pinned_data: bool = False):
         self.n, self.total, self.failed = 0, len(tasks), 0
+        self.pinned_data = pinned_data  # a --data folder is only verified, not generated: weigh it as one unit
         self.bar = None
         if enabled and tasks:
             from tqdm import tqdm
@@ -375,8 +376,9 @@ class _Progress:
                                                            "[{elapsed}<{remaining}]")
             self._post()
 
-    @staticmethod
-    def _cost(task: Task) -> int:
+    def _cost(self, task: Task) -> int:
+        if self.pinned_data and task.kind == "data":
+            return 1
         return max(1, round(10 * task.cost()))  # integer units: the bar's sum never overshoots its total
 
     def _post(self):
@@ -507,7 +509,7 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     def run_stage(tasks, label: str) -> None:
         todo = _prepare(tracker, tasks, outcomes, max_attempts=max_attempts, reclaim=reclaim, robots_dir=robots_dir,
                         data_dir=data_dir, device=device, stale_marked=result.stale_marked, data=data)
-        bar = _Progress(todo, progress, f"{grid.name} {label}")
+        bar = _Progress(todo, progress, f"{grid.name} {label}", pinned_data=data is not None)
         try:
             outcomes.update(executor.run(todo, fn, done=outcomes, on_done=bar))
         finally:

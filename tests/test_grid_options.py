@@ -106,3 +106,14 @@ def test_buffered_metrics_all_arrive_in_epoch_order(tmp_path):
     run.end("finished")
     steps, values = tr.metric_history(run.run_id, "eval_acc_kuka")
     assert steps == list(range(1, 1206)) and values == [float(s) for s in steps]
+
+
+def test_progress_weighs_a_pinned_dataset_as_one_unit():
+    from sv.executor import _Progress
+
+    tasks = get("full").stage1(1, "0123456789")
+    data = tasks[0]
+    assert data.kind == "data"
+    generated, pinned = _Progress([], False, "x"), _Progress([], False, "x", pinned_data=True)
+    assert pinned._cost(data) == 1 < generated._cost(data)
+    assert pinned._cost(tasks[1]) == generated._cost(tasks[1])  # training tasks are weighed alike
