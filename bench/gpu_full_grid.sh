@@ -21,11 +21,11 @@ uri=${SV_GRID_URI:-sqlite:///$PWD/mlflow-full.db}
 case $what in
   benches)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-    python bench/train_throughput.py --device cuda --tasks 1,4,16,48 --n-train 100000 --n-eval 10000 \
+    timeout 150 python bench/train_throughput.py --device cuda --tasks 1,4,16,48 --n-train 100000 --n-eval 10000 \
       --epochs 1 --repeats 3 --seq-tasks 2 --json "$out/train_svnet.json"
-    python bench/train_throughput.py --device cuda --kind mt --robots 3 --sl 1 --tasks 1,4,12 --n-train 100000 \
+    timeout 150 python bench/train_throughput.py --device cuda --kind mt --robots 3 --sl 1 --tasks 1,4,12 --n-train 100000 \
       --n-eval 10000 --epochs 1 --repeats 3 --seq-tasks 2 --json "$out/train_mt.json"
-    python bench/predict_throughput.py --device cuda --engine-json reports/perf/engine_h100.json \
+    timeout 150 python bench/predict_throughput.py --device cuda --engine-json reports/perf/engine_h100.json \
       --json "$out/predict.json"
     ;;
   grid)
