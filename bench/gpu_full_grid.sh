@@ -10,8 +10,8 @@
 #                                                  logs the steps, DIR/done marks the end)
 #   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
 #                                                  logs, JSONs and latest report into OUT
-# A session outlives one 10-minute device call, so the GPU never waits on a call boundary; start it
-# with setsid and watch it from back-to-back calls on the same warm machine.
+# A session runs in the background, so it outlives a time-limited remote shell and the GPU never waits
+# between shells; start it with setsid, then check on it (and collect what it has) with watch.
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
 # Needs torch with CUDA and mlflow.
 set -uo pipefail
