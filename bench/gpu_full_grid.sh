@@ -74,10 +74,11 @@ PY
     dir=$2; out=$3; secs=$4; t0=$(date +%s)
     while [ ! -e "$dir/done" ] && [ $(( $(date +%s) - t0 )) -lt "$secs" ]; do sleep 5; done
     cat "$dir/steps" 2>/dev/null
-    python - "$dir/mlflow.db" <<'PY'
+    python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" <<'PY'
 import sqlite3, sys
+from sv.tracking import sqlite_file
 try:
-    con = sqlite3.connect(f"file:{sys.argv[1]}?mode=ro", uri=True, timeout=30)
+    con = sqlite3.connect(f"file:{sqlite_file(sys.argv[1])}?mode=ro", uri=True, timeout=30)
     print("runs by status:", dict(con.execute("select status, count(*) from runs group by status").fetchall()))
 except sqlite3.Error as e:
     print("no store yet:", e)

@@ -105,6 +105,9 @@ def _worker_init(threads: int, parent_pid: int) -> None:
 
 
 GRID_STATUSES = ("finished", "done", "failed", "blocked", "busy", "stopped")
+STOPPED_REASON = "not started: the --time-limit was reached (rerun to resume)"
+
+
 class Ledger:
     """The bookkeeping of one ``Executor.run``: outcomes known so far (``done`` plus this run's),
     the tasks still pending (priority = list order), and ``finish`` to record one and tell ``on_done``."""
@@ -121,15 +124,11 @@ class Ledger:
         if self.on_done is not None:
             self.on_done(task, out)
 
-    def ready(self) -> list[Task]:
-        """Pending tasks whose dependencies all have an outcome."""
-        return [t for t in self.pending if all(k in self.outcomes for k in t.needs)]
-
     def runnable(self) -> list[Task]:
-        """Ready tasks that can run (still pending); ready ones with a dependency not ok are recorded
-        ``blocked`` and dropped. The caller removes from ``pending`` what it starts."""
+        """Pending tasks whose dependencies all have an outcome and are ok; those with one not ok are
+        recorded ``blocked`` and dropped. The caller removes from ``pending`` what it starts."""
         out = []
-        for task in self.ready():
+        for task in [t for t in self.pending if all(k in self.outcomes for k in t.needs)]:
             if (blocked := _blocked(task, self.outcomes)) is not None:
                 self.pending.remove(task)
                 self.finish(task, blocked)
@@ -162,8 +161,6 @@ def torch_threads(n: int):
     finally:
         torch.set_num_threads(old)
 
-
-STOPPED_REASON = "not started: the --time-limit was reached (rerun to resume)"
 
 
 def _blocked(task: Task, outcomes: Mapping[str, Outcome]) -> Outcome | None:

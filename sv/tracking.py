@@ -184,8 +184,7 @@ def check_uri(uri: str) -> None:
         except (urllib.error.URLError, OSError, ValueError) as exc:
             reason = getattr(exc, "reason", exc)
             raise ConfigError(f"tracking server {uri} is unreachable ({reason}); start it or fix --tracking-uri") from None
-    elif uri.startswith("sqlite:///") and uri != "sqlite:///:memory:":
-        db = Path(uri[len("sqlite:///"):]).expanduser()
+    elif (db := sqlite_file(uri)) is not None:
         folder = db.parent if db.parent != Path("") else Path(".")
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -195,6 +194,13 @@ def check_uri(uri: str) -> None:
             raise ConfigError(f"tracking URI {uri}: {db} is a folder, not a database file")
         if not os.access(folder, os.W_OK) or (db.exists() and not os.access(db, os.W_OK)):
             raise ConfigError(f"tracking URI {uri}: {db if db.exists() else folder} is not writable")
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The database file of a local ``sqlite:///PATH`` URL (user-expanded); None for other URLs and :memory:."""
+    if not url.startswith("sqlite:///") or url == "sqlite:///:memory:":
+        return None
+    return Path(url[len("sqlite:///"):]).expanduser()
 
 
 def create_sqlite_atomically(db: Path, init) -> None:
@@ -217,10 +223,8 @@ def create_sqlite_atomically(db: Path, init) -> None:
 
 def _create_sqlite_store_atomically(uri: str) -> None:
     """A new MLflow SQLite store is either absent or fully migrated (see create_sqlite_atomically)."""
-    if not uri.startswith("sqlite:///") or uri == "sqlite:///:memory:":
-        return
-    create_sqlite_atomically(Path(uri[len("sqlite:///"):]),
-                             lambda url: MlflowClient(tracking_uri=url).search_experiments(max_results=1))
+    if (db := sqlite_file(uri)) is not None:
+        create_sqlite_atomically(db, lambda url: MlflowClient(tracking_uri=url).search_experiments(max_results=1))
 
 
 class Tracker:
@@ -247,8 +251,8 @@ class Tracker:
         if exp is not None:
             return exp.experiment_id
         location = None
-        if self.uri.startswith("sqlite:///") and self.uri != "sqlite:///:memory:":
-            location = (Path(self.uri[len("sqlite:///"):]).expanduser().resolve().parent / "mlartifacts").as_uri()
+        if (db := sqlite_file(self.uri)) is not None:
+            location = (db.resolve().parent / "mlartifacts").as_uri()
         try:
             return self.client.create_experiment(name, artifact_location=location)
         except MlflowException:  # created concurrently by another worker

@@ -84,19 +84,20 @@ def storage_for(url: str):
     optuna = _optuna()
     if "://" not in url:
         url = f"sqlite:///{Path(url).expanduser().resolve()}"
-    sqlite = url.startswith("sqlite:///") and url != "sqlite:///:memory:"
-    if sqlite:  # two tuners creating one new file at once: one builds it, the other opens it
-        from .tracking import create_sqlite_atomically
+    from .tracking import create_sqlite_atomically, sqlite_file
+
+    db = sqlite_file(url)
+    if db is not None:  # two tuners creating one new file at once: one builds it, the other opens it
 
         def init(tmp_url):
             optuna.storages.RDBStorage(tmp_url).engine.dispose()
 
         try:
-            create_sqlite_atomically(Path(url[len("sqlite:///"):]), init)
+            create_sqlite_atomically(db, init)
         except OSError as exc:
             raise ConfigError(f"--storage {url}: cannot create the database ({exc.strerror or exc})") from None
     return optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
-                                      engine_kwargs={"connect_args": {"timeout": 60}} if sqlite else {})
+                                      engine_kwargs={"connect_args": {"timeout": 60}} if db is not None else {})
 
 
 def load_study(name: str, storage):
