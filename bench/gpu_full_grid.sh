@@ -9,7 +9,8 @@
 #                                                  with 1, 2 .. SEEDS seeds, a report after each (DIR/steps
 #                                                  logs the steps, DIR/done marks the end)
 #   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
-#                                                  logs, JSONs and latest report into OUT
+#                                                  logs, JSONs, latest report and the task timings so far
+#                                                  (OUT/run_times_store.csv, read from the store) into OUT
 # A session runs in the background, so it outlives a time-limited remote shell and the GPU never waits
 # between shells; start it with setsid, then check on it (and collect what it has) with watch.
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
@@ -74,12 +75,18 @@ PY
     dir=$2; out=$3; secs=$4; t0=$(date +%s)
     while [ ! -e "$dir/done" ] && [ $(( $(date +%s) - t0 )) -lt "$secs" ]; do sleep 5; done
     cat "$dir/steps" 2>/dev/null
-    python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" <<'PY'
+    python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times_store.csv" <<'PY'
 import sqlite3, sys
 from sv.tracking import sqlite_file
 try:
     con = sqlite3.connect(f"file:{sqlite_file(sys.argv[1])}?mode=ro", uri=True, timeout=30)
     print("runs by status:", dict(con.execute("select status, count(*) from runs group by status").fetchall()))
+    # task timings straight from the store, so a grid cut off mid-way still says how fast it went
+    rows = con.execute("select t.value, r.status, r.start_time, r.end_time from runs r join tags t"
+                       " on t.run_uuid = r.run_uuid and t.key = 'task_key' order by r.start_time").fetchall()
+    with open(sys.argv[2], "w") as f:
+        f.write("task_key,status,start_ms,end_ms\n")
+        f.writelines(",".join("" if v is None else str(v) for v in row) + "\n" for row in rows)
 except sqlite3.Error as e:
     print("no store yet:", e)
 PY
