@@ -73,9 +73,9 @@ PY
     ;;
   watch)
     dir=$2; out=$3; secs=$4; t0=$(date +%s)
-    while [ ! -e "$dir/done" ] && [ $(( $(date +%s) - t0 )) -lt "$secs" ]; do sleep 5; done
-    cat "$dir/steps" 2>/dev/null
-    python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times_store.csv" <<'PY'
+    # packs every 30 s, not only at the end: a remote shell killed at its time limit still returns the last pack
+    pack() {
+      python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times_store.csv" >"$out/store.txt" <<'PY'
 import sqlite3, sys
 from sv.tracking import sqlite_file
 try:
@@ -90,11 +90,18 @@ try:
 except sqlite3.Error as e:
     print("no store yet:", e)
 PY
+      latest=$(ls -t "$dir"/full-*.tgz 2>/dev/null | head -n 1)
+      [ -n "$latest" ] && cp "$latest" "$out/"
+      tar czf "$out/logs.tgz.tmp" -C "$dir" --exclude=mlflow.db --exclude=mlartifacts --exclude='report-*' \
+        --exclude='full-*.tgz' . && mv "$out/logs.tgz.tmp" "$out/logs.tgz"
+    }
+    n=0
+    while [ ! -e "$dir/done" ] && [ $(( $(date +%s) - t0 )) -lt "$secs" ]; do
+      sleep 5; n=$((n + 1)); [ $((n % 6)) -eq 0 ] && pack
+    done
+    pack
+    cat "$dir/steps" "$out/store.txt" 2>/dev/null
     tail -n 25 "$dir/session.log" 2>/dev/null
-    latest=$(ls -t "$dir"/full-*.tgz 2>/dev/null | head -n 1)
-    [ -n "$latest" ] && cp "$latest" "$out/"
-    tar czf "$out/logs.tgz" -C "$dir" --exclude=mlflow.db --exclude=mlartifacts --exclude='report-*' \
-      --exclude='full-*.tgz' .
     ls -la "$out"
     ;;
   *) echo "gpu_full_grid.sh: unknown mode '$what' (benches|grid|timing|report|session|watch)" >&2; exit 2 ;;
