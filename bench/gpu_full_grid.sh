@@ -3,14 +3,13 @@
 #   bash bench/gpu_full_grid.sh benches OUT        training + prediction throughput (JSON + tables in OUT)
 #   bash bench/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
 #                                                  rerun until it exits 0 (3 = time limit reached, resume)
-#   bash bench/gpu_full_grid.sh timing OUT         start/end of every task run (CSV)
 #   bash bench/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT/full-SEEDS.tgz
 #   bash bench/gpu_full_grid.sh session DIR SEEDS  all of it as one background job: benches, then the grid
 #                                                  with 1, 2 .. SEEDS seeds, a report after each (DIR/steps
 #                                                  logs the steps, DIR/done marks the end)
 #   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
 #                                                  logs, JSONs, latest report and the task timings so far
-#                                                  (OUT/run_times_store.csv, read from the store) into OUT
+#                                                  (OUT/run_times.csv, read from the store) into OUT
 # A session runs in the background, so it outlives a time-limited remote shell and the GPU never waits
 # between shells; start it with setsid, then check on it (and collect what it has) with watch.
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
@@ -39,20 +38,6 @@ case $what in
     echo "exit $rc after $(( $(date +%s) - t0 )) s wall" | tee -a "$out/grid-$seeds.txt"
     exit "$rc"
     ;;
-  timing)  # start/end of every task run (what a partial grid leaves to plan the next one)
-    python - "$uri" "$out/run_times.csv" <<'PY'
-import csv, sys
-from sv.tracking import Tracker
-runs = [r for r in Tracker(sys.argv[1]).find_runs({}, status=None) if "task_key" in r.tags]
-with open(sys.argv[2], "w", newline="") as f:
-    w = csv.writer(f)
-    w.writerow(["task_key", "status", "start_ms", "end_ms", "seconds"])
-    for r in sorted(runs, key=lambda r: r.start_time or 0):
-        sec = (r.end_time - r.start_time) / 1000 if r.end_time and r.start_time else ""
-        w.writerow([r.tags["task_key"], r.status, r.start_time, r.end_time, sec])
-print(f"{len(runs)} task runs -> {sys.argv[2]}")
-PY
-    ;;
   report)
     seeds=$3
     rm -rf "$out/report-$seeds"
@@ -66,7 +51,6 @@ PY
     step benches "$out"
     for s in $(seq 1 "$seeds"); do
       step grid "$out" "$s"
-      step timing "$out"
       step report "$out" "$s"
     done
     touch "$out/done"
@@ -75,17 +59,18 @@ PY
     dir=$2; out=$3; secs=$4; t0=$(date +%s)
     # packs every 30 s, not only at the end: a remote shell killed at its time limit still returns the last pack
     pack() {
-      python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times_store.csv" >"$out/store.txt" <<'PY'
+      python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times.csv" >"$out/store.txt" <<'PY'
 import sqlite3, sys
 from sv.tracking import sqlite_file
 try:
     con = sqlite3.connect(f"file:{sqlite_file(sys.argv[1])}?mode=ro", uri=True, timeout=30)
     print("runs by status:", dict(con.execute("select status, count(*) from runs group by status").fetchall()))
     # task timings straight from the store, so a grid cut off mid-way still says how fast it went
-    rows = con.execute("select t.value, r.status, r.start_time, r.end_time from runs r join tags t"
-                       " on t.run_uuid = r.run_uuid and t.key = 'task_key' order by r.start_time").fetchall()
+    rows = con.execute("select t.value, r.status, r.start_time, r.end_time, (r.end_time - r.start_time) / 1000.0"
+                       " from runs r join tags t on t.run_uuid = r.run_uuid and t.key = 'task_key'"
+                       " order by r.start_time").fetchall()
     with open(sys.argv[2], "w") as f:
-        f.write("task_key,status,start_ms,end_ms\n")
+        f.write("task_key,status,start_ms,end_ms,seconds\n")
         f.writelines(",".join("" if v is None else str(v) for v in row) + "\n" for row in rows)
 except sqlite3.Error as e:
     print("no store yet:", e)
@@ -104,5 +89,5 @@ PY
     tail -n 25 "$dir/session.log" 2>/dev/null
     ls -la "$out"
     ;;
-  *) echo "gpu_full_grid.sh: unknown mode '$what' (benches|grid|timing|report|session|watch)" >&2; exit 2 ;;
+  *) echo "gpu_full_grid.sh: unknown mode '$what' (benches|grid|report|session|watch)" >&2; exit 2 ;;
 esac

@@ -162,7 +162,6 @@ def torch_threads(n: int):
         torch.set_num_threads(old)
 
 
-
 def _blocked(task: Task, outcomes: Mapping[str, Outcome]) -> Outcome | None:
     bad = [outcomes[k] for k in task.needs if not outcomes[k].ok]
     if not bad:
