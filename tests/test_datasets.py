@@ -54,6 +54,21 @@ def test_same_config_is_cached_and_subset_consistent(tmp_path):
     np.testing.assert_allclose(load(b).labels("train", "kuka"), load(a).labels("train", "kuka", 6))
 
 
+def test_regenerated_data_gets_the_same_hash(tmp_path):
+    # Wall time and device are provenance: recorded, but neither in the Parquet bytes nor in the hash.
+    a = _gen(tmp_path / "a")
+    b = _gen(tmp_path / "b")
+    ma, mb = (json.loads((f / "meta.json").read_text()) for f in (a, b))
+    assert ma["provenance"]["device"] == "cpu" and ma["provenance"]["generation_seconds"] >= 0
+    assert ma["content_hash"] == mb["content_hash"]
+    assert (a / "train.parquet").read_bytes() == (b / "train.parquet").read_bytes()
+    # ... while the provenance itself is free to differ, and any other change still shows.
+    from sv.datasets.store import content_hash
+
+    assert content_hash({**ma, "provenance": {"device": "cuda:0"}}) == content_hash(ma)
+    assert content_hash({**ma, "code_version": "other"}) != content_hash(ma)
+
+
 def test_resume_keeps_finished_parts(tmp_path, monkeypatch):
     import sv.datasets.generate as gen
 

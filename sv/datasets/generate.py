@@ -253,9 +253,8 @@ def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir) -> Pa
                 raise DatasetError(f"{folder}/.parts: a part changed while assembling; rerun the same command")
             labels[robot.name] = np.concatenate(parts)
         splits[split] = (pairs, labels)
-    info = dict(p.info)
-    info["device"] = next(iter(engines.values())).device if engines else "cached-parts"
-    info["generation_seconds"] = round(time.perf_counter() - t0, 3)
-    write_dataset(folder, splits, info)
+    provenance = {"device": next(iter(engines.values())).device if engines else "cached-parts",
+                  "generation_seconds": round(time.perf_counter() - t0, 3)}
+    write_dataset(folder, splits, dict(p.info), provenance)
     shutil.rmtree(folder / ".parts", ignore_errors=True)
     return folder

@@ -54,9 +54,14 @@ def _canonical(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
+# Where, on what and how fast a dataset was made: recorded in meta.json but kept out of the content hash and
+# the Parquet files, so that two generations of the same data get the same hash.
+PROVENANCE = "provenance"
+
+
 def content_hash(meta_without_hash: dict) -> str:
-    """Hash of the metadata (which includes every data file's sha256)."""
-    return hashlib.sha256(_canonical(meta_without_hash)).hexdigest()
+    """Hash of what the data is: the metadata (which includes every data file's sha256), less its provenance."""
+    return hashlib.sha256(_canonical({k: v for k, v in meta_without_hash.items() if k != PROVENANCE})).hexdigest()
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -89,11 +94,13 @@ def _frame(pairs: np.ndarray, labels: dict[str, np.ndarray]) -> pd.DataFrame:
     return pd.DataFrame(data)
 
 
-def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]], info: dict) -> dict:
+def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]], info: dict,
+                  provenance: dict | None = None) -> dict:
     """Write a complete dataset atomically-per-file; meta.json is written last.
 
     ``splits`` maps "train"/"eval" to (pairs (n, 14) radians, {robot: SV litres}).
-    ``info`` is free metadata (config, robots, code version...). Returns the metadata.
+    ``info`` is free metadata (config, robots, code version...), hashed; ``provenance`` (device, wall time)
+    is recorded in meta.json only, not hashed. Returns the metadata.
     A folder with no meta.json is, by construction, incomplete.
     """
     folder = Path(folder)
@@ -111,7 +118,11 @@ def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np
         name = f"{split}.parquet"
         atomic_write_bytes(folder / name, sink.getvalue().to_pybytes())
         files[name] = {"sha256": sha256_file(folder / name), "rows": len(df)}
+    if PROVENANCE in info:
+        raise ValueError(f"info must not hold {PROVENANCE!r}; pass it as provenance=")
     meta = {"format": FORMAT_VERSION, "robots": robots, "files": files, **info}
+    if provenance:
+        meta[PROVENANCE] = dict(provenance)
     meta["content_hash"] = content_hash(meta)
     atomic_write_bytes(folder / META_FILE, json.dumps(meta, indent=2, sort_keys=True).encode())
     return meta
