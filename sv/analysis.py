@@ -486,7 +486,7 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     if seeds < 1:
         raise ConfigError(f"--seeds must be >= 1, got {seeds}")
     fixed_configuration(np.zeros((1, 2)), fixed)  # validate early
-    tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT)
+    tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT, create=False)
     rdir = grid.robots_source(robots_dir)
     data_id = grid.data_id(rdir, data)
     found, missing = find_baselines(tracker, grid, seeds, data_id)

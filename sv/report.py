@@ -26,6 +26,7 @@ from pathlib import Path
 import pandas as pd
 
 from . import __version__
+from .errors import ConfigError
 from .tables import (RAW_FILE, SPEC_FILE, TABLE_FILES, compute_all, compute_table2, format_table, raw_frame, read_raw,
                      select_triplets, to_csv_text)
 from .tasks import Task, scan
@@ -451,7 +452,7 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     from .tracking import DEFAULT_EXPERIMENT, Tracker
     from .tune import resolve_tuned
 
-    tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT)
+    tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT, create=False)
     data_id = grid.data_id(robots_dir, data)
     tuning = resolve_tuned(grid, tuned, tune_storage, tracker, data_id, robots_dir=grid.robots_source(robots_dir),
                            data=data)
@@ -460,6 +461,10 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
         spec["tuned"] = [t.row() for _, t in sorted(tuning.items())]
     stage1 = grid.stage1(seeds, data_id, tuning)
     raw1 = collect_runs(tracker, stage1)
+    if (raw1["status"] == "missing").all():  # a wrong URI, --data or --seeds, not a report of nothing
+        raise ConfigError(f"grid {grid.name}: none of its {len(raw1)} stage-1 tasks has a run at {tracker.uri} "
+                          f"(experiment {tracker.experiment!r}); run `sv-bench run --grid {grid.name}` first, "
+                          f"or check --tracking-uri, --data and --tuned")
     selection = select_triplets(compute_table2(raw1, spec))
     raw = pd.concat([raw1, collect_runs(tracker, grid.stage2(selection, seeds, data_id))], ignore_index=True)
     folder = Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuning else ""))

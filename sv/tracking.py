@@ -172,8 +172,11 @@ class TrackedRun:
             self.end("failed", f"{exc_type.__name__}: {exc}"[:5000])
 
 
-def check_uri(uri: str) -> None:
-    """Fail fast, in one line, on a store that cannot work: MLflow itself retries for minutes."""
+def check_uri(uri: str, create: bool = True) -> None:
+    """Fail fast, in one line, on a store that cannot work: MLflow itself retries for minutes.
+
+    ``create=False`` (readers: report, analyze): a local SQLite store must already exist, so a mistyped
+    URI is an error instead of a new, empty store and an empty report."""
     if uri.startswith(("http://", "https://")):
         import urllib.error
         import urllib.request
@@ -185,6 +188,8 @@ def check_uri(uri: str) -> None:
             reason = getattr(exc, "reason", exc)
             raise ConfigError(f"tracking server {uri} is unreachable ({reason}); start it or fix --tracking-uri") from None
     elif (db := sqlite_file(uri)) is not None:
+        if not create and not db.is_file():
+            raise ConfigError(f"tracking URI {uri}: no MLflow store at {db}; run the grid first or fix --tracking-uri")
         folder = db.parent if db.parent != Path("") else Path(".")
         try:
             folder.mkdir(parents=True, exist_ok=True)
@@ -234,13 +239,17 @@ class Tracker:
     ``path/mlartifacts/<run id>`` (next to the database, not the current folder).
     """
 
-    def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT):
+    def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT, create: bool = True):
         self.uri = tracking_uri(uri)
-        check_uri(self.uri)
-        _create_sqlite_store_atomically(self.uri)
+        check_uri(self.uri, create)
+        if create:
+            _create_sqlite_store_atomically(self.uri)
         self.client = MlflowClient(tracking_uri=self.uri)
         self.experiment = experiment
         try:
+            if not create and self.client.get_experiment_by_name(experiment) is None:
+                raise ConfigError(f"tracking URI {self.uri}: no experiment {experiment!r}; run the grid first, "
+                                  f"or fix --tracking-uri/--experiment")
             self.experiment_id = self._experiment_id(experiment)
         except MlflowException as exc:
             raise ConfigError(f"tracking URI {self.uri}: cannot open experiment {experiment!r} "

@@ -137,3 +137,22 @@ def test_newest_finished_run_wins_and_cwd_is_untouched(env, tmp_path, monkeypatc
     assert tr.find_run("dup").run_id == second.run_id
     assert len(tr.find_runs({"task_key": "dup"})) == 2
     assert list(tmp_path.iterdir()) == []
+
+
+def test_readers_refuse_a_store_that_is_not_there(env, tmp_path, capsys):
+    # A mistyped --tracking-uri must not create an empty store and overwrite a report with "all missing".
+    from sv.cli import main
+
+    out = tmp_path / "rep"
+    empty = f"sqlite:///{tmp_path}/empty.db"
+    Tracker(empty)  # a store with the default experiment and no runs
+    cases = [(f"sqlite:///{tmp_path}/nope/mlflow.db", "no MLflow store at"),
+             (f"sqlite:///{env['root']}/mlflow.db", "no experiment 'sv-bench'"),  # the env store holds 'test'
+             (empty, "none of its")]
+    for uri, message in cases:
+        for cmd in (["report", "--out", str(out)], ["analyze", "--out", str(out)]):
+            rc = main([*cmd, "--grid", "tiny", "--tracking-uri", uri])
+            err = capsys.readouterr().err.strip().splitlines()
+            expected = "no finished full-data baseline" if cmd[0] == "analyze" and uri == empty else message
+            assert rc == 2 and len(err) == 1 and expected in err[0], (cmd, uri, err)
+    assert not out.exists() and not (tmp_path / "nope").exists()
