@@ -480,11 +480,11 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     import pandas as pd
     import torch
 
+    from .grids import check_seeds
     from .tracking import DEFAULT_EXPERIMENT, Tracker
 
     t_start = time.perf_counter()
-    if seeds < 1:
-        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    check_seeds(seeds)
     fixed_configuration(np.zeros((1, 2)), fixed)  # validate early
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT, create=False)
     rdir = grid.robots_source(robots_dir)

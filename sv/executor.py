@@ -256,6 +256,14 @@ class LocalExecutor:
 EXECUTORS = ("local", "ray", "batched")
 
 
+def check_workers(workers: int | None, threads: int) -> None:
+    """None workers means the default; 0 or less is a typo, not "the default" (it used to run as such)."""
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    if threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {threads}")
+
+
 def make_executor(name: str = "local", *, workers: int | None = None, threads: int = 1, device: str = "auto",
                   address: str | None = None, max_batch: int | None = None, time_limit: float | None = None):
     """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``sv.ray_executor.RayExecutor``;
@@ -265,6 +273,7 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
     rest get status ``stopped`` and run on the next invocation. The caller closes it."""
     if time_limit is not None and not time_limit > 0:
         raise ConfigError(f"--time-limit must be > 0 seconds, got {time_limit}")
+    check_workers(workers, threads)
     if max_batch is not None and max_batch < 1:
         raise ConfigError(f"--max-batch must be >= 1, got {max_batch}")
     if max_batch is not None and name != "batched":
@@ -458,15 +467,16 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     ``data``: a finished dataset folder to train on (``--data``, e.g. data/paper) instead of
     generating; it must have been made with the grid's data config (``sv.datasets.generate.pinned``).
     """
+    from .grids import check_seeds
     from .report import collect_runs
     from .tables import compute_table2, select_triplets
     from .tracking import DEFAULT_EXPERIMENT, Tracker
     from .train import pick_device
 
-    if seeds < 1:
-        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+    check_seeds(seeds)
     if max_attempts < 1:
         raise ConfigError(f"--max-attempts must be >= 1, got {max_attempts}")
+    check_workers(workers, threads)
     pick_device(device)  # a bad device fails before anything is written
     workers = workers or default_workers(device)
     own = executor is None

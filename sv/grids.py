@@ -39,6 +39,12 @@ from .tasks import Task, baseline_task, data_task, mt_task, transfer_task
 SELECTION = "best-triplets"
 
 
+def check_seeds(seeds: int) -> None:
+    """Seeds 0..seeds-1 are run; fewer than one is an argument error, checked before any store is opened."""
+    if seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {seeds}")
+
+
 @dataclass(frozen=True)
 class Grid:
     name: str
@@ -107,6 +113,7 @@ class Grid:
         ``tuned``: {(robot, datasize): hyperparameters (``lr``, ``batch_size``, ``adagrad_init``, ``study``
         attributes: ``sv.tune.TunedBaseline``)}; those baselines (every seed) use them instead of the
         paper's, as other tasks (``sv.tasks.Task.key``). None or {}: the paper's protocol, keys unchanged."""
+        check_seeds(seeds)
         data = self.data_task(data_id)
         mts, transfers, baselines = [], [], []
         for seed in range(seeds):

@@ -452,6 +452,9 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     from .tracking import DEFAULT_EXPERIMENT, Tracker
     from .tune import resolve_tuned
 
+    from .grids import check_seeds
+
+    check_seeds(seeds)
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT, create=False)
     data_id = grid.data_id(robots_dir, data)
     tuning = resolve_tuned(grid, tuned, tune_storage, tracker, data_id, robots_dir=grid.robots_source(robots_dir),

@@ -93,6 +93,19 @@ def test_time_limit_cli_exit_status_and_bad_values(tmp_path):
         assert not (tmp_path / "b.db").exists()
 
 
+def test_counts_below_one_are_refused_before_anything_is_written(tmp_path, capsys):
+    # --workers 0 used to mean "the default" and --seeds -1 gave an empty report.
+    from sv.cli import main
+
+    uri = f"sqlite:///{tmp_path}/c.db"
+    for cmd, flag, value in ((["run"], "--workers", "0"), (["run"], "--threads", "0"), (["run"], "--seeds", "0"),
+                             (["report"], "--seeds", "-1"), (["tasks"], "--seeds", "0")):  # tasks may make a store
+        rc = main([*cmd, "--grid", "tiny", flag, value, "--tracking-uri", uri])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and err == [f"sv-bench: error: {flag} must be >= 1, got {value}"], (cmd, flag, err)
+        assert cmd == ["tasks"] or not (tmp_path / "c.db").exists()
+
+
 def test_buffered_metrics_all_arrive_in_epoch_order(tmp_path):
     tr = Tracker(f"sqlite:///{tmp_path}/m.db")
     run = tr.start_run({"kind": "baseline"})
