@@ -1,0 +1,48 @@
+"""bench/grid_timeline.py: the per-group table behind the H100 grid timing in reports/performance.md."""
+
+import importlib.util
+from pathlib import Path
+
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+CSV = ROOT / "reports" / "perf" / "grid_full_h100_partial_run_times.csv"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("grid_timeline", ROOT / "bench" / "grid_timeline.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_groups_cover_every_run_once(tmp_path):
+    tl = _module()
+    rows = pd.DataFrame({"task_key": ["mt/src=kuka+wam/sl=1/n=10/ep=2/seed=0/data=x",
+                                      "mt/src=baxter+wam/sl=1/n=10/ep=2/seed=0/data=x",
+                                      "mt/src=kuka+wam/sl=2/n=10/ep=2/seed=0/data=x",
+                                      "transfer/src=kuka+wam/sl=1/hl=1/tgt=baxter/n=10/ep=2/seed=0/data=x"],
+                         "status": ["FINISHED", "FINISHED", "FINISHED", "RUNNING"],
+                         "start_ms": [0, 200, 0, 5000], "end_ms": [4000, 4100, 3000, None],
+                         "seconds": [4.0, 3.9, 3.0, None]})
+    t = tl.timeline(rows)
+    # same start and shape -> one group (robots masked); other SL -> its own group; unfinished counted
+    assert list(zip(t["start"], t["runs"], t["unfinished"])) == [(0, 2, 0), (0, 1, 0), (5, 1, 1)]
+    assert t["end"].iloc[0] == 4.1 and pd.isna(t["end"].iloc[2])
+
+
+def test_committed_h100_timeline_accounts_for_every_run(capsys):
+    tl = _module()
+    df = pd.read_csv(CSV)
+    t = tl.timeline(df)
+    assert t["runs"].sum() == len(df) and t["unfinished"].sum() == (df["status"] != "FINISHED").sum()
+    assert tl.main([str(CSV)]) == 0 and "| `mt/src=*/sl=1/n=100000/ep=100` |" in capsys.readouterr().out
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    tl = _module()
+    bad = tmp_path / "x.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert tl.main([str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing task_key" in err[0]
