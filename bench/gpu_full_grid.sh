@@ -8,8 +8,11 @@
 #                                                  with 1, 2 .. SEEDS seeds, a report after each (DIR/steps
 #                                                  logs the steps, DIR/done marks the end)
 #   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
-#                                                  logs, JSONs, latest report and the task timings so far
-#                                                  (OUT/run_times.csv, read from the store) into OUT
+#                                                  logs, JSONs, latest report, the task timings so far
+#                                                  (OUT/run_times.csv, read from the store) and a copy of the
+#                                                  store without artifacts (OUT/mlflow.db.gz) into OUT
+# Off the machine, a grid cut off mid-way still gives a (partial) report: gunzip OUT/mlflow.db.gz, then
+#   sv-bench report --grid full --data data/paper --seeds N --tracking-uri sqlite:///PATH/mlflow.db --out DIR
 # A session runs in the background, so it outlives a time-limited remote shell and the GPU never waits
 # between shells; start it with setsid, then check on it (and collect what it has) with watch.
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
@@ -59,7 +62,7 @@ case $what in
     dir=$2; out=$3; secs=$4; t0=$(date +%s)
     # packs every 30 s, not only at the end: a remote shell killed at its time limit still returns the last pack
     pack() {
-      python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times.csv" >"$out/store.txt" <<'PY'
+      python - "${SV_GRID_URI:-sqlite:///$dir/mlflow.db}" "$out/run_times.csv" "$out/mlflow.db.tmp" >"$out/store.txt" <<'PY'
 import sqlite3, sys
 from sv.tracking import sqlite_file
 try:
@@ -72,9 +75,17 @@ try:
     with open(sys.argv[2], "w") as f:
         f.write("task_key,status,start_ms,end_ms,seconds\n")
         f.writelines(",".join("" if v is None else str(v) for v in row) + "\n" for row in rows)
+    # a consistent copy of the store (runs, params, metrics; no weights) for `sv-bench report` off the machine
+    dst = sqlite3.connect(sys.argv[3])
+    con.backup(dst)
+    dst.close()
 except sqlite3.Error as e:
     print("no store yet:", e)
 PY
+      if [ -e "$out/mlflow.db.tmp" ]; then
+        gzip -1 -c "$out/mlflow.db.tmp" >"$out/mlflow.db.gz.tmp" && mv "$out/mlflow.db.gz.tmp" "$out/mlflow.db.gz"
+        rm -f "$out/mlflow.db.tmp"
+      fi
       latest=$(ls -t "$dir"/full-*.tgz 2>/dev/null | head -n 1)
       [ -n "$latest" ] && cp "$latest" "$out/"
       tar czf "$out/logs.tgz.tmp" -C "$dir" --exclude=mlflow.db --exclude=mlartifacts --exclude='report-*' \
