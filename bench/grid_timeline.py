@@ -13,6 +13,7 @@ time; then the finished/unfinished counts per kind. Unfinished runs have no end.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -23,10 +24,7 @@ COLUMNS = ("task_key", "status", "start_ms", "end_ms", "seconds")
 
 def shape(key: str) -> str:
     """The task key less what varies inside one batched group (robots, targets, seed, dataset)."""
-    s = key.split("/seed=")[0]
-    for field in ("src", "tgt", "robots"):
-        s = pd.Series([s]).str.replace(rf"{field}=[a-z0-9_+]+", f"{field}=*", regex=True)[0]
-    return s
+    return re.sub(r"\b(src|tgt|robots)=[a-z0-9_+]+", r"\1=*", key.split("/seed=")[0])
 
 
 def timeline(df: pd.DataFrame) -> pd.DataFrame:
