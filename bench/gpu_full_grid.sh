@@ -4,9 +4,10 @@
 #   bash bench/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
 #                                                  rerun until it exits 0 (3 = time limit reached, resume)
 #   bash bench/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT/full-SEEDS.tgz
-#   bash bench/gpu_full_grid.sh session DIR SEEDS  all of it as one background job: benches, then the grid
-#                                                  with 1, 2 .. SEEDS seeds, a report after each (DIR/steps
-#                                                  logs the steps, DIR/done marks the end)
+#   bash bench/gpu_full_grid.sh session DIR SEEDS [nobench]  all of it as one background job: benches (not
+#                                                  with nobench), then the grid with 1, 2 .. SEEDS seeds, a
+#                                                  report after each (DIR/steps logs the steps, DIR/done
+#                                                  marks the end)
 #   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
 #                                                  logs, JSONs, latest report, the task timings so far
 #                                                  (OUT/run_times.csv, read from the store) and a copy of the
@@ -51,7 +52,7 @@ case $what in
     seeds=$3; mkdir -p "$out"; rm -f "$out/done"
     export SV_GRID_URI=${SV_GRID_URI:-sqlite:///$out/mlflow.db}
     step() { echo "$(date +%T) start $*" >>"$out/steps"; bash "$0" "$@"; echo "$(date +%T) end $1 rc=$?" >>"$out/steps"; }
-    step benches "$out"
+    [ "${4:-}" = nobench ] || step benches "$out"
     for s in $(seq 1 "$seeds"); do
       step grid "$out" "$s"
       step report "$out" "$s"
