@@ -390,11 +390,12 @@ def load_baseline_net(tracker, run_id: str):
     return net
 
 
-def find_baselines(tracker, grid, seeds: int, data_id: str) -> tuple[dict[int, dict[str, object]], list[str]]:
-    """{seed: {robot: RunRecord}} of the full-data baselines; and notes on the missing ones."""
+def find_baselines(tracker, grid, seeds: int, data_id: str, tuned=None) -> tuple[dict[int, dict[str, object]], list[str]]:
+    """{seed: {robot: RunRecord}} of the full-data baselines (``tuned``: those of a ``--tuned`` grid, see
+    ``sv.grids.Grid.stage1``); and notes on the missing ones."""
     found: dict[int, dict[str, object]] = {}
     missing = []
-    for task in grid.stage1(seeds, data_id):
+    for task in grid.stage1(seeds, data_id, tuned):
         if task.kind != "baseline" or task.datasize != grid.full_size:
             continue
         run = tracker.find_run(task.key)
@@ -473,15 +474,18 @@ def _csv(df) -> str:
 
 def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | None = None, robots_dir=None,
                  out=None, increments: int = DEFAULT_INCREMENTS, fixed: str = "zero", sequence: str = "consecutive",
-                 device: str | None = "cpu", log: bool = True, data=None) -> Path:
+                 device: str | None = "cpu", log: bool = True, data=None, tuned=(), tune_storage: str | None = None) -> Path:
     """Analyse the full-data baselines of ``grid`` and write the analysis folder (see the module doc).
 
-    ``data``: the dataset folder the grid was run with ``--data`` (the true-SV sequences still need the robots)."""
+    ``data``: the dataset folder the grid was run with ``--data`` (the true-SV sequences still need the robots).
+    ``tuned``/``tune_storage``: the grid was run with ``--tuned``; a tuned full-data baseline is analysed in
+    place of the paper-protocol one (default folder reports/<grid>-tuned/analysis)."""
     import pandas as pd
     import torch
 
     from .grids import check_seeds
     from .tracking import DEFAULT_EXPERIMENT, Tracker
+    from .tune import resolve_tuned, tuned_tag
 
     t_start = time.perf_counter()
     check_seeds(seeds)
@@ -489,7 +493,8 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT, create=False)
     rdir = grid.robots_source(robots_dir)
     data_id = grid.data_id(rdir, data)
-    found, missing = find_baselines(tracker, grid, seeds, data_id)
+    tuning = resolve_tuned(grid, tuned, tune_storage, tracker, data_id, robots_dir=rdir, data=data)
+    found, missing = find_baselines(tracker, grid, seeds, data_id, tuning)
     if not found:
         raise ConfigError(f"grid {grid.name}: no finished full-data baseline run at {tracker.uri} "
                           f"(run `sv-bench run --grid {grid.name}` first)")
@@ -498,7 +503,7 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     robots = robot_order([r for r in grid.robots if all(r in found[s] for s in seeds_used)])
     if len(robots) < 2:
         raise ConfigError(f"grid {grid.name}: fewer than two robots have a full-data baseline in every seed")
-    folder = Path(out) if out else Path("reports") / grid.name / "analysis"
+    folder = Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuning else "")) / "analysis"
     folder.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -615,12 +620,12 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
         # ---- README and MLflow
         params = {"kind": "analysis", "grid": grid.name, "seeds": seeds, "increments": increments, "fixed": fixed,
                   "sequence": sequence, "h": repr(info["h"]), "dataset_hash": info.get("dataset_hash", ""),
-                  "robots": ",".join(robots), "device": device or "auto"}
+                  "robots": ",".join(robots), "device": device or "auto", "tuned": tuned_tag(tuning)}
         run = tracker.start_run(params, tags={"kind": "analysis", "grid": grid.name, "sv_grid": grid.name},
                                 run_name=f"analysis-{grid.name}") if log else None
         readme = _markdown(grid, seeds, seeds_used, tracker, run.run_id if run else None, robots, found, missing, info,
                            fixed, sequence, increments, len(pairs), median_ks, t5, prox, top, total, claims, figs,
-                           timings, sv_notes)
+                           timings, sv_notes, (tuned, tune_storage) if tuning else None)
         (folder / "README.md").write_text(readme + "\n")
         if run is not None:
             with run:
@@ -636,11 +641,22 @@ def run_analysis(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     return folder
 
 
+def _tuned_note(run) -> str:
+    study = run.tags.get("sv_tuned_study")
+    if not study:
+        return ""
+    p = run.params
+    return f" (tuned by study `{study}`: lr {p.get('lr')}, batch {p.get('batch_size')}, init {p.get('adagrad_init')})"
+
+
 def _markdown(grid, seeds, seeds_used, tracker, run_id, robots, found, missing, info, fixed, sequence, increments,
-              n_pairs, median_ks, t5, prox, top, total, claims, figs, timings, sv_notes) -> str:
+              n_pairs, median_ks, t5, prox, top, total, claims, figs, timings, sv_notes, tuned_options=None) -> str:
     approx = [r for r in info.get("approximate", []) if r in robots]
-    lines = [f"# Network analysis (paper Sec. V-D): grid `{grid.name}`", "",
-             f"Written by `sv-bench analyze --grid {grid.name} --seeds {seeds} --increments {increments}` "
+    tuned_cli = "" if tuned_options is None else (
+        "".join(f" --tuned {s}" for s in tuned_options[0]) + f" --tune-storage {tuned_options[1]}")
+    lines = [f"# Network analysis (paper Sec. V-D): grid `{grid.name}`"
+             + (" with tuned baselines" if tuned_options is not None else ""), "",
+             f"Written by `sv-bench analyze --grid {grid.name} --seeds {seeds} --increments {increments}{tuned_cli}` "
              f"(sv-bench {__version__}, `sv/analysis.py`) from the MLflow runs at `{tracker.uri}` (experiment "
              f"`{tracker.experiment}`)" + (f"; logged as MLflow run `{run_id}` (tags kind=analysis, grid={grid.name})"
                                           if run_id else "") + ". Every number is computed; nothing is hand-written.", ""]
@@ -664,7 +680,8 @@ def _markdown(grid, seeds, seeds_used, tracker, run_id, robots, found, missing, 
     lines += ["## Setup", "", _md_table(["item", "value"], [
         ["baselines", f"full data (n = {grid.full_size}), seeds {', '.join(map(str, seeds_used))}; robots "
                       f"{', '.join(robots)}; runs: " + "; ".join(
-                          f"{r} `{found[seeds_used[0]][r].run_id[:8]}`" for r in robots) + f" (seed {seeds_used[0]})"],
+                          f"{r} `{found[seeds_used[0]][r].run_id[:8]}`" + _tuned_note(found[seeds_used[0]][r])
+                          for r in robots) + f" (seed {seeds_used[0]})"],
         ["dataset", f"`{info['data_key']}`; h = {info['h']} m; ranges and h from {info['source']}"],
         ["sweeps (Eq. 5)", f"each joint over its sampling range ({ranges_deg} deg) in {increments} increments; "
                            f"other joints at {fixed_text}"],

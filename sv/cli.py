@@ -314,13 +314,15 @@ def _cmd_compare_tuned(args) -> int:
 def _add_analyze(sub) -> None:
     p = sub.add_parser("analyze", help="network analysis of the full-data baselines (paper Sec. V-D: Table V, Figs. 5, 6)")
     _grid_common(p)
-    p.add_argument("--out", default=None, help="analysis folder (default reports/<grid>/analysis)")
+    p.add_argument("--out", default=None, help="analysis folder (default reports/<grid>/analysis; with --tuned "
+                                               "reports/<grid>-tuned/analysis)")
     p.add_argument("--increments", type=int, default=200, help="increments per joint sweep (default 200, the paper)")
     p.add_argument("--fixed", choices=["zero", "midpoint"], default="zero",
                    help="where the other joints stay during a sweep: 0 clipped into the range (default) or the midpoint")
     p.add_argument("--sequence", choices=["consecutive", "from-start"], default="consecutive",
                    help="SV sequence: SV(q_n, q_n+1) of each motion step (default) or SV(q_0, q_n)")
     p.add_argument("--device", default="cpu", help="engine device for the true SVs: cpu (default), cuda, auto")
+    _tuned_args(p)
     p.set_defaults(func=_cmd_analyze)
 
 
@@ -331,7 +333,7 @@ def _cmd_analyze(args) -> int:
     folder = run_analysis(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri, experiment=args.experiment,
                           robots_dir=args.robots_dir, out=args.out, increments=args.increments, fixed=args.fixed,
                           sequence=args.sequence, device=None if args.device == "auto" else args.device,
-                          data=args.data)
+                          data=args.data, tuned=args.tuned, tune_storage=args.tune_storage)
     print(folder / "README.md")
     return 0
 

@@ -67,3 +67,18 @@ def write_urdf(path: Path, links: list[dict]) -> Path:
     parts.append("</robot>")
     path.write_text("\n".join(parts))
     return path
+
+
+def fake_study(storage: str, name: str, **changes) -> None:
+    """A study as `sv-bench tune` records it (sv_config, one complete trial), with some fields changed."""
+    import optuna
+
+    study = optuna.create_study(study_name=name, storage=storage, direction="maximize")
+    cfg = {"kind": "baseline", "robot": "kuka", "datasize": 10, "epochs": 8, "seed": 0, "dataset_hash": "",
+           "source": "", "hl": None, "batch_choices": [1, 2, 4]}
+    study.set_user_attr("sv_config", {**cfg, **changes})
+    dist = {"lr": optuna.distributions.FloatDistribution(1e-3, 1, log=True),
+            "batch_size": optuna.distributions.CategoricalDistribution([1, 2, 4]),
+            "adagrad_init": optuna.distributions.FloatDistribution(1e-3, 1, log=True)}
+    study.add_trial(optuna.trial.create_trial(params={"lr": 0.05, "batch_size": 2, "adagrad_init": 0.2},
+                                              distributions=dist, value=50.0))

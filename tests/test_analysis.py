@@ -141,8 +141,8 @@ def test_claims_follow_the_numbers():
 
 
 # ---------------------------------------------------------------- end to end (fake runs, real engine)
-def _log_baseline(tracker, key, net):
-    run = tracker.start_run({"kind": "baseline", "normaliser_litres": "50.0"}, tags={"task_key": key})
+def _log_baseline(tracker, key, net, tags=None):
+    run = tracker.start_run({"kind": "baseline", "normaliser_litres": "50.0"}, tags={"task_key": key, **(tags or {})})
     with run:
         run.log_state_dict(net.state_dict())
     return run.run_id
@@ -165,7 +165,8 @@ def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
     (meta_dir / "meta.json").write_text(json.dumps({
         "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
         "sampling_ranges_rad": ranges.tolist(), "approximate_robots": list(grid.robots), "content_hash": "abc"}))
-    data = tracker.start_run({"kind": "data"}, tags={"task_key": tasks[0].key, "dataset_path": str(meta_dir)})
+    data = tracker.start_run({"kind": "data"}, tags={"task_key": tasks[0].key, "dataset_path": str(meta_dir),
+                                                     "dataset_hash": "abc"})
     data.end()
     nets = {}
     for seed, robot in ((0, "kuka"), (0, "sawyer"), (1, "wam")):  # kuka and sawyer: identical nets
@@ -198,6 +199,8 @@ def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
     assert len(seq) == 21 and (seq[["sv_kuka", "sv_sawyer", "sv_wam"]] > 0).all().all()
     readme = (out / "README.md").read_text()
     assert "built-in approximations" in readme and "Table V" in readme and "W12 is the most robot-specific" in readme
+    assert f"kuka `{ids['kuka'][:8]}`;" in readme and "tuned" not in readme
+
     claims = pd.read_csv(out / "claims.csv")
     assert claims.iloc[0]["verdict"] == "holds"  # W12 was made robot-specific
     runs = tracker.find_runs({"kind": "analysis", "grid": "tiny"})
@@ -205,3 +208,25 @@ def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
     arts = {a.path for a in tracker.client.list_artifacts(runs[0].run_id)}
     assert {"README.md", "table5.csv", "fig5_weight_densities.png"} <= arts
     assert set(HIDDEN_LAYERS) == {"W01", "W12", "W23"}
+
+    # --tuned: a study of the full-data kuka baseline; the grid's tuned task (another key) is analysed instead.
+    from sv.tune import resolve_tuned
+    from tests.conftest import fake_study
+
+    storage = f"sqlite:///{tmp_path}/tune.db"
+    fake_study(storage, "kuka-full", datasize=grid.full_size, epochs=grid.epochs, dataset_hash="abc")
+    tuning = resolve_tuned(grid, ["kuka-full"], storage, tracker, data_id)
+    tuned_key = next(t.key for t in grid.stage1(1, data_id, tuning)
+                     if t.kind == "baseline" and t.target == "kuka" and t.datasize == grid.full_size)
+    cli = ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "3", "--tuned", "kuka-full",
+           "--tune-storage", storage, "--out", str(tmp_path / "tuned")]
+    assert main(cli) == 0  # not trained yet: listed as missing, and the untuned kuka net is not used in its place
+    readme = (tmp_path / "tuned" / "README.md").read_text()
+    assert f"`{tuned_key}`" in readme.split("Missing full-data baselines", 1)[1] and ids["kuka"][:8] not in readme
+    tuned_id = _log_baseline(tracker, tuned_key, nets["wam"], {"sv_tuned_study": "kuka-full"})
+    assert main(cli) == 0
+    readme = (tmp_path / "tuned" / "README.md").read_text()
+    assert f"kuka `{tuned_id[:8]}` (tuned by study `kuka-full`" in readme and "--tuned kuka-full" in readme
+    w12 = pd.read_csv(tmp_path / "tuned" / "table5.csv")
+    pair = w12[(w12["layer"] == "W12") & (w12["robot_a"] == "kuka") & (w12["robot_b"] == "wam")]
+    assert np.allclose(pair["p_value"], 1.0)  # the tuned kuka net is the wam net here

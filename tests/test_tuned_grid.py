@@ -3,7 +3,6 @@
 import json
 from pathlib import Path
 
-import optuna
 import pandas as pd
 import pytest
 
@@ -15,6 +14,7 @@ from sv.tables import recompute
 from sv.tasks import Task
 from sv.tracking import Tracker
 from sv.tune import best_params, compare_grid, tune
+from tests.conftest import fake_study
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "reports" / "tuned_vs_untuned" / "grid"
@@ -105,18 +105,6 @@ def test_tuned_grid_trains_tuned_baselines_as_new_tasks(store, tmp_path, monkeyp
     assert (occ_cmp["same_transfer_run"] == "1").all()
 
 
-def _fake_study(storage: str, name: str, **changes) -> None:
-    """A study as `sv-bench tune` records it (sv_config, one complete trial), with some fields changed."""
-    study = optuna.create_study(study_name=name, storage=storage, direction="maximize")
-    cfg = {"kind": "baseline", "robot": "kuka", "datasize": 10, "epochs": 8, "seed": 0, "dataset_hash": "",
-           "source": "", "hl": None, "batch_choices": [1, 2, 4]}
-    study.set_user_attr("sv_config", {**cfg, **changes})
-    dist = {"lr": optuna.distributions.FloatDistribution(1e-3, 1, log=True),
-            "batch_size": optuna.distributions.CategoricalDistribution([1, 2, 4]),
-            "adagrad_init": optuna.distributions.FloatDistribution(1e-3, 1, log=True)}
-    study.add_trial(optuna.trial.create_trial(params={"lr": 0.05, "batch_size": 2, "adagrad_init": 0.2},
-                                              distributions=dist, value=50.0))
-
 
 def _n_runs(uri: str) -> int:
     return sum(len(Tracker(uri, exp).find_runs(status=None)) for exp in ("sv-bench",))
@@ -128,7 +116,7 @@ def _n_runs(uri: str) -> int:
 def test_mismatched_study_is_refused_in_one_line(store, tmp_path, capsys, field, value):
     storage = f"sqlite:///{tmp_path}/bad.db"
     name = f"bad-{field}"
-    _fake_study(storage, name, **{"dataset_hash": store["dataset_hash"], field: value})
+    fake_study(storage, name, **{"dataset_hash": store["dataset_hash"], field: value})
     before = _n_runs(store["uri"])
     for cmd in (["run", "--quiet"], ["tasks"], ["report", "--out", str(tmp_path / "rep")]):
         rc = main([*cmd, "--grid", "tiny", "--tuned", name, "--tune-storage", storage, "--tracking-uri", store["uri"]])
@@ -138,7 +126,7 @@ def test_mismatched_study_is_refused_in_one_line(store, tmp_path, capsys, field,
     assert _n_runs(store["uri"]) == before and not (tmp_path / "rep").exists()
     # The same study with the grid's config is accepted (the check is on the field, not the study).
     good = f"good-{field}"
-    _fake_study(storage, good, dataset_hash=store["dataset_hash"])
+    fake_study(storage, good, dataset_hash=store["dataset_hash"])
     assert main(["tasks", "--grid", "tiny", "--tuned", good, "--tune-storage", storage,
                  "--tracking-uri", store["uri"]]) == 0
     assert "/lr=0.05/ai=0.2/" in capsys.readouterr().out
