@@ -11,8 +11,9 @@
 #   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
 #                                                  logs, JSONs, latest report, the task timings so far
 #                                                  (OUT/run_times.csv, read from the store) and a copy of the
-#                                                  store without artifacts (OUT/mlflow.db.gz) into OUT
-# Off the machine, a grid cut off mid-way still gives a (partial) report: gunzip OUT/mlflow.db.gz, then
+#                                                  store without artifacts (OUT/mlflow.db.gz.00, .01 ..) into OUT
+# Off the machine, a grid cut off mid-way still gives a (partial) report: cat OUT/mlflow.db.gz.* | gunzip >
+# PATH/mlflow.db, then
 #   sv-bench report --grid full --data data/paper --seeds N --tracking-uri sqlite:///PATH/mlflow.db --out DIR
 # A session runs in the background, so it outlives a time-limited remote shell and the GPU never waits
 # between shells; start it with setsid, then check on it (and collect what it has) with watch.
@@ -84,8 +85,10 @@ except sqlite3.Error as e:
     print("no store yet:", e)
 PY
       if [ -e "$out/mlflow.db.tmp" ]; then
-        gzip -1 -c "$out/mlflow.db.tmp" >"$out/mlflow.db.gz.tmp" && mv "$out/mlflow.db.gz.tmp" "$out/mlflow.db.gz"
-        rm -f "$out/mlflow.db.tmp"
+        # gzipped, in parts of 15 MiB (a returned file may hold 16): cat mlflow.db.gz.* | gunzip > mlflow.db
+        gzip -1 -c "$out/mlflow.db.tmp" >"$out/db.gz.tmp" && rm -f "$out"/mlflow.db.gz.* \
+          && split -b 15m -d "$out/db.gz.tmp" "$out/mlflow.db.gz."
+        rm -f "$out/mlflow.db.tmp" "$out/db.gz.tmp"
       fi
       latest=$(ls -t "$dir"/full-*.tgz 2>/dev/null | head -n 1)
       [ -n "$latest" ] && cp "$latest" "$out/"
