@@ -652,11 +652,12 @@ def _tuned_note(run) -> str:
 def _markdown(grid, seeds, seeds_used, tracker, run_id, robots, found, missing, info, fixed, sequence, increments,
               n_pairs, median_ks, t5, prox, top, total, claims, figs, timings, sv_notes, tuned_options=None) -> str:
     approx = [r for r in info.get("approximate", []) if r in robots]
-    tuned_cli = "" if tuned_options is None else (
-        "".join(f" --tuned {s}" for s in tuned_options[0]) + f" --tune-storage {tuned_options[1]}")
+    from .tune import tuned_cli
+
+    tuned_args = "" if tuned_options is None else tuned_cli(*tuned_options)
     lines = [f"# Network analysis (paper Sec. V-D): grid `{grid.name}`"
              + (" with tuned baselines" if tuned_options is not None else ""), "",
-             f"Written by `sv-bench analyze --grid {grid.name} --seeds {seeds} --increments {increments}{tuned_cli}` "
+             f"Written by `sv-bench analyze --grid {grid.name} --seeds {seeds} --increments {increments}{tuned_args}` "
              f"(sv-bench {__version__}, `sv/analysis.py`) from the MLflow runs at `{tracker.uri}` (experiment "
              f"`{tracker.experiment}`)" + (f"; logged as MLflow run `{run_id}` (tags kind=analysis, grid={grid.name})"
                                           if run_id else "") + ". Every number is computed; nothing is hand-written.", ""]

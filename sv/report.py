@@ -359,10 +359,11 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
     t2, t3, t4, claims, sel = (tables[k] for k in ("table2", "table3", "table4", "claims", "selection"))
     counts = raw["status"].value_counts().to_dict()
     approx = [r for r in (data_row.get("approximate_robots", "") or "").split(",") if r and r != "none"]
-    tuned_cli = "".join(f" --tuned {s}" for s in tuned_options[0]) + (
-        f" --tune-storage {tuned_options[1]}" if tuned_rows is not None else "")
+    from .tune import tuned_cli
+
+    tuned_args = tuned_cli(tuned_options[0], tuned_options[1] if tuned_rows is not None else None)
     lines = [f"# sv-bench report: grid `{grid.name}`" + (" with tuned baselines" if tuned_rows is not None else ""), "",
-             f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}{tuned_cli}` (sv-bench {__version__}) from the "
+             f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}{tuned_args}` (sv-bench {__version__}) from the "
              f"MLflow runs at `{tracker_uri}` (experiment `{experiment}`). Every number below is computed by "
              f"`sv/tables.py` from [`{RAW_FILE}`]({RAW_FILE}) and [`{SPEC_FILE}`]({SPEC_FILE}); "
              "`sv.tables.recompute(<this folder>)` rebuilds the table CSVs exactly.", ""]
@@ -449,10 +450,9 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     ``tuned``/``tune_storage``: the grid was run with ``--tuned`` (its tuned baselines are other
     tasks); the report (default folder reports/<grid>-tuned) lists them in README.md,
     ``tuned_baselines.csv`` and spec.json (``tuned``)."""
+    from .grids import check_seeds
     from .tracking import DEFAULT_EXPERIMENT, Tracker
     from .tune import resolve_tuned
-
-    from .grids import check_seeds
 
     check_seeds(seeds)
     tracker = Tracker(tracking_uri, experiment or DEFAULT_EXPERIMENT, create=False)

@@ -247,18 +247,18 @@ class Tracker:
         self.client = MlflowClient(tracking_uri=self.uri)
         self.experiment = experiment
         try:
-            if not create and self.client.get_experiment_by_name(experiment) is None:
-                raise ConfigError(f"tracking URI {self.uri}: no experiment {experiment!r}; run the grid first, "
-                                  f"or fix --tracking-uri/--experiment")
-            self.experiment_id = self._experiment_id(experiment)
+            self.experiment_id = self._experiment_id(experiment, create)
         except MlflowException as exc:
             raise ConfigError(f"tracking URI {self.uri}: cannot open experiment {experiment!r} "
                               f"({str(exc).splitlines()[0][:200]})") from None
 
-    def _experiment_id(self, name: str) -> str:
+    def _experiment_id(self, name: str, create: bool = True) -> str:
         exp = self.client.get_experiment_by_name(name)
         if exp is not None:
             return exp.experiment_id
+        if not create:
+            raise ConfigError(f"tracking URI {self.uri}: no experiment {name!r}; run the grid first, "
+                              f"or fix --tracking-uri/--experiment")
         location = None
         if (db := sqlite_file(self.uri)) is not None:
             location = (db.resolve().parent / "mlartifacts").as_uri()

@@ -579,6 +579,11 @@ def resolve_tuned(grid, studies, storage, tracker=None, data_id: str | None = No
     return tuned_baselines(grid, studies, storage, dataset_hash=dataset_hash)
 
 
+def tuned_cli(studies, storage: str | None) -> str:
+    """The ``--tuned``/``--tune-storage`` part of a command line, as reports print it ("" untuned)."""
+    return "".join(f" --tuned {s}" for s in studies) + (f" --tune-storage {storage}" if storage else "")
+
+
 def tuned_tag(tuned) -> str:
     """One-line summary of a grid's tuned baselines (a parent run tag)."""
     return ";".join(f"{t.robot}:n{t.datasize}={t.study}" for _, t in sorted(tuned.items())) or "none"

@@ -103,6 +103,8 @@ def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np
     is recorded in meta.json only, not hashed. Returns the metadata.
     A folder with no meta.json is, by construction, incomplete.
     """
+    if PROVENANCE in info:  # checked before anything is written
+        raise ValueError(f"info must not hold {PROVENANCE!r}; pass it as provenance=")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / META_FILE).unlink(missing_ok=True)  # an old meta must never bless new files
@@ -118,8 +120,6 @@ def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np
         name = f"{split}.parquet"
         atomic_write_bytes(folder / name, sink.getvalue().to_pybytes())
         files[name] = {"sha256": sha256_file(folder / name), "rows": len(df)}
-    if PROVENANCE in info:
-        raise ValueError(f"info must not hold {PROVENANCE!r}; pass it as provenance=")
     meta = {"format": FORMAT_VERSION, "robots": robots, "files": files, **info}
     if provenance:
         meta[PROVENANCE] = dict(provenance)
