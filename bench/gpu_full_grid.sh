@@ -17,6 +17,7 @@
 #   sv-bench report --grid full --data data/paper --seeds N --tracking-uri sqlite:///PATH/mlflow.db --out DIR
 # A session runs in the background, so it outlives a time-limited remote shell and the GPU never waits
 # between shells; start it with setsid, then check on it (and collect what it has) with watch.
+# SV_GRID_WORKERS=K: K groups trained at once (sv-bench run --workers K; default 1).
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
 # Needs torch with CUDA and mlflow.
 set -uo pipefail
@@ -35,11 +36,18 @@ case $what in
     ;;
   grid)
     seeds=$3; limit=${4:-}  # no LIMIT: run to the end
+    workers=${SV_GRID_WORKERS:-1}  # groups trained at once, each in its own process
     t0=$(date +%s)
-    python -m sv.cli run --grid full --data data/paper --executor batched --max-batch 48 --device cuda \
-      --seeds "$seeds" --max-attempts 3 ${limit:+--time-limit "$limit"} --quiet --tracking-uri "$uri" 2>&1 \
-      | tail -n 60 | tee -a "$out/grid-$seeds.txt"
-    rc=${PIPESTATUS[0]}
+    grid() {
+      echo "$(date +%T) grid: $seeds seed(s), $1 worker(s)" | tee -a "$out/grid-$seeds.txt"
+      python -m sv.cli run --grid full --data data/paper --executor batched --max-batch 48 --device cuda \
+        --workers "$1" --seeds "$seeds" --max-attempts 3 ${limit:+--time-limit "$limit"} --quiet \
+        --tracking-uri "$uri" 2>&1 | tail -n 60 | tee -a "$out/grid-$seeds.txt"
+      return "${PIPESTATUS[0]}"
+    }
+    grid "$workers"; rc=$?
+    # failed tasks with several workers: retried (resumed) in one process, the path measured before
+    if [ "$rc" -eq 1 ] && [ "$workers" -gt 1 ]; then grid 1; rc=$?; fi
     echo "exit $rc after $(( $(date +%s) - t0 )) s wall" | tee -a "$out/grid-$seeds.txt"
     exit "$rc"
     ;;

@@ -482,15 +482,25 @@ class BatchedExecutor:
     Largest groups first; MT-Nets become ready before their transfers as usual. An
     exception in a group fails that group's tasks (their runs end FAILED) and the grid
     goes on. ``Outcome.seconds`` of a batched task is its group's wall time.
+
+    ``workers`` > 1 trains up to that many groups at once, each in a spawn worker
+    process (``sv.executor.LocalExecutor``'s pool): a group of a few tasks leaves a GPU
+    waiting on Python between kernel launches, which another process's group fills.
+    Which tasks share a group then depends on which groups end first; a task's numbers
+    depend on its group only within float tolerance (see tests/test_batched.py).
     """
 
-    def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None):
+    def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None, workers: int = 1):
+        from .executor import LocalExecutor
+
         self.max_batch = max_batch
         self.threads = threads
         self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
+        self.workers = workers
+        self._procs = LocalExecutor(workers=workers, threads=threads)  # its spawn pool, for workers > 1
 
     def close(self, wait: bool = True) -> None:
-        pass
+        self._procs.close(wait=wait)
 
     def __enter__(self):
         return self
@@ -498,7 +508,15 @@ class BatchedExecutor:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def _next_group(self, ready, device) -> list:
+        """The largest group of same-key ready tasks (at most max_batch of them)."""
+        groups: dict[tuple, list] = {}
+        for t in ready:
+            groups.setdefault(_task_group_key(t, device), []).append(t)
+        return max(groups.values(), key=len)[: self.max_batch]
+
     def run(self, tasks, fn, done=None, on_done=None):
+        import concurrent.futures as cf
         import time
 
         from .executor import Ledger, torch_threads
@@ -506,26 +524,54 @@ class BatchedExecutor:
 
         ctx = getattr(fn, "keywords", {}).get("ctx")
         book = Ledger(tasks, done, on_done)
-        with torch_threads(self.threads):
-            while book.pending and not book.stop_if_past(self.deadline):
-                ready = book.runnable()
-                if not ready:  # every ready task was blocked (e.g. by a failed MT-Net): look again
-                    continue
-                single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
-                if single:
-                    t = single[0]
-                    book.pending.remove(t)
-                    book.finish(t, fn(t, book.deps(t)))
-                    continue
-                groups: dict[tuple, list] = {}
-                for t in ready:
-                    groups.setdefault(_task_group_key(t, ctx.device), []).append(t)
-                group = max(groups.values(), key=len)[: self.max_batch]
-                for t in group:
-                    book.pending.remove(t)
-                t0 = time.perf_counter()
-                for t, out in zip(group, self._train_group(group, book.outcomes, ctx)):
-                    book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
+
+        def finish(group, outs, t0):
+            for t, out in zip(group, outs):
+                book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
+
+        running: dict[cf.Future, tuple[list, float]] = {}
+        try:
+            with torch_threads(self.threads):
+                while book.pending or running:
+                    stopped = book.stop_if_past(self.deadline)
+                    ready = [] if stopped else book.runnable()
+                    single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
+                    if single:  # data tasks (and plain fns) one at a time, here
+                        t = single[0]
+                        book.pending.remove(t)
+                        book.finish(t, fn(t, book.deps(t)))
+                        continue
+                    while ready and (self.workers <= 1 or len(running) < self.workers):
+                        group = self._next_group(ready, ctx.device)
+                        for t in group:
+                            book.pending.remove(t)
+                            ready.remove(t)
+                        if self.workers <= 1:
+                            t0 = time.perf_counter()
+                            finish(group, self._train_group(group, book.outcomes, ctx), t0)
+                            break  # what became ready is grouped afresh
+                        deps = {k: book.outcomes[k] for t in group for k in t.needs}
+                        running[self._procs._get_pool().submit(self._train_group, group, deps, ctx)] = \
+                            (group, time.perf_counter())
+                    if not running:
+                        continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
+                    finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                    for fut in finished:
+                        group, t0 = running.pop(fut)
+                        try:
+                            outs = fut.result()
+                        except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
+                            reason = f"worker process failed: {type(exc).__name__}: {exc}"[:2000]
+                            outs = [Outcome(t.key, "failed", None, reason) for t in group]
+                        finish(group, outs, t0)
+                    if any(isinstance(f.exception(), cf.process.BrokenProcessPool) for f in finished):
+                        for fut, (group, t0) in list(running.items()):  # the pool is gone: its other groups too
+                            running.pop(fut)
+                            finish(group, [Outcome(t.key, "failed", None, "worker process died") for t in group], t0)
+                        self._procs.close(wait=False)
+        except BaseException:
+            self._procs.kill()
+            raise
         return book.results
 
     @staticmethod

@@ -180,7 +180,7 @@ def _cmd_tasks(args) -> int:
 def _add_run(sub) -> None:
     p = sub.add_parser("run", help="run a grid (resumable: finished tasks are skipped)")
     _grid_common(p)
-    p.add_argument("--workers", type=int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda)")
+    p.add_argument("--workers", type=int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per task (default 1; results do not depend on --workers)")
     p.add_argument("--device", default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
     p.add_argument("--data-dir", default=None, help="where datasets are stored (default ./sv-data)")

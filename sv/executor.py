@@ -268,7 +268,8 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
                   address: str | None = None, max_batch: int | None = None, time_limit: float | None = None):
     """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``sv.ray_executor.RayExecutor``;
     ``address`` None starts a local Ray instance) or ``batched`` (``sv.batched.BatchedExecutor``: ready
-    tasks of one shape trained together in this process, for a GPU; at most ``max_batch`` at once).
+    tasks of one shape trained together, for a GPU; at most ``max_batch`` at once; ``workers`` groups at
+    once, each in a worker process, where ``workers`` > 1; default 1: in this process).
     ``time_limit`` (seconds from now; local and batched): no task or group is started after it, the
     rest get status ``stopped`` and run on the next invocation. The caller closes it."""
     if time_limit is not None and not time_limit > 0:
@@ -295,7 +296,7 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
             raise ConfigError("--address is for --executor ray")
         from .batched import BatchedExecutor
 
-        return BatchedExecutor(max_batch=max_batch or 16, threads=threads, deadline=deadline)
+        return BatchedExecutor(max_batch=max_batch or 16, threads=threads, deadline=deadline, workers=workers or 1)
     raise ConfigError(f"unknown executor {name!r}; known: {', '.join(EXECUTORS)}")
 
 
@@ -481,6 +482,7 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     workers = workers or default_workers(device)
     own = executor is None
     executor = executor or LocalExecutor(workers=workers, threads=threads)
+    workers = getattr(executor, "workers", None) or workers  # as logged: what this executor runs with
     t0 = time.perf_counter()
     robots_dir = grid.robots_source(robots_dir)
     data_id = grid.data_id(robots_dir, data)

@@ -157,7 +157,9 @@ def test_run_tasks_batched_logs_like_run_task(ds):
     assert state.keys() == SVNet().state_dict().keys()
 
 
-def test_tiny_grid_with_batched_executor(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_tiny_grid_with_batched_executor(tmp_path, workers):
+    """workers=2: groups trained at once in two worker processes; the same runs and numbers."""
     import json
     from collections import Counter
 
@@ -169,7 +171,8 @@ def test_tiny_grid_with_batched_executor(tmp_path):
 
     grid = get("tiny")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    res = run_grid(grid, tracking_uri=uri, data_dir=tmp_path / "data", progress=False, executor=BatchedExecutor())
+    res = run_grid(grid, tracking_uri=uri, data_dir=tmp_path / "data", progress=False,
+                   executor=BatchedExecutor(workers=workers))
     data_id = grid.data_id(None)
     tasks = [*grid.stage1(1, data_id), *grid.stage2({2: (1, 1)}, 1, data_id)]
     assert res.count("finished") == len(tasks) and res.selection == {2: (1, 1)}
