@@ -213,3 +213,42 @@ def test_batched_executor_when_every_ready_task_is_blocked():
     fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g"))
     out = BatchedExecutor().run(tasks, fn, done={data.key: Outcome(data.key, "failed", reason="disk full")})
     assert {o.status for o in out.values()} == {"blocked"} and len(out) == 2
+
+
+from sv.batched import BatchedExecutor  # noqa: E402
+
+
+class _DyingExecutor(BatchedExecutor):
+    """A BatchedExecutor whose worker process dies (os._exit) on the wam group. Module level, for spawn."""
+
+    @staticmethod
+    def _train_group(group, outcomes, ctx):
+        import os
+
+        from sv.tasks import Outcome
+
+        if group[0].target == "wam":
+            os._exit(1)
+        return [Outcome(t.key, "finished", f"run-{t.target}", None) for t in group]
+
+
+def test_batched_workers_survive_a_dead_worker_process():
+    """A worker killed mid-group fails its group with a reason, and the executor goes on with a fresh
+    pool (a grid's two stages share one executor)."""
+    import functools
+
+    from sv.datasets.generate import DataConfig
+    from sv.tasks import Context, Outcome, baseline_task, data_task
+
+    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
+    done = {data.key: Outcome(data.key, "finished", info={"dataset": "unused"})}
+    wam, sawyer = (baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("wam", "sawyer"))
+    fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g", device="cpu"))
+    ex = _DyingExecutor(max_batch=1, workers=2)
+    try:
+        dead = ex.run([wam], fn, done=done)[wam.key]
+        alive = ex.run([sawyer], fn, done=done)[sawyer.key]
+    finally:
+        ex.close()
+    assert dead.status == "failed" and "worker process" in dead.reason and "BrokenProcessPool" in dead.reason
+    assert alive.status == "finished" and alive.run_id == "run-sawyer"
