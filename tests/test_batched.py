@@ -252,3 +252,38 @@ def test_batched_workers_survive_a_dead_worker_process():
         ex.close()
     assert dead.status == "failed" and "worker process" in dead.reason and "BrokenProcessPool" in dead.reason
     assert alive.status == "finished" and alive.run_id == "run-sawyer"
+
+
+class _SlowExecutor(BatchedExecutor):
+    """A BatchedExecutor whose groups take a second each in the worker. Module level, for spawn."""
+
+    @staticmethod
+    def _train_group(group, outcomes, ctx):
+        import time
+
+        from sv.tasks import Outcome
+
+        time.sleep(1.0)
+        return [Outcome(t.key, "finished", f"run-{t.target}", None) for t in group]
+
+
+def test_batched_workers_time_limit_lets_running_groups_finish():
+    """--time-limit with workers: the groups already running finish, the rest are stopped (not failed)."""
+    import functools
+    import time
+
+    from sv.datasets.generate import DataConfig
+    from sv.executor import STOPPED_REASON
+    from sv.tasks import Context, Outcome, baseline_task, data_task
+
+    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
+    done = {data.key: Outcome(data.key, "finished", info={"dataset": "unused"})}
+    tasks = [baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("kuka", "wam", "sawyer")]
+    fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g", device="cpu"))
+    ex = _SlowExecutor(max_batch=1, workers=2, deadline=time.monotonic() + 0.5)
+    try:
+        out = ex.run(tasks, fn, done=done)  # kuka and wam start at once; both end after the limit
+    finally:
+        ex.close()
+    status = {t.target: (out[t.key].status, out[t.key].reason) for t in tasks}
+    assert status == {"kuka": ("finished", None), "wam": ("finished", None), "sawyer": ("stopped", STOPPED_REASON)}
