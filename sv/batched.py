@@ -551,20 +551,22 @@ class BatchedExecutor:
                             finish(group, self._train_group(group, book.outcomes, ctx), t0)
                             break  # what became ready is grouped afresh
                         deps = {k: book.outcomes[k] for t in group for k in t.needs}
-                        running[self._procs._get_pool().submit(self._train_group, group, deps, ctx)] = \
+                        running[self._procs.pool().submit(self._train_group, group, deps, ctx)] = \
                             (group, time.perf_counter())
                     if not running:
                         continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
                     finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                    broken = False
                     for fut in finished:
                         group, t0 = running.pop(fut)
                         try:
                             outs = fut.result()
                         except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
+                            broken = broken or isinstance(exc, cf.process.BrokenProcessPool)
                             reason = f"worker process failed: {type(exc).__name__}: {exc}"[:2000]
                             outs = [Outcome(t.key, "failed", None, reason) for t in group]
                         finish(group, outs, t0)
-                    if any(isinstance(f.exception(), cf.process.BrokenProcessPool) for f in finished):
+                    if broken:
                         for fut, (group, t0) in list(running.items()):  # the pool is gone: its other groups too
                             running.pop(fut)
                             finish(group, [Outcome(t.key, "failed", None, "worker process died") for t in group], t0)

@@ -182,7 +182,8 @@ class LocalExecutor:
     deadline: float | None = None  # time.monotonic() after which no task is started (--time-limit)
     _pool: cf.ProcessPoolExecutor | None = field(default=None, init=False, repr=False)
 
-    def _get_pool(self) -> cf.ProcessPoolExecutor:
+    def pool(self) -> cf.ProcessPoolExecutor:
+        """The spawn pool (started on first use; the batched executor submits its groups here too)."""
         if self._pool is None:
             self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                                 initializer=_worker_init, initargs=(self.threads, os.getpid()))
@@ -217,7 +218,7 @@ class LocalExecutor:
                         book.finish(task, fn(task, book.deps(task)))
             return book.results
 
-        pool = self._get_pool()
+        pool = self.pool()
         running: dict[cf.Future, Task] = {}
         try:
             while book.pending or running:
@@ -246,7 +247,7 @@ class LocalExecutor:
                         running.pop(fut)
                         book.finish(task, Outcome(task.key, "failed", reason="worker process died"))
                     self.close(wait=False)
-                    pool = self._get_pool()
+                    pool = self.pool()
         except BaseException:
             self.kill()
             raise
