@@ -1,7 +1,9 @@
 """Regression on reproduced table values (design card: "pytest regression on reproduced table values").
 
 (a) Every committed report under reports/*/ is recomputed from its own raw_runs.csv and
-    spec.json (no MLflow) and must equal its committed table CSVs exactly.
+    spec.json (no MLflow) and must equal its committed table CSVs exactly; occurrences.csv (the
+    curve fits) to 1e-4, since a report written on another machine's numpy/scipy differs there
+    in the 6th decimal (reports/full, written on the GPU machine).
 (b) The ``tiny`` grid runs end to end on the CPU with fixed seeds (data generation,
     training, MLflow, report) and its values must match tests/data/expected_tiny.json
     within the tolerances stored there. On the machine that wrote the file they match
@@ -18,6 +20,7 @@ and commit tests/data/expected_tiny.json with the change that explains it.
 
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -27,7 +30,7 @@ import torch
 from sv.executor import run_grid
 from sv.grids import get
 from sv.report import build_report
-from sv.tables import RAW_FILE, TABLE_FILES, read_raw, recompute
+from sv.tables import RAW_FILE, SPEC_FILE, TABLE_FILES, read_raw, recompute
 from sv.tracking import Tracker
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,12 +40,36 @@ TOLERANCES = {"accuracy": 1.0, "transferability": 10.0, "gain": 2.0}  # absolute
 REPORTS = sorted(p.parent for p in ROOT.glob("reports/*/" + RAW_FILE))
 
 
+# occurrences.csv holds the curve fits (scipy least squares): another numpy/scipy build (the GPU machine's)
+# moves them in the 6th decimal. They must agree to FIT_TOL; every other table must be byte-identical.
+FIT_TOL = 1e-4
+_FLOAT = re.compile(r"-?\d+\.\d+(?:e[-+]?\d+)?")
+
+
+def _same_up_to_fits(committed: str, recomputed: str) -> str | None:
+    """None when the two CSV texts differ only in float values by <= FIT_TOL (relative or absolute)."""
+    a_lines, b_lines = committed.splitlines(), recomputed.splitlines()
+    if len(a_lines) != len(b_lines):
+        return f"{len(a_lines)} lines vs {len(b_lines)} recomputed"
+    for i, (a, b) in enumerate(zip(a_lines, b_lines), start=1):
+        if _FLOAT.sub("#", a) != _FLOAT.sub("#", b):
+            return f"line {i} differs beyond float values"
+        for x, y in zip(map(float, _FLOAT.findall(a)), map(float, _FLOAT.findall(b))):
+            if abs(x - y) > FIT_TOL * max(1.0, abs(x), abs(y)):
+                return f"line {i}: {x} vs {y} recomputed"
+    return None
+
+
 @pytest.mark.parametrize("folder", REPORTS, ids=[p.name for p in REPORTS])
 def test_committed_report_tables_recompute_exactly(folder):
     recomputed = recompute(folder)
     assert set(recomputed) == set(TABLE_FILES.values())
     for name, text in recomputed.items():
-        assert (folder / name).read_text() == text, f"{folder.name}/{name} differs from its recomputation"
+        committed = (folder / name).read_text()
+        if name == TABLE_FILES["occurrences"]:
+            assert _same_up_to_fits(committed, text) is None, f"{folder.name}/{name}: {_same_up_to_fits(committed, text)}"
+        else:
+            assert committed == text, f"{folder.name}/{name} differs from its recomputation"
     for fig in ("fig1_learning_curves.png", "fig3_accuracy_fit.png", "fig4_speedup_gain.png", "README.md"):
         assert (folder / fig).is_file()
 
@@ -142,3 +169,23 @@ def test_tiny_grid_end_to_end_matches_expected_values(tmp_path):
                                         **values}, indent=1, sort_keys=True) + "\n")
         pytest.skip(f"wrote {EXPECTED}")
     assert_matches_expected(values)
+
+
+def test_committed_full_report_is_the_whole_paper_grid():
+    """reports/full (the GPU run) holds one finished run for every task of the full grid, >= 3 seeds, CAD arms."""
+    import pandas as pd
+
+    folder = ROOT / "reports" / "full"
+    if not (folder / RAW_FILE).is_file():
+        pytest.skip("no reports/full yet (bench/gpu_full_grid.sh writes it on a GPU machine)")
+    grid, spec = get("full"), json.loads((folder / SPEC_FILE).read_text())
+    assert spec["grid"] == "full" and spec["seeds"] >= 3
+    assert (spec["data"]["n_train"], spec["full_size"], spec["epochs"]) == (100_000, grid.full_size, grid.epochs)
+    raw = read_raw(folder / RAW_FILE)
+    sel = pd.read_csv(folder / "selection.csv")
+    selection = {int(r.n_src): (int(r.sl), int(r.hl)) for r in sel.itertuples()}
+    data_id = grid.data_id(data=ROOT / "data" / "paper")
+    tasks = grid.stage1(spec["seeds"], data_id) + grid.stage2(selection, spec["seeds"], data_id)
+    assert sorted(raw["task_key"]) == sorted(t.key for t in tasks)
+    assert set(raw["status"]) == {"finished"}
+    assert set(raw["approximate_robots"]) <= {"", "none"}, "full report made with built-in robot approximations"
