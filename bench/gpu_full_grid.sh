@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The H100 run behind reports/full/ and the GPU rows of reports/performance.md.
+# The GPU run behind reports/full/ (an H200, SV_GRID_WORKERS=4) and the GPU rows of reports/performance.md.
 #   bash bench/gpu_full_grid.sh benches OUT        training + prediction throughput (JSON + tables in OUT)
 #   bash bench/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
 #                                                  rerun until it exits 0 (3 = time limit reached, resume)

@@ -1,13 +1,15 @@
 """Where a grid's wall time went: its task runs grouped by start time and task shape.
 
     python bench/grid_timeline.py reports/perf/grid_full_h100_partial_run_times.csv
+    python bench/grid_timeline.py reports/perf/grid_full_h200_run_times.csv --until 400   # the first seed only
 
 Input: a ``run_times.csv`` (task_key, status, start_ms, end_ms, seconds), as written by
 ``bench/gpu_full_grid.sh watch`` straight from the MLflow store. The batched executor trains
 ready tasks of one shape together, so runs that start within a second of each other with the
 same shape (robots and targets masked out of the key) are one group. Prints a Markdown table:
 per group its start and end (seconds from the first run's start), its size and the median run
-time; then the finished/unfinished counts per kind. Unfinished runs have no end.
+time; then the finished/unfinished counts per kind. Unfinished runs have no end. ``--until S``
+keeps the runs started within S seconds of the first (one invocation of a resumed, several-seed grid).
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ def timeline(df: pd.DataFrame) -> pd.DataFrame:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("csv", type=Path)
+    ap.add_argument("--until", type=float, default=None, metavar="S",
+                    help="only runs that started within S seconds of the first run's start")
     args = ap.parse_args(argv)
     try:
         df = pd.read_csv(args.csv)
@@ -50,6 +54,8 @@ def main(argv=None) -> int:
         print(f"grid_timeline: {args.csv}: needs columns {', '.join(COLUMNS)} and at least one row"
               f"{'; missing ' + ', '.join(missing) if missing else ''}", file=sys.stderr)
         return 2
+    if args.until is not None:
+        df = df[df["start_ms"] - df["start_ms"].min() <= args.until * 1000]
     t = timeline(df)
     print("| start (s) | group (task shape) | runs | unfinished | end (s) | median run (s) |")
     print("| ---: | --- | ---: | ---: | ---: | ---: |")

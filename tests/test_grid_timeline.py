@@ -1,6 +1,7 @@
 """bench/grid_timeline.py: the per-group table behind the H100 grid timing in reports/performance.md."""
 
 import importlib.util
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -46,3 +47,16 @@ def test_bad_input_is_one_line(tmp_path, capsys):
     assert tl.main([str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing task_key" in err[0]
+
+
+def test_until_keeps_the_first_invocation(capsys):
+    tl = _module()
+    csv = ROOT / "reports" / "perf" / "grid_full_h200_run_times.csv"
+    df = pd.read_csv(csv)
+    first = df[df["start_ms"] - df["start_ms"].min() <= 400_000]
+    assert 0 < len(first) < len(df)
+    assert tl.main([str(csv), "--until", "400"]) == 0
+    out = capsys.readouterr().out
+    # the counts line covers exactly the runs of the first 400 s
+    n = sum(int(x) for x in re.findall(r"FINISHED (\d+)", out.splitlines()[-1]))
+    assert n == len(first)
