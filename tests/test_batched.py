@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from sv.batched import group_configs, run_tasks_batched, train_batched, train_many
+from sv.batched import BatchedExecutor, group_configs, run_tasks_batched, train_batched, train_many
 from sv.datasets import load
 from sv.datasets.synthetic import make_synthetic
 from sv.errors import ConfigError
@@ -204,7 +204,6 @@ def test_batched_executor_when_every_ready_task_is_blocked():
     executor must take as "nothing to do", not as an empty group."""
     import functools
 
-    from sv.batched import BatchedExecutor
     from sv.datasets.generate import DataConfig
     from sv.tasks import Context, Outcome, baseline_task, data_task
 
@@ -215,7 +214,18 @@ def test_batched_executor_when_every_ready_task_is_blocked():
     assert {o.status for o in out.values()} == {"blocked"} and len(out) == 2
 
 
-from sv.batched import BatchedExecutor  # noqa: E402
+def _worker_inputs(robots):
+    """Baseline tasks of ``robots``, their finished data task and a task function the executors' stub
+    ``_train_group`` never calls: what the worker-process tests below hand to ``run``."""
+    import functools
+
+    from sv.datasets.generate import DataConfig
+    from sv.tasks import Context, Outcome, baseline_task, data_task
+
+    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
+    done = {data.key: Outcome(data.key, "finished", info={"dataset": "unused"})}
+    fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g", device="cpu"))
+    return [baseline_task(r, 50, epochs=4, seed=0, data=data) for r in robots], done, fn
 
 
 class _DyingExecutor(BatchedExecutor):
@@ -235,15 +245,7 @@ class _DyingExecutor(BatchedExecutor):
 def test_batched_workers_survive_a_dead_worker_process():
     """A worker killed mid-group fails its group with a reason, and the executor goes on with a fresh
     pool (a grid's two stages share one executor)."""
-    import functools
-
-    from sv.datasets.generate import DataConfig
-    from sv.tasks import Context, Outcome, baseline_task, data_task
-
-    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
-    done = {data.key: Outcome(data.key, "finished", info={"dataset": "unused"})}
-    wam, sawyer = (baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("wam", "sawyer"))
-    fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g", device="cpu"))
+    (wam, sawyer), done, fn = _worker_inputs(("wam", "sawyer"))
     ex = _DyingExecutor(max_batch=1, workers=2)
     try:
         dead = ex.run([wam], fn, done=done)[wam.key]
@@ -269,17 +271,11 @@ class _SlowExecutor(BatchedExecutor):
 
 def test_batched_workers_time_limit_lets_running_groups_finish():
     """--time-limit with workers: the groups already running finish, the rest are stopped (not failed)."""
-    import functools
     import time
 
-    from sv.datasets.generate import DataConfig
     from sv.executor import STOPPED_REASON
-    from sv.tasks import Context, Outcome, baseline_task, data_task
 
-    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
-    done = {data.key: Outcome(data.key, "finished", info={"dataset": "unused"})}
-    tasks = [baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("kuka", "wam", "sawyer")]
-    fn = functools.partial(_never_called, ctx=Context("sqlite:///unused.db", "e", "g", device="cpu"))
+    tasks, done, fn = _worker_inputs(("kuka", "wam", "sawyer"))
     ex = _SlowExecutor(max_batch=1, workers=2, deadline=time.monotonic() + 0.5)
     try:
         out = ex.run(tasks, fn, done=done)  # kuka and wam start at once; both end after the limit

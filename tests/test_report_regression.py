@@ -67,7 +67,8 @@ def test_committed_report_tables_recompute_exactly(folder):
     for name, text in recomputed.items():
         committed = (folder / name).read_text()
         if name == TABLE_FILES["occurrences"]:
-            assert _same_up_to_fits(committed, text) is None, f"{folder.name}/{name}: {_same_up_to_fits(committed, text)}"
+            why = _same_up_to_fits(committed, text)
+            assert why is None, f"{folder.name}/{name}: {why}"
         else:
             assert committed == text, f"{folder.name}/{name} differs from its recomputation"
     for fig in ("fig1_learning_curves.png", "fig3_accuracy_fit.png", "fig4_speedup_gain.png", "README.md"):
