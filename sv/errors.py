@@ -19,3 +19,11 @@ class DatasetError(SVBenchError):
 
 class ConfigError(SVBenchError):
     """A configuration value or CLI argument is invalid."""
+
+
+REASON_LIMIT = 2000  # characters of a failure reason kept in a run's tag
+
+
+def failure_reason(exc: BaseException, prefix: str = "") -> str:
+    """The one text every run and outcome records for an exception: ``[prefix]Type: message``, bounded."""
+    return f"{prefix}{type(exc).__name__}: {exc}"[:REASON_LIMIT]

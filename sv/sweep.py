@@ -32,19 +32,20 @@ POSE_BYTES = 7 * 8  # one transformd
 ENGINE_VERSION = "1"  # bump when the numbers the engine produces change
 
 
-def _wp():
+def warp_runtime():
+    """The warp module, initialised once (quiet, forward only); public for the engine benchmarks."""
     import warp as wp
 
-    if not getattr(_wp, "ready", False):
+    if not getattr(warp_runtime, "ready", False):
         wp.config.log_level = logging.WARNING  # no banner or per-module compile lines on stdout
         wp.config.enable_backward = False  # no adjoints needed: faster compiles
         wp.init()
-        _wp.ready = True
+        warp_runtime.ready = True
     return wp
 
 
 def resolve_device(device: str | None) -> str:
-    wp = _wp()
+    wp = warp_runtime()
     if device in (None, "", "auto"):
         return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
     if device.startswith("cuda") and wp.get_cuda_device_count() == 0:
@@ -96,7 +97,7 @@ class _StagedSolids:
     """Link grids as flat device arrays, in the order of the poses' link axis."""
 
     def __init__(self, solids: list[LinkSolid], device: str):
-        wp = _wp()
+        wp = warp_runtime()
         sizes = [s.sdf.size for s in solids]
         base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
         self.sdf = wp.array(np.concatenate([s.sdf.ravel() for s in solids]).astype(np.float32), dtype=wp.float32, device=device)
@@ -127,8 +128,8 @@ def grid_phases(pairs: np.ndarray, h: float) -> np.ndarray:
 
 
 def _mark(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, bits, counts, device: str) -> None:
-    wp = _wp()
-    from kernels.occupancy import mark_sweep
+    wp = warp_runtime()
+    from sv_kernels.occupancy import mark_sweep
 
     wp.launch(
         mark_sweep,
@@ -146,7 +147,7 @@ def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, de
     ``poses[b]`` is (steps, n_solids, 4, 4). Used for closed-form checks and by
     callers with their own motions; robots go through ``SweptVolumeEngine``.
     """
-    wp = _wp()
+    wp = warp_runtime()
     device = resolve_device(device)
     staged = _StagedSolids(solids, device)
     traj = np.concatenate([np.full(len(p), b, np.int32) for b, p in enumerate(poses)])
@@ -163,7 +164,7 @@ class SweptVolumeEngine:
     """SV of one robot for batches of configuration pairs."""
 
     def __init__(self, robot: Robot, config: SweepConfig = SweepConfig(), cache_dir=None):
-        wp = _wp()
+        wp = warp_runtime()
         self.robot = robot
         self.config = config
         self.device = resolve_device(config.device)
@@ -194,8 +195,8 @@ class SweptVolumeEngine:
 
     def link_poses(self, q: np.ndarray) -> np.ndarray:
         """(n, dof) -> (n, n_solids, 7) link transforms from the FK kernel (for checks)."""
-        wp = _wp()
-        from kernels.fk import fk_steps
+        wp = warp_runtime()
+        from sv_kernels.fk import fk_steps
 
         q = np.atleast_2d(np.asarray(q, np.float64))
         n, d = len(q), self.device
@@ -218,8 +219,8 @@ class SweptVolumeEngine:
         return out
 
     def _chunk(self, pairs: np.ndarray) -> np.ndarray:
-        wp = _wp()
-        from kernels.fk import fk_steps
+        wp = warp_runtime()
+        from sv_kernels.fk import fk_steps
 
         d, dof = self.device, self.robot.dof
         traj, t = step_schedule(self.intervals(pairs))

@@ -27,12 +27,11 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from . import __version__
-from .errors import ConfigError
+from .errors import ConfigError, failure_reason
 from .settings import tracking_uri
 
 DEFAULT_EXPERIMENT = "sv-bench"
 MODEL_ARTIFACT = "model.pt"
-CURVES_ARTIFACT = "curves.png"
 PARENT_TAG = "mlflow.parentRunId"
 FLUSH_SECONDS = 5.0  # how often buffered per-epoch metrics are written (TrackedRun.log_metrics)
 MAX_BATCH_METRICS = 1000  # MLflow's limit per log_batch call
@@ -129,23 +128,8 @@ class TrackedRun:
             torch.save({k: v.detach().cpu() for k, v in state_dict.items()}, path)
             self.client.log_artifact(self.run_id, str(path))
 
-    def log_curves_png(self, epochs: list[int], curves: dict[str, list[float]], name: str = CURVES_ARTIFACT) -> None:
-        """Losses (log scale) left, accuracies right; made with the Agg canvas, no pyplot state."""
-        from matplotlib.figure import Figure
-
-        fig = Figure(figsize=(10, 4))  # fixed margins: constrained layout triples the time per run
-        ax_loss, ax_acc = fig.subplots(1, 2)
-        for key, values in curves.items():
-            if "loss" in key:
-                ax_loss.plot(epochs, values, label=key)
-            elif key.startswith("eval_acc_"):
-                ax_acc.plot(epochs, values, label=key)
-        ax_loss.set(xlabel="epoch", ylabel="MSE (litres$^2$)", yscale="log", title="loss")
-        ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="eval accuracy")
-        for ax in (ax_loss, ax_acc):
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize="small")
-        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.91, wspace=0.22)
+    def log_figure(self, fig, name: str) -> None:
+        """A matplotlib ``Figure`` as a PNG artifact (drawn with the Agg canvas: no pyplot state)."""
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
             fig.savefig(path, dpi=80)
@@ -169,7 +153,7 @@ class TrackedRun:
         elif issubclass(exc_type, KeyboardInterrupt):
             self.end("killed", "interrupted")
         else:
-            self.end("failed", f"{exc_type.__name__}: {exc}"[:5000])
+            self.end("failed", failure_reason(exc))
 
 
 def check_uri(uri: str, create: bool = True) -> None:
@@ -326,17 +310,6 @@ class Tracker:
                 raise ConfigError(f"run {run_id} has no {name} artifact") from None
             return torch.load(path, map_location="cpu", weights_only=True)
 
-    def load_mt_net(self, run_id: str):
-        """Rebuild a trained MT-Net (robots and sl from the run's params) on the CPU."""
-        from .models import MTNet
-
-        run = self.get_run(run_id)
-        kind = run.params.get("kind")
-        if kind != "mt":
-            raise ConfigError(f"source run {run_id} is not an MT-Net run (kind={kind})")
-        if run.status != "FINISHED":
-            reason = run.tags.get("failure_reason", "")
-            raise ConfigError(f"source run {run_id} did not finish (status {run.status}{': ' + reason if reason else ''})")
-        net = MTNet(run.params["robots"].split(","), int(run.params["sl"]))
-        net.load_state_dict(self.load_state_dict(run_id))
-        return net
+    def end_run(self, run_id: str, status: str = "failed", reason: str | None = None) -> None:
+        """End a run by id (e.g. one left RUNNING by a killed process) with ``status`` and ``reason``."""
+        TrackedRun(self.client, run_id).end(status, reason)

@@ -8,9 +8,7 @@ import pandas as pd
 import pytest
 import torch
 
-from sv.analysis import (HIDDEN_LAYERS, LAYERS, PAPER_TABLE_V, cumulative_activations, distance_proxy,
-                         evaluate_claims, fixed_configuration, ks_matrix, layer_weights, neuronwise_proxy, offdiag_mean,
-                         paper_p, robot_order, sweep_pairs)
+from sv.analysis import HIDDEN_LAYERS, LAYERS, PAPER_TABLE_V, cumulative_activations, distance_proxy, evaluate_claims, fixed_configuration, ks_matrix, layer_weights, neuronwise_proxy, offdiag_mean, paper_p, robot_order, sweep_pairs
 from sv.errors import ConfigError
 from sv.models import HIDDEN, SVNet
 from sv.robots.limits import TABLE_I
@@ -150,8 +148,8 @@ def _log_baseline(tracker, key, net, tags=None):
 
 @pytest.mark.timeout(120)
 def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
-    from sv.cli import main
-    from sv.grids import get
+    from sv_bench.cli import main
+    from sv_bench.grids import get
     from sv.tracking import Tracker
 
     grid = get("tiny")
@@ -210,7 +208,7 @@ def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
     assert set(HIDDEN_LAYERS) == {"W01", "W12", "W23"}
 
     # --tuned: a study of the full-data kuka baseline; the grid's tuned task (another key) is analysed instead.
-    from sv.tune import resolve_tuned
+    from sv_bench.tuned import resolve_tuned
     from tests.conftest import fake_study
 
     storage = f"sqlite:///{tmp_path}/tune.db"

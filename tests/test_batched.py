@@ -6,13 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from sv.batched import BatchedExecutor, group_configs, run_tasks_batched, train_batched, train_many
+from sv_bench.executors.batched import BatchedExecutor
+
+from sv.train_batched import group_configs, train_batched, train_many
+
+from sv.runs import run_tasks_batched
 from sv.datasets import load
 from sv.datasets.synthetic import make_synthetic
 from sv.errors import ConfigError
 from sv.models import MTNet, SVNet
 from sv.tracking import Tracker
-from sv.train import TrainConfig, run_task, train
+from sv.train import TrainConfig, train
+from sv.runs import run_task
 
 FAST = dict(epochs=3, batch_size=20, device="cpu")  # 10 steps per epoch on 200 rows
 RTOL = 1e-4  # bmm vs addmm kernels: not bitwise, but float-close after 3 epochs
@@ -163,11 +168,11 @@ def test_tiny_grid_with_batched_executor(tmp_path, workers):
     import json
     from collections import Counter
 
-    from sv.batched import BatchedExecutor
-    from sv.executor import run_grid
-    from sv.grids import get
-    from sv.report import build_report
-    from sv.tables import RAW_FILE, read_raw
+    from sv_bench.executors.batched import BatchedExecutor
+    from sv_bench.run import run_grid
+    from sv_bench.grids import get
+    from sv_bench.reports.grid import build_report
+    from sv_bench.tables import RAW_FILE, read_raw
 
     grid = get("tiny")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -205,7 +210,8 @@ def test_batched_executor_when_every_ready_task_is_blocked():
     import functools
 
     from sv.datasets.generate import DataConfig
-    from sv.tasks import Context, Outcome, baseline_task, data_task
+    from sv_bench.outcomes import Context, Outcome
+    from sv_bench.tasks import baseline_task, data_task
 
     data = data_task(DataConfig(robots=("kuka", "wam"), n_train=50, n_eval=10), "abc")
     tasks = [baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("kuka", "wam")]
@@ -220,7 +226,8 @@ def _worker_inputs(robots):
     import functools
 
     from sv.datasets.generate import DataConfig
-    from sv.tasks import Context, Outcome, baseline_task, data_task
+    from sv_bench.outcomes import Context, Outcome
+    from sv_bench.tasks import baseline_task, data_task
 
     data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
     done = {data.key: Outcome(data.key, "finished", info={"dataset": "unused"})}
@@ -235,7 +242,7 @@ class _DyingExecutor(BatchedExecutor):
     def _train_group(group, outcomes, ctx):
         import os
 
-        from sv.tasks import Outcome
+        from sv_bench.outcomes import Outcome
 
         if group[0].target == "wam":
             os._exit(1)
@@ -263,7 +270,7 @@ class _SlowExecutor(BatchedExecutor):
     def _train_group(group, outcomes, ctx):
         import time
 
-        from sv.tasks import Outcome
+        from sv_bench.outcomes import Outcome
 
         time.sleep(1.0)
         return [Outcome(t.key, "finished", f"run-{t.target}", None) for t in group]
@@ -273,7 +280,7 @@ def test_batched_workers_time_limit_lets_running_groups_finish():
     """--time-limit with workers: the groups already running finish, the rest are stopped (not failed)."""
     import time
 
-    from sv.executor import STOPPED_REASON
+    from sv_bench.outcomes import STOPPED_REASON
 
     tasks, done, fn = _worker_inputs(("kuka", "wam", "sawyer"))
     ex = _SlowExecutor(max_batch=1, workers=2, deadline=time.monotonic() + 0.5)

@@ -2,7 +2,7 @@ import re
 
 import pytest
 
-from sv.cli import main
+from sv_bench.cli import main
 from sv.datasets.synthetic import make_synthetic
 from sv.tracking import Tracker
 

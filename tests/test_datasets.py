@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sv.cli import main
+from sv_bench.cli import main
 from sv.datasets import load
 from sv.datasets.generate import DataConfig, generate
 from sv.errors import DatasetError
@@ -156,7 +156,7 @@ def test_data_cli_user_urdf_and_strict_ranges(tmp_path, capsys):
 
 
 def test_console_script_runs_without_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "sv.cli", "data", "--h", "-1", "--data-dir", str(tmp_path)],
+    proc = subprocess.run([sys.executable, "-m", "sv_bench.cli", "data", "--h", "-1", "--data-dir", str(tmp_path)],
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
 

@@ -11,9 +11,12 @@ from collections import Counter
 import pytest
 
 from sv.datasets.generate import DataConfig
-from sv.executor import LocalExecutor, run_grid
-from sv.grids import get
-from sv.tasks import STALE_REASON, Outcome, data_task, mark_failed, mt_task, owner_tags, scan, transfer_task
+from sv_bench.executors.local import LocalExecutor
+from sv_bench.run import run_grid
+from sv_bench.grids import get
+from sv_bench.outcomes import STALE_REASON, Outcome
+from sv_bench.tasks import data_task, mt_task, transfer_task
+from sv_bench.state import mark_failed, owner_tags, scan
 from sv.tracking import Tracker
 
 DATA = data_task(DataConfig(robots=("kuka", "baxter", "sawyer", "wam"), n_train=100, n_eval=10), "x")
@@ -118,7 +121,7 @@ def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
     """SIGKILL the invocation (not its workers) mid-grid: the workers die with it, the rerun marks
     the orphaned RUNNING runs FAILED (stale) and ends with exactly one FINISHED run per task."""
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    cmd = [sys.executable, "-m", "sv.cli", "run", "--grid", "tiny", "--workers", "2", "--quiet",
+    cmd = [sys.executable, "-m", "sv_bench.cli", "run", "--grid", "tiny", "--workers", "2", "--quiet",
            "--tracking-uri", uri, "--data-dir", str(tmp_path / "data")]
     log = open(tmp_path / "run1.log", "w")
     t0 = time.time()

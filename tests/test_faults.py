@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sv.cli import main
+from sv_bench.cli import main
 from sv.datasets.store import write_dataset
 from sv.datasets.synthetic import make_synthetic
 from tests.conftest import write_urdf
@@ -248,7 +248,7 @@ def test_unknown_grid(tmp_path, capsys):
 
 
 def test_user_errors_print_no_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "sv.cli", "train", "baseline", "--robot", "kuka",
+    proc = subprocess.run([sys.executable, "-m", "sv_bench.cli", "train", "baseline", "--robot", "kuka",
                            "--dataset", str(tmp_path / "none")], capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("sv-bench: error: dataset folder")

@@ -23,13 +23,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import sv.executor as executor_mod
+import sv_bench.run as executor_mod
 from sv.errors import ConfigError
-from sv.executor import _claim, run_grid, task_table
-from sv.grids import get
-from sv.report import build_report
-from sv.tables import RAW_FILE, compute_all, read_raw
-from sv.tasks import Outcome, Task, owner_tags
+from sv_bench.run import _claim, run_grid
+from sv_bench.listing import task_table
+from sv_bench.grids import get
+from sv_bench.reports.grid import build_report
+from sv_bench.tables import RAW_FILE, compute_all, read_raw
+from sv_bench.outcomes import Outcome
+from sv_bench.tasks import Task
+from sv_bench.state import owner_tags
 from sv.tracking import TrackedRun, Tracker
 from tests.test_executor import _counts, _dead_pid
 
@@ -220,7 +223,7 @@ def test_forced_race_one_invocation_claims_the_grid(tmp_path, monkeypatch):
 @pytest.mark.timeout(600)
 def test_two_sv_bench_runs_started_at_once(tmp_path):
     uri = f"sqlite:///{tmp_path}/mlflow.db"
-    cmd = [sys.executable, "-m", "sv.cli", "run", "--grid", GRID, "--workers", "2", "--quiet",
+    cmd = [sys.executable, "-m", "sv_bench.cli", "run", "--grid", GRID, "--workers", "2", "--quiet",
            "--tracking-uri", uri, "--data-dir", str(tmp_path / "data")]
     procs = [subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               env=os.environ.copy()) for _ in range(2)]

@@ -11,8 +11,9 @@ import pytest
 
 from sv.datasets.generate import generate
 from sv.errors import DatasetError
-from sv.executor import make_executor, run_grid
-from sv.grids import get
+from sv_bench.executors.base import make_executor
+from sv_bench.run import run_grid
+from sv_bench.grids import get
 from sv.tracking import Tracker
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +25,7 @@ def _finished_keys(uri):
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "sv.cli", *args], capture_output=True, text=True, cwd=cwd,
+    return subprocess.run([sys.executable, "-m", "sv_bench.cli", *args], capture_output=True, text=True, cwd=cwd,
                           timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
 
 
@@ -95,7 +96,7 @@ def test_time_limit_cli_exit_status_and_bad_values(tmp_path):
 
 def test_counts_below_one_are_refused_before_anything_is_written(tmp_path, capsys):
     # --workers 0 used to mean "the default" and --seeds -1 gave an empty report.
-    from sv.cli import main
+    from sv_bench.cli import main
 
     uri = f"sqlite:///{tmp_path}/c.db"
     for cmd, flag, value in ((["run"], "--workers", "0"), (["run"], "--threads", "0"), (["run"], "--seeds", "0"),
@@ -122,7 +123,7 @@ def test_buffered_metrics_all_arrive_in_epoch_order(tmp_path):
 
 
 def test_progress_weighs_a_pinned_dataset_as_one_unit():
-    from sv.executor import _Progress
+    from sv_bench.run import _Progress
 
     tasks = get("full").stage1(1, "0123456789")
     data = tasks[0]

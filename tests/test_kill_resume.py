@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from sv.datasets import verify
-from sv.grids import get
+from sv_bench.grids import get
 from sv.tracking import Tracker
 
 TABLES = ("table2.csv", "table3.csv", "table4.csv")
@@ -26,8 +26,8 @@ TABLES = ("table2.csv", "table3.csv", "table4.csv")
 def _job(tmp: Path, name: str) -> list[list[str]]:
     common = ["--grid", "tiny", "--tracking-uri", f"sqlite:///{tmp}/{name}.db"]
     return [
-        [sys.executable, "-m", "sv.cli", "run", *common, "--workers", "2", "--quiet", "--data-dir", str(tmp / f"{name}-data")],
-        [sys.executable, "-m", "sv.cli", "report", *common, "--out", str(tmp / f"{name}-report")],
+        [sys.executable, "-m", "sv_bench.cli", "run", *common, "--workers", "2", "--quiet", "--data-dir", str(tmp / f"{name}-data")],
+        [sys.executable, "-m", "sv_bench.cli", "report", *common, "--out", str(tmp / f"{name}-report")],
     ]
 
 

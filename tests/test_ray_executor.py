@@ -10,12 +10,15 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from sv.executor import make_executor, run_grid  # noqa: E402
-from sv.grids import get  # noqa: E402
-from sv.ray_executor import RayExecutor  # noqa: E402
-from sv.report import build_report  # noqa: E402
-from sv.tables import recompute  # noqa: E402
-from sv.tasks import Outcome, Task  # noqa: E402
+from sv_bench.executors.base import make_executor
+
+from sv_bench.run import run_grid  # noqa: E402
+from sv_bench.grids import get  # noqa: E402
+from sv_bench.executors.ray import RayExecutor  # noqa: E402
+from sv_bench.reports.grid import build_report  # noqa: E402
+from sv_bench.tables import recompute  # noqa: E402
+from sv_bench.outcomes import Outcome
+from sv_bench.tasks import Task  # noqa: E402
 from sv.tracking import Tracker  # noqa: E402
 from tests.test_report_regression import _values, assert_matches_expected  # noqa: E402
 

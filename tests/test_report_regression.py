@@ -27,10 +27,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from sv.executor import run_grid
-from sv.grids import get
-from sv.report import build_report
-from sv.tables import RAW_FILE, SPEC_FILE, TABLE_FILES, read_raw, recompute
+from sv_bench.run import run_grid
+from sv_bench.grids import get
+from sv_bench.reports.grid import build_report
+from sv_bench.tables import RAW_FILE, SPEC_FILE, TABLE_FILES, read_raw, recompute
+from sv.runs import load_mt_net
 from sv.tracking import Tracker
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,7 +159,7 @@ def test_tiny_grid_end_to_end_matches_expected_values(tmp_path):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        again = train(task.train_config("cpu"), dataset, tracker.load_mt_net(row["source_run_id"]))
+        again = train(task.train_config("cpu"), dataset, load_mt_net(tracker, row["source_run_id"]))
     finally:
         torch.set_num_threads(threads)
     assert again.curves[f"eval_acc_{task.target}"] == json.loads(row["eval_acc_json"])[task.target]

@@ -9,8 +9,7 @@ import pytest
 from scipy.stats import t as student_t
 
 from sv.gains import curve
-from sv.tables import (PAPER_TABLE2, _f, compute_all, compute_table2, format_table, occurrences, raw_frame,
-                       read_raw, select_triplets, to_csv_text)
+from sv_bench.tables import PAPER_TABLE2, _f, compute_all, compute_table2, format_table, occurrences, raw_frame, read_raw, select_triplets, to_csv_text
 
 EPOCHS = list(range(1, 41))
 SPEC = {"grid": "unit", "robots": ["baxter", "kuka", "sawyer", "wam"], "full_size": 1000, "small_sizes": [10, 100],

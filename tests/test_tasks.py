@@ -7,8 +7,8 @@ import pytest
 
 from sv.datasets.generate import DataConfig
 from sv.errors import ConfigError
-from sv.grids import GRIDS, SELECTION, Grid, get
-from sv.tasks import Task, baseline_task, check_graph, data_task, mt_task, transfer_task
+from sv_bench.grids import GRIDS, SELECTION, Grid, get
+from sv_bench.tasks import Task, baseline_task, check_graph, data_task, mt_task, transfer_task
 
 DATA = data_task(DataConfig(robots=("kuka", "baxter", "sawyer", "wam"), n_train=100_000, n_eval=10_000), "0123456789")
 

@@ -7,7 +7,8 @@ from sv.datasets.synthetic import make_synthetic
 from sv.errors import ConfigError
 from sv.models import MTNet
 from sv.tracking import Tracker
-from sv.train import TrainConfig, run_task
+from sv.train import TrainConfig
+from sv.runs import load_mt_net, run_task
 
 PARAMS = {"kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "batch_size", "epochs",
           "dataset_hash", "device"}
@@ -105,14 +106,14 @@ def test_nested_runs(env):
 
 def test_load_mt_net_round_trip_and_refusals(env):
     tr = env["tracker"]
-    net = tr.load_mt_net(env["mt"].run_id)
+    net = load_mt_net(tr, env["mt"].run_id)
     assert isinstance(net, MTNet) and net.robots == ("kuka", "wam") and net.sl == 2
     for key, value in env["mt"].model.state_dict().items():
         assert torch.equal(net.state_dict()[key], value)
     with pytest.raises(ConfigError, match="not an MT-Net"):
-        tr.load_mt_net(env["trf"].run_id)
+        load_mt_net(tr, env["trf"].run_id)
     with pytest.raises(ConfigError, match="no MLflow run"):
-        tr.load_mt_net("f" * 32)
+        load_mt_net(tr, "f" * 32)
 
 
 def test_exception_ends_run_failed(env):
@@ -124,7 +125,7 @@ def test_exception_ends_run_failed(env):
     assert rec.run_id == run.run_id and rec.status == "FAILED"
     assert rec.tags["failure_reason"] == "RuntimeError: out of memory"
     with pytest.raises(ConfigError, match="did not finish"):
-        tr.load_mt_net(run.run_id)
+        load_mt_net(tr, run.run_id)
 
 
 def test_newest_finished_run_wins_and_cwd_is_untouched(env, tmp_path, monkeypatch):
@@ -141,7 +142,7 @@ def test_newest_finished_run_wins_and_cwd_is_untouched(env, tmp_path, monkeypatc
 
 def test_readers_refuse_a_store_that_is_not_there(env, tmp_path, capsys):
     # A mistyped --tracking-uri must not create an empty store and overwrite a report with "all missing".
-    from sv.cli import main
+    from sv_bench.cli import main
 
     out = tmp_path / "rep"
     empty = f"sqlite:///{tmp_path}/empty.db"

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from sv.executor import run_grid
-from sv.grids import get
-from sv.tracking import CURVES_ARTIFACT, MODEL_ARTIFACT, Tracker
+from sv_bench.run import run_grid
+from sv_bench.grids import get
+from sv.runs import CURVES_ARTIFACT
+from sv.tracking import MODEL_ARTIFACT, Tracker
 
 
 def free_port() -> int:

@@ -3,13 +3,14 @@
 import optuna
 import pytest
 
-from sv.cli import main
+from sv_bench.cli import main
 from sv.datasets import load
 from sv.datasets.synthetic import make_synthetic
 from sv.errors import ConfigError
 from sv.tracking import Tracker
-from sv.train import TrainConfig, run_task
-from sv.tune import TUNE_EXPERIMENT_PREFIX, batch_choices, best_params, load_study, tune
+from sv.train import TrainConfig
+from sv.runs import run_task
+from sv.tuning import TUNE_EXPERIMENT_PREFIX, batch_choices, best_params, load_study, tune
 
 EPOCHS = 4
 

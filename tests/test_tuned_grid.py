@@ -6,14 +6,15 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from sv.cli import main
-from sv.executor import run_grid
-from sv.grids import get
-from sv.report import TUNED_FILE, build_report
-from sv.tables import recompute
-from sv.tasks import Task
+from sv_bench.cli import main
+from sv_bench.run import run_grid
+from sv_bench.grids import get
+from sv_bench.reports.grid import TUNED_FILE, build_report
+from sv_bench.tables import recompute
+from sv_bench.tasks import Task
 from sv.tracking import Tracker
-from sv.tune import best_params, compare_grid, tune
+from sv.tuning import best_params, tune
+from sv_bench.reports.tuned import compare_grid
 from tests.conftest import fake_study
 
 ROOT = Path(__file__).resolve().parents[1]

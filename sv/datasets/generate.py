@@ -27,7 +27,14 @@ from ..robots.catalogue import PAPER_ROBOTS, check_ranges, resolve
 from ..robots.limits import TABLE_I
 from ..robots.solids import ALGORITHM as SOLID_ALGORITHM
 from ..robots.urdf import Robot, require_dof
-from ..sweep import DEFAULT_H, DEFAULT_STEP_FRACTION, ENGINE_VERSION, SweepConfig, SweptVolumeEngine, resolve_device
+from ..sweep import (
+    DEFAULT_H,
+    DEFAULT_STEP_FRACTION,
+    ENGINE_VERSION,
+    SweepConfig,
+    SweptVolumeEngine,
+    resolve_device,
+)
 from ..trajectories import sample_pairs
 from .store import META_FILE, read_meta, verify, write_dataset
 

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sv.robots.catalogue import PAPER_ROBOTS, resolve  # noqa: E402
 from sv.robots.limits import TABLE_I  # noqa: E402
-from sv.sweep import DEFAULT_H, SweepConfig, SweptVolumeEngine, _wp  # noqa: E402
+from sv.sweep import DEFAULT_H, SweepConfig, SweptVolumeEngine, warp_runtime  # noqa: E402
 from sv.trajectories import sample_pairs  # noqa: E402
 
 
@@ -45,7 +45,7 @@ def main() -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    wp = _wp()
+    wp = warp_runtime()
     pairs = sample_pairs(args.n, TABLE_I, seed=12345, split="train")
     rows, values = [], {}
     for name in args.robots.split(","):

@@ -30,10 +30,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from itertools import combinations
 
-from .datasets.generate import DataConfig
-from .errors import ConfigError
-from .gains import THRESHOLDS
-from .robots.catalogue import PAPER_ROBOTS
+from sv.datasets.generate import DataConfig
+from sv.errors import ConfigError
+from sv.gains import THRESHOLDS
+from sv.robots.catalogue import PAPER_ROBOTS
+
 from .tasks import Task, baseline_task, data_task, mt_task, transfer_task
 
 SELECTION = "best-triplets"
@@ -90,7 +91,7 @@ class Grid:
 
         ``data``: a dataset folder pinned with ``--data``; its recorded key is used (no robots needed).
         """
-        from .datasets.generate import pinned, plan
+        from sv.datasets.generate import pinned, plan
 
         if data:
             return pinned(self.data, data)[1]["key"][:10]

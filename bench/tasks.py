@@ -22,27 +22,20 @@ task; a transfer also needs its MT-Net task (same sources, SL, seed, epochs and
 dataset). Stage-2 tasks (reduced-data transfers) carry ``selection``: the name of
 the selection step (``sv.grids``) that chose their triplet from stage-1 results.
 
-``execute(task, ctx, deps)`` runs one task in the current process and returns an
-``Outcome``; a registry maps each kind to its runner (``RUNNERS``), so any
-executor (``sv.executor``) only ever ships (task, ctx, deps) to a worker.
+What a task does is in ``runners`` (a registry by kind), what became of it in ``outcomes``,
+what the tracking store holds for it in ``state``.
 """
 
 from __future__ import annotations
 
-import os
-import socket
-import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from .errors import ConfigError
+from sv.errors import ConfigError
+from sv.train import TrainConfig
 
 KINDS = ("data", "baseline", "mt", "transfer")
 TRAIN_KINDS = ("baseline", "mt", "transfer")
-STALE_REASON = "stale: invocation killed"
-
-# Outcome statuses. ok: the task's result exists (``finished`` now, ``done`` earlier).
-OK_STATUSES = ("finished", "done")
 
 
 def _join(robots: Sequence[str]) -> str:
@@ -133,7 +126,6 @@ class Task:
         return steps * heads * (1.0 + bs / 200.0) / 100.0
 
     def train_config(self, device: str = "auto"):
-        from .train import TrainConfig
 
         if self.kind == "baseline":
             hp = {k: v for k, v in (("lr", self.lr), ("adagrad_init", self.adagrad_init)) if v is not None}
@@ -215,224 +207,3 @@ def check_graph(tasks: Sequence[Task], external: Sequence[str] = ()) -> None:
 
     for k in keys:
         visit(k, ())
-
-
-# ---------------------------------------------------------------- outcomes
-@dataclass(frozen=True)
-class Outcome:
-    """What became of one task in one invocation.
-
-    status: finished (ran now) | done (a FINISHED run existed) | failed (ran and
-    failed, or earlier attempts are used up) | blocked (a dependency is not ok) |
-    busy (a live invocation elsewhere is running it)."""
-
-    key: str
-    status: str
-    run_id: str | None = None
-    reason: str | None = None
-    seconds: float = 0.0
-    info: dict = field(default_factory=dict)
-
-    @property
-    def ok(self) -> bool:
-        return self.status in OK_STATUSES
-
-
-@dataclass(frozen=True)
-class Context:
-    """Everything a worker needs besides the task (picklable; no open handles)."""
-
-    tracking_uri: str
-    experiment: str
-    grid: str
-    parent_run_id: str | None = None
-    robots_dir: str | None = None
-    data_dir: str | None = None
-    device: str = "auto"
-    threads: int = 1
-    progress: bool = False  # the data task's own progress bar (it runs alone: nothing else is ready)
-    data_path: str | None = None  # a dataset pinned with --data: used instead of generating
-
-
-# Per-process caches: a worker opens the tracking store and each dataset once.
-_TRACKERS: dict[tuple[str, str], object] = {}
-_DATASETS: dict[str, object] = {}
-
-
-def tracker_for(ctx: Context):
-    from .tracking import Tracker
-
-    k = (ctx.tracking_uri, ctx.experiment)
-    if k not in _TRACKERS:
-        _TRACKERS[k] = Tracker(ctx.tracking_uri, ctx.experiment)
-    return _TRACKERS[k]
-
-
-def dataset_at(path: str):
-    from .datasets import load
-
-    if path not in _DATASETS:
-        _DATASETS.clear()  # one dataset per grid: keep memory flat
-        _DATASETS[path] = load(path)
-    return _DATASETS[path]
-
-
-def _run_data(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outcome:
-    from .datasets.generate import generate, pinned
-    from .datasets.store import read_meta
-
-    tracker = tracker_for(ctx)
-    cfg = task.data
-    params = {"kind": "data", "robots": ",".join(cfg.robots), "n_train": cfg.n_train, "n_eval": cfg.n_eval,
-              "h": repr(cfg.h), "seed": cfg.seed, "geometry": cfg.geometry, "ranges": cfg.ranges,
-              "step_fraction": repr(cfg.step_fraction), "device": ctx.device}
-    tags = {"task_key": task.key, "sv_grid": ctx.grid, **task.tags()}
-    with tracker.start_run(params, tags=tags, parent_run_id=ctx.parent_run_id, run_name=task.label()) as run:
-        device = None if ctx.device == "auto" else ctx.device
-        if ctx.data_path:
-            path = pinned(cfg, ctx.data_path)[0]
-        else:
-            path = generate(cfg, robots_dir=ctx.robots_dir, data_dir=ctx.data_dir, device=device, progress=ctx.progress)
-        meta = read_meta(path)
-        run.set_tags({"dataset_path": str(path.resolve()), "dataset_hash": meta["content_hash"],
-                      "approximate_robots": ",".join(meta.get("approximate_robots", [])) or "none"})
-        run_id = run.run_id
-    return Outcome(task.key, "finished", run_id, info={"dataset": str(path.resolve())})
-
-
-def _run_training(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outcome:
-    from .train import run_task
-
-    tracker = tracker_for(ctx)
-    data_key = task.needs[0]
-    ds = dataset_at(deps[data_key].info["dataset"])
-    source = deps[task.needs[1]].run_id if task.kind == "transfer" else None
-    cfg = task.train_config(ctx.device)  # a transfer's robots/sl are checked against the source net
-    result = run_task(cfg, ds, tracker, task_key=task.key, parent_run_id=ctx.parent_run_id,
-                      source_run_id=source, run_name=task.label())
-    tracker.client.set_tag(result.run_id, "sv_grid", ctx.grid)
-    for k, v in task.tags().items():
-        tracker.client.set_tag(result.run_id, k, v)
-    if result.ok:
-        return Outcome(task.key, "finished", result.run_id)
-    return Outcome(task.key, "failed", result.run_id, result.failure_reason)
-
-
-RUNNERS: dict[str, Callable[[Task, Context, Mapping[str, Outcome]], Outcome]] = {
-    "data": _run_data, "baseline": _run_training, "mt": _run_training, "transfer": _run_training,
-}
-
-
-def execute(task: Task, deps: Mapping[str, Outcome], ctx: Context) -> Outcome:
-    """Run one task here (any process). Never raises for a task's own failure: an
-    exception becomes a ``failed`` outcome (the run, if one started, ends FAILED)."""
-    t0 = time.perf_counter()
-    if ctx.threads:
-        import torch
-
-        torch.set_num_threads(ctx.threads)
-    try:
-        out = RUNNERS[task.kind](task, ctx, deps)
-    except KeyboardInterrupt:
-        raise
-    except Exception as exc:  # noqa: BLE001 - recorded, not swallowed: the outcome carries it
-        out = Outcome(task.key, "failed", None, f"{type(exc).__name__}: {exc}"[:2000])
-    return Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0, out.info)
-
-
-# ---------------------------------------------------------------- run states
-def _pid_start(pid: int) -> str | None:
-    """Start time of a process (clock ticks since boot), to tell a reused pid apart; None if gone."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[19]
-    except (OSError, IndexError):
-        return None
-
-
-def owner_tags() -> dict[str, str]:
-    """Tags naming this process, put on an invocation's parent run."""
-    return {"sv_host": socket.gethostname(), "sv_pid": str(os.getpid()), "sv_pid_start": _pid_start(os.getpid()) or ""}
-
-
-def owner_alive(tags: Mapping[str, str]) -> bool | None:
-    """True/False for a process on this host; None when it ran on another host (unknown)."""
-    if tags.get("sv_host") != socket.gethostname():
-        return None if tags.get("sv_host") else False
-    try:
-        pid = int(tags.get("sv_pid", ""))
-    except ValueError:
-        return False
-    start = _pid_start(pid)
-    return start is not None and start == tags.get("sv_pid_start", start)
-
-
-@dataclass
-class TaskState:
-    """What the tracking store holds for one task key."""
-
-    key: str
-    finished: list = field(default_factory=list)  # RunRecords, newest first
-    failed: list = field(default_factory=list)  # genuine failures (not stale, not killed)
-    running: list = field(default_factory=list)  # live elsewhere
-    stale: list = field(default_factory=list)  # RUNNING but their invocation is gone
-    other: list = field(default_factory=list)  # KILLED, stale-marked FAILED
-
-    def status(self, max_attempts: int) -> str:
-        if self.finished:
-            return "done"
-        if self.running:
-            return "running"
-        if len(self.failed) >= max_attempts:
-            return "failed"
-        if self.stale:
-            return "stale"
-        return "retry" if self.failed else "pending"
-
-    @property
-    def reason(self) -> str | None:
-        return self.failed[0].tags.get("failure_reason") if self.failed else None
-
-
-def _stale(run, parents: Mapping[str, object], reclaim: bool) -> bool:
-    if reclaim:
-        return True
-    owner = run if run.tags.get("sv_role") == "invocation" else parents.get(run.parent_run_id)
-    if owner is None:
-        return True  # no invocation to ask: the process that started it is gone
-    if owner is not run and owner.status != "RUNNING":
-        return True  # the invocation ended but left this run open (its worker died)
-    return owner_alive(owner.tags) is False
-
-
-def scan(tracker, keys: Sequence[str], *, reclaim: bool = False) -> dict[str, TaskState]:
-    """Read every run of the experiment once and sort the runs of ``keys`` by state."""
-    runs = tracker.find_runs({}, status=None)
-    by_id = {r.run_id: r for r in runs}
-    states = {k: TaskState(k) for k in keys}
-    for r in runs:
-        st = states.get(r.tags.get("task_key"))
-        if st is None:
-            continue
-        if r.status == "FINISHED":
-            st.finished.append(r)
-        elif r.status == "RUNNING":
-            (st.stale if _stale(r, by_id, reclaim) else st.running).append(r)
-        elif r.status == "FAILED" and not str(r.tags.get("failure_reason", "")).startswith("stale:"):
-            st.failed.append(r)
-        else:
-            st.other.append(r)
-    return states
-
-
-def stale_invocations(tracker, grid: str, *, reclaim: bool = False) -> list:
-    """RUNNING parent runs of ``grid`` whose process is gone."""
-    runs = tracker.find_runs({"sv_role": "invocation", "sv_grid": grid}, status="RUNNING")
-    return [r for r in runs if _stale(r, {}, reclaim)]
-
-
-def mark_failed(tracker, run_id: str, reason: str = STALE_REASON) -> None:
-    """End a run FAILED with ``reason`` (used for runs left RUNNING by a killed invocation)."""
-    from .tracking import TrackedRun
-
-    TrackedRun(tracker.client, run_id).end("failed", reason)

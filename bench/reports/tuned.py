@@ -1,264 +1,18 @@
-"""Hyperparameter tuning with Optuna (``sv-bench tune``) and the tuned-vs-untuned comparison.
-
-The paper fixes the training protocol (Adagrad, lr 0.1, batch size n // 100); a
-transfer gain measured against a baseline with those fixed values might only be a
-gain over a badly tuned baseline. ``tune`` searches what ``sv.train.TrainConfig``
-exposes for one baseline or transfer configuration:
-
-* ``lr``: log-uniform in [1e-3, 1];
-* ``batch_size``: categorical, the default rule's value b = max(1, n // 100) (or
-  ``--batch-size``) times 1/4, 1/2, 1, 2, 4 (within 1..n);
-* ``adagrad_init``: log-uniform in [1e-3, 1] (the initial Adagrad accumulator).
-
-The optimiser itself (Adagrad) is not tuned: TrainConfig has no optimiser field.
-Epochs are fixed (``--epochs``): they are the budget the speedup is measured in.
-
-Objective: the final eval accuracy (maximised). After every epoch a trial reports
-its eval accuracy (``trial.report(acc, epoch)``) and a ``MedianPruner`` stops it
-when it is below the median of earlier trials at that epoch (``optuna.TrialPruned``);
-a diverged run is pruned too. The sampler is ``TPESampler`` seeded by ``seed`` (and, on
-resume, the number of trials so far).
-
-The study lives in RDB storage (``--storage sqlite:///tune.db``), so it is
-resumable: rerunning the same command continues the same study until ``trials``
-trials are COMPLETE or PRUNED. Trials of a killed tuner (RUNNING without a heartbeat)
-are failed by Optuna's heartbeat and not counted; their MLflow runs are marked
-FAILED. The study records its configuration (``user_attrs``) and refuses a rerun
-with another one.
-
-Every trial is one MLflow run in experiment ``sv-bench-tune/<study>`` (tags
-``optuna_study``, ``optuna_trial``, ``optuna_state``; the usual params and per-epoch
-metrics). ``best_params(study)`` gives the best trial's values as TrainConfig
-keywords.
-
-Grids (``sv-bench run --grid G --tuned STUDY|auto --tune-storage URL``): ``tuned_baselines``
-checks each study against the grid's baselines (kind, robot, data size, epochs and
-dataset hash recorded in its ``sv_config``) and gives ``TunedBaseline`` values that
-``sv.grids.Grid.stage1`` turns into baselines with those hyperparameters (other task
-keys, tag ``sv_tuned_study``); ``compare_grid`` puts an untuned and a tuned report's
-Tables III and IV side by side (``sv-bench compare-tuned``).
-"""
+"""The tuned-vs-untuned comparisons: one baseline/transfer (``compare``), two grid reports (``compare_grid``)."""
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from .errors import ConfigError
+from sv.errors import ConfigError
+from sv.runs import load_mt_net
+from sv.tuning import best_params, default_study_name, summary, tune
 
-TUNE_EXPERIMENT_PREFIX = "sv-bench-tune/"
-BATCH_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
-LR_RANGE = (1e-3, 1.0)
-ADAGRAD_INIT_RANGE = (1e-3, 1.0)
-HEARTBEAT_S = 10
-GRACE_S = 30
-
-
-def _optuna():
-    import warnings
-
-    import optuna
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    # Heartbeats (how a killed tuner's trials are failed) are marked experimental.
-    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-    return optuna
-
-
-def default_study_name(kind: str, robot: str, datasize: int, source: str | None = None, hl: int | None = None) -> str:
-    name = f"{kind}-{robot}-n{datasize}"
-    return name + (f"-hl{hl}-from-{source[:8]}" if kind == "transfer" else "")
-
-
-def batch_choices(datasize: int, base: int | None = None) -> list[int]:
-    from .train import default_batch_size
-
-    base = base or default_batch_size(datasize)
-    return sorted({min(datasize, max(1, round(base * f))) for f in BATCH_FACTORS})
-
-
-def storage_for(url: str):
-    """RDB storage with a heartbeat (so a killed tuner's RUNNING trials become FAIL)."""
-    optuna = _optuna()
-    if "://" not in url:
-        url = f"sqlite:///{Path(url).expanduser().resolve()}"
-    from .tracking import create_sqlite_atomically, sqlite_file
-
-    db = sqlite_file(url)
-    if db is not None:  # two tuners creating one new file at once: one builds it, the other opens it
-
-        def init(tmp_url):
-            optuna.storages.RDBStorage(tmp_url).engine.dispose()
-
-        try:
-            create_sqlite_atomically(db, init)
-        except OSError as exc:
-            raise ConfigError(f"--storage {url}: cannot create the database ({exc.strerror or exc})") from None
-    return optuna.storages.RDBStorage(url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
-                                      engine_kwargs={"connect_args": {"timeout": 60}} if db is not None else {})
-
-
-def load_study(name: str, storage):
-    optuna = _optuna()
-    if isinstance(storage, str):
-        storage = storage_for(storage)
-    try:
-        return optuna.load_study(study_name=name, storage=storage)
-    except KeyError:
-        raise ConfigError(f"no Optuna study {name!r} in {storage.url if hasattr(storage, 'url') else storage}") from None
-
-
-def best_params(study, storage=None) -> dict:
-    """TrainConfig keywords of the best trial (lr, batch_size, adagrad_init). ``study``: a Study or its name."""
-    if isinstance(study, str):
-        if storage is None:
-            raise ConfigError("best_params(name) needs the storage URL")
-        study = load_study(study, storage)
-    try:
-        params = dict(study.best_trial.params)
-    except ValueError:
-        raise ConfigError(f"study {study.study_name} has no completed trial yet") from None
-    return {"lr": float(params["lr"]), "batch_size": int(params["batch_size"]),
-            "adagrad_init": float(params["adagrad_init"])}
-
-
-def _counted(study) -> int:
-    optuna = _optuna()
-    states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
-    return len(study.get_trials(deepcopy=False, states=states))
-
-
-def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, study_name: str | None = None,
-         dataset: str | None = None, source: str | None = None, hl: int | None = None, epochs: int = 100,
-         seed: int = 0, batch_size: int | None = None, device: str = "cpu", tracking_uri: str | None = None,
-         source_tracking_uri: str | None = None, threads: int | None = None, progress: bool = False):
-    """Run (or continue) a study until ``trials`` trials are COMPLETE or PRUNED; returns the Study."""
-    import torch
-
-    from .datasets import load
-    from .tracking import Tracker
-    from .train import TrainConfig, default_batch_size, label_normaliser, train
-
-    optuna = _optuna()
-    if kind not in ("baseline", "transfer"):
-        raise ConfigError(f"--kind must be baseline or transfer, got {kind!r}")
-    if trials < 1:
-        raise ConfigError(f"--trials must be >= 1, got {trials}")
-    if kind == "transfer" and (not source or hl is None):
-        raise ConfigError("a transfer study needs --source RUN_ID (an MT-Net run) and --hl K")
-    if kind == "baseline" and (source or hl is not None):
-        raise ConfigError("a baseline study takes no --source or --hl")
-    if dataset is None:
-        raise ConfigError("--dataset is required (a folder made by `sv-bench data` or a grid's data task)")
-    ds = load(dataset)
-    study_name = study_name or default_study_name(kind, robot, datasize, source, hl)
-    tracker = Tracker(tracking_uri, TUNE_EXPERIMENT_PREFIX + study_name)
-    net = None
-    if kind == "transfer":
-        net = Tracker(source_tracking_uri or tracking_uri).load_mt_net(source)
-    base = TrainConfig(kind, target=robot, hl=hl, datasize=datasize, epochs=epochs, seed=seed, device=device,
-                       batch_size=batch_size)
-    base.resolve(ds, net)  # bad robot / size / source fail before the study is touched
-    choices = batch_choices(datasize, batch_size)
-    config = {"kind": kind, "robot": robot, "datasize": datasize, "epochs": epochs, "seed": seed,
-              "dataset_hash": ds.content_hash, "source": source or "", "hl": hl, "batch_choices": choices}
-    rdb = storage_for(storage)
-    pruner = optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=max(1, epochs // 4))
-    study = optuna.create_study(study_name=study_name, storage=rdb, direction="maximize", pruner=pruner,
-                                load_if_exists=True)
-    # Seeded by (seed, trials so far): a resumed study does not redraw the random startup points it already tried.
-    study.sampler = optuna.samplers.TPESampler(seed=seed + 1000 * len(study.trials), n_startup_trials=min(5, trials))
-    recorded = study.user_attrs.get("sv_config")
-    if recorded is None:
-        study.set_user_attr("sv_config", config)
-        # The paper's values are trial 0: the tuned result is never worse than them on the tuning seed.
-        paper = {"lr": 0.1, "batch_size": batch_size or default_batch_size(datasize), "adagrad_init": 0.1}
-        if paper["batch_size"] in choices:
-            study.enqueue_trial(paper)
-    elif json.loads(json.dumps(recorded)) != json.loads(json.dumps(config)):
-        raise ConfigError(f"study {study_name} was made for {recorded}, not {config}; pass another --study")
-    study.set_user_attr("mlflow_experiment", tracker.experiment)
-    study.set_user_attr("mlflow_tracking_uri", tracker.uri)
-    _close_orphans(study, tracker)
-    norm_robot, scale = label_normaliser(ds)
-
-    def objective(trial):
-        cfg = replace(base, lr=trial.suggest_float("lr", *LR_RANGE, log=True),
-                      batch_size=trial.suggest_categorical("batch_size", choices),
-                      adagrad_init=trial.suggest_float("adagrad_init", *ADAGRAD_INIT_RANGE, log=True))
-        cfg = cfg.resolve(ds, net)
-        params = {**cfg.params(), "dataset_hash": ds.content_hash, "normaliser_robot": norm_robot,
-                  "normaliser_litres": repr(scale)}
-        tags = {"optuna_study": study_name, "optuna_trial": str(trial.number), "source_run_id": source,
-                "sv_kind": f"tune-{kind}"}
-        with tracker.start_run(params, tags=tags, run_name=f"{study_name}-t{trial.number}") as run:
-            trial.set_user_attr("mlflow_run_id", run.run_id)
-            key = f"eval_acc_{robot}"
-
-            def on_epoch(epoch, metrics):
-                run.log_metrics(epoch, metrics)
-                acc = metrics[key]
-                if math.isfinite(acc):
-                    trial.report(acc, epoch)
-                    if trial.should_prune():
-                        raise optuna.TrialPruned(f"pruned at epoch {epoch} (eval accuracy {acc:.2f} %)")
-
-            try:
-                result = train(cfg, ds, net, on_epoch=on_epoch)
-            except optuna.TrialPruned as exc:
-                run.set_tags({"optuna_state": "PRUNED"})
-                run.end("killed", str(exc))
-                raise
-            if not result.ok:
-                run.set_tags({"optuna_state": "PRUNED"})
-                run.end("failed", result.failure_reason)
-                raise optuna.TrialPruned(result.failure_reason)
-            for fit in result.fits.values():
-                run.log_fit(fit)
-            run.set_tags({"optuna_state": "COMPLETE"})
-            return result.accuracy
-
-    left = trials - _counted(study)
-    old = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        while left > 0:
-            study.optimize(objective, n_trials=left, catch=(), show_progress_bar=progress, gc_after_trial=False)
-            left = trials - _counted(study)  # a failed trial (exception) would raise; pruned ones count
-    finally:
-        torch.set_num_threads(old)
-    return study
-
-
-def _close_orphans(study, tracker) -> None:
-    """Fail RUNNING trials whose heartbeat stopped, and their MLflow runs."""
-    optuna = _optuna()
-    optuna.storages.fail_stale_trials(study)
-    states = {t.number: t.state for t in study.get_trials(deepcopy=False)}
-    from .tasks import mark_failed
-
-    for r in tracker.find_runs({"optuna_study": study.study_name}, status="RUNNING"):
-        n = int(r.tags.get("optuna_trial", -1))
-        if states.get(n) != optuna.trial.TrialState.RUNNING:
-            mark_failed(tracker, r.run_id, "stale: tuner killed")
-
-
-def summary(study) -> dict:
-    optuna = _optuna()
-    count = {s.name: len(study.get_trials(deepcopy=False, states=(s,))) for s in optuna.trial.TrialState}
-    out = {"study": study.study_name, "trials": {k: v for k, v in count.items() if v}}
-    try:
-        out["best_value"] = study.best_value
-        out["best_params"] = best_params(study)
-        out["best_trial"] = study.best_trial.number
-        out["best_run_id"] = study.best_trial.user_attrs.get("mlflow_run_id")
-    except (ValueError, ConfigError):
-        pass
-    return out
-
+# IMPORTS
+from .markdown import frame_table
+from .markdown import table as md_table
 
 # ---------------------------------------------------------------- tuned vs untuned
 MODELS = ("baseline_paper", "baseline_tuned", "transfer_paper", "transfer_tuned")
@@ -285,9 +39,9 @@ def compare(*, grid_tracking_uri: str, dataset: str, robots, datasize: int, epoc
     import pandas as pd
     import torch
 
-    from .datasets import load
-    from .tracking import Tracker
-    from .train import TrainConfig, train
+    from sv.datasets.store import load
+    from sv.tracking import Tracker
+    from sv.train import TrainConfig, train
 
     ds = load(dataset)
     grid = Tracker(grid_tracking_uri)
@@ -300,7 +54,7 @@ def compare(*, grid_tracking_uri: str, dataset: str, robots, datasize: int, epoc
         for robot in robots:
             tr = _grid_transfer(grid, robot, datasize, n_src)
             source, hl = tr.tags["source_run_id"], int(tr.params["hl"])
-            net = grid.load_mt_net(source)
+            net = load_mt_net(grid, source)
             bl = [r for r in grid.find_runs({"sv_kind": "baseline"}) if r.params.get("target") == robot
                   and r.params.get("datasize") == str(datasize)]
             grid_rows.append({"robot": robot, "grid_baseline_seed0": bl[0].metrics.get(f"eval_acc_{robot}") if bl else None,
@@ -354,14 +108,6 @@ def compare(*, grid_tracking_uri: str, dataset: str, robots, datasize: int, epoc
     return out
 
 
-def _md(df) -> str:
-    cols = [str(c) for c in df.columns]
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r.values) + " |")
-    return "\n".join(lines)
-
-
 def _write_readme(out: Path, piv, studies, g, setup: dict) -> None:
     survives = piv["gain_vs_tuned_baseline"]
     n_pos = int((survives > 0).sum())
@@ -395,7 +141,7 @@ source net loaded from the grid's MLflow store.
 
 {verdict}
 
-{_md(table)}
+{frame_table(table)}
 
 Columns `gain_*` are differences of the means in percentage points.
 
@@ -403,7 +149,7 @@ Columns `gain_*` are differences of the means in percentage points.
 
 {seed0}
 
-{_md(g.reset_index())}
+{frame_table(g.reset_index())}
 
 The grid trains every task with seed 0; the comparison above retrains on other seeds, so the two gains
 are two draws of the same quantity. (Before the fix in `sv.train.build_model`, which gives MT-Nets an
@@ -414,7 +160,7 @@ The same question on the grid itself (`sv-bench run --grid smoke --tuned auto`: 
 
 ## Best hyperparameters per study (on seed 0)
 
-{_md(studies)}
+{frame_table(studies)}
 
 ## Caveats
 
@@ -439,159 +185,9 @@ compare(grid_tracking_uri="sqlite:///<smoke store>/mlflow.db", dataset="<smoke d
     (out / "README.md").write_text(text)
 
 
-# ---------------------------------------------------------------- grids: sv-bench run --tuned
-AUTO = "auto"  # --tuned auto: every grid baseline with a study under its default name
-
-
-@dataclass(frozen=True)
-class TunedBaseline:
-    """A grid baseline (robot, datasize) trained with the best hyperparameters of ``study``."""
-
-    study: str
-    robot: str
-    datasize: int
-    lr: float
-    batch_size: int
-    adagrad_init: float
-    best_value: float | None = None  # the study's best final eval accuracy (on its tuning seed)
-    best_trial: int | None = None
-    n_trials: int = 0  # complete + pruned
-    tuning_seed: int | None = None
-
-    def row(self) -> dict:
-        return asdict(self)
-
-
-def _open_storage(url: str):
-    """The study storage; a sqlite file that does not exist is refused (nothing is created)."""
-    path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else (url if "://" not in url else None)
-    if path is not None and not Path(path).expanduser().is_file():
-        raise ConfigError(f"--tune-storage {url}: no such file (the storage `sv-bench tune --storage` wrote)")
-    try:
-        return storage_for(url)
-    except Exception as exc:  # noqa: BLE001 - a bad URL or an unreadable database: one line
-        raise ConfigError(f"--tune-storage {url}: cannot open it ({type(exc).__name__}: {exc})"[:500]) from None
-
-
-def grid_dataset_hash(grid, tracker=None, data_id: str | None = None, *, robots_dir=None, data_dir=None,
-                      data=None) -> str | None:
-    """Content hash of the dataset the grid trains on, without making it: the pinned ``--data`` folder,
-    else the grid's finished data run in ``tracker``, else a finished copy under ./data or ``data_dir``;
-    None when there is none yet."""
-    from . import settings
-    from .datasets.generate import find_committed, plan
-    from .datasets.store import read_meta
-    from .errors import DatasetError
-
-    if data:
-        from .datasets.generate import pinned
-
-        return pinned(grid.data, data)[1]["content_hash"]
-    if tracker is not None:
-        run = tracker.find_run(grid.data_task(data_id or grid.data_id(robots_dir)).key)
-        if run is not None and run.tags.get("dataset_hash"):
-            return run.tags["dataset_hash"]
-    key = plan(grid.data, grid.robots_source(robots_dir)).key
-    for folder in (find_committed(key), settings.data_dir(data_dir) / f"sv-{key[:16]}"):
-        try:
-            meta = read_meta(folder) if folder is not None else None
-        except DatasetError:
-            continue
-        if meta is not None and meta.get("key") == key:
-            return meta["content_hash"]
-    return None
-
-
-def tuned_baselines(grid, studies, storage: str | None, *, dataset_hash: str | None) -> dict[tuple[str, int], TunedBaseline]:
-    """{(robot, datasize): TunedBaseline} for the grid's baselines tuned by ``studies``.
-
-    ``studies``: study names (each applies to the robot and data size it was made for) and/or
-    ``auto`` (every (robot, size) of the grid's baselines with a study named
-    ``default_study_name("baseline", robot, size)`` in ``storage``). A study is refused (one-line
-    ConfigError naming it and the field) unless its recorded config is a baseline of one of the
-    grid's robots at one of its baseline sizes, with the grid's epochs, on the grid's dataset."""
-    studies = [s for s in (studies or ()) if s]
-    if not studies:
-        if storage:
-            raise ConfigError(f"--tune-storage {storage} needs --tuned STUDY (repeatable) or --tuned {AUTO}")
-        return {}
-    if not storage:
-        raise ConfigError("--tuned needs --tune-storage URL (the Optuna storage `sv-bench tune --storage` wrote)")
-    optuna = _optuna()
-    rdb = _open_storage(storage)
-    sizes = sorted({grid.full_size, *grid.small_sizes})
-    names: list[str] = []
-    for s in studies:
-        if s != AUTO:
-            names.append(s)
-            continue
-        have = set(optuna.get_all_study_names(storage=rdb))
-        found = [n for r in sorted(grid.robots) for size in sizes
-                 if (n := default_study_name("baseline", r, size)) in have]
-        if not found:
-            raise ConfigError(f"--tuned {AUTO}: no study named baseline-<robot>-n<size> for a baseline of grid "
-                              f"{grid.name} (robots {', '.join(sorted(grid.robots))}; sizes {sizes}) in {storage}")
-        names.extend(found)
-    out: dict[tuple[str, int], TunedBaseline] = {}
-    for name in dict.fromkeys(names):
-        study = load_study(name, rdb)
-        cfg = study.user_attrs.get("sv_config")
-        if not isinstance(cfg, dict):
-            raise ConfigError(f"study {name}: no sv_config in its user_attrs (it was not made by `sv-bench tune`)")
-        robot, size = cfg.get("robot"), cfg.get("datasize")
-        if cfg.get("kind") != "baseline":
-            raise ConfigError(f"study {name}: kind is {cfg.get('kind')!r}; --tuned takes baseline studies "
-                              f"(`sv-bench tune --kind baseline`)")
-        if robot not in grid.robots:
-            raise ConfigError(f"study {name}: robot is {robot!r}, not a robot of grid {grid.name} "
-                              f"({', '.join(sorted(grid.robots))})")
-        if size not in sizes:
-            raise ConfigError(f"study {name}: datasize is {size!r}; grid {grid.name} trains baselines at n = "
-                              f"{', '.join(map(str, sizes))}")
-        if cfg.get("epochs") != grid.epochs:
-            raise ConfigError(f"study {name}: epochs is {cfg.get('epochs')!r}; grid {grid.name} trains for "
-                              f"{grid.epochs} epochs (tune with --epochs {grid.epochs})")
-        if dataset_hash is None:
-            raise ConfigError(f"study {name}: cannot check its dataset_hash: grid {grid.name}'s dataset is not made "
-                              f"yet (run `sv-bench run --grid {grid.name}` untuned, or `sv-bench data`, first)")
-        if cfg.get("dataset_hash") != dataset_hash:
-            raise ConfigError(f"study {name}: dataset_hash is {str(cfg.get('dataset_hash'))[:16]}, grid {grid.name}'s "
-                              f"dataset is {dataset_hash[:16]} (tune with --dataset <the grid's dataset folder>)")
-        if (robot, size) in out:
-            raise ConfigError(f"studies {out[robot, size].study} and {name} both tune the {robot} baseline at "
-                              f"n={size}; pass one of them")
-        hp = best_params(study)
-        s = summary(study)
-        out[robot, size] = TunedBaseline(name, robot, int(size), hp["lr"], hp["batch_size"], hp["adagrad_init"],
-                                         s.get("best_value"), s.get("best_trial"),
-                                         sum(s["trials"].get(k, 0) for k in ("COMPLETE", "PRUNED")), cfg.get("seed"))
-    return out
-
-
-def resolve_tuned(grid, studies, storage, tracker=None, data_id: str | None = None, *, robots_dir=None,
-                  data_dir=None, data=None) -> dict[tuple[str, int], TunedBaseline]:
-    """``tuned_baselines`` with the grid's dataset hash looked up (``grid_dataset_hash``); {} untuned."""
-    if not studies and not storage:
-        return {}
-    dataset_hash = None
-    if studies and storage:
-        dataset_hash = grid_dataset_hash(grid, tracker, data_id, robots_dir=robots_dir, data_dir=data_dir, data=data)
-    return tuned_baselines(grid, studies, storage, dataset_hash=dataset_hash)
-
-
-def tuned_cli(studies, storage: str | None) -> str:
-    """The ``--tuned``/``--tune-storage`` part of a command line, as reports print it ("" untuned)."""
-    return "".join(f" --tuned {s}" for s in studies) + (f" --tune-storage {storage}" if storage else "")
-
-
-def tuned_tag(tuned) -> str:
-    """One-line summary of a grid's tuned baselines (a parent run tag)."""
-    return ";".join(f"{t.robot}:n{t.datasize}={t.study}" for _, t in sorted(tuned.items())) or "none"
-
-
 # ---------------------------------------------------------------- grids: untuned vs --tuned reports
 def _report_tables(folder: Path):
-    from .tables import RAW_FILE, SPEC_FILE, compute_all, read_raw
+    from ..tables import RAW_FILE, SPEC_FILE, compute_all, read_raw
 
     folder = Path(folder)
     if not (folder / RAW_FILE).is_file() or not (folder / SPEC_FILE).is_file():
@@ -618,7 +214,7 @@ def compare_grid(untuned, tuned, *, out="reports/tuned_vs_untuned/grid", datasiz
     baseline). Writes ``out``/table3.csv, table4.csv, occurrences.csv, baselines.csv and README.md."""
     import pandas as pd
 
-    from .tables import final_accuracy, format_table, to_csv_text
+    from ..tables import final_accuracy, format_table, to_csv_text
 
     spec_u, raw_u, tab_u = _report_tables(untuned)
     spec_t, raw_t, tab_t = _report_tables(tuned)
@@ -806,14 +402,13 @@ def _write_grid_readme(out, untuned, tuned, spec, sizes, t3, t4, occ, base, sel_
                       f"sv-bench report --grid {g} --out {untuned}",
                       f"sv-bench report --grid {g}{opts} --tune-storage sqlite:///tune.db --out {tuned}",
                       f"sv-bench compare-tuned {untuned} {tuned} --out {out}"])
-    table = "\n".join(["| " + " | ".join(h) + " |" for h in [[
+    table = md_table([
         "n", "# src", "triplet", "final-accuracy gain (Table IV, pp)", "asymptote gain (Table III, pp)",
         "accuracy transferability", "speedup transferability", "avg speedup (epochs)", "transfers above baseline",
-        "gain survives?"]]] + ["|" + "---|" * 10] + ["| " + " | ".join(r) + " |" for r in rows])
+        "gain survives?"], rows, compact=True)
 
     def md(header, body):
-        return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-                         + ["| " + " | ".join(r) + " |" for r in body])
+        return md_table(header, body, compact=True)
 
     sel_note = ("The selected triplets are the same in both runs." if sel_u == sel_t else
                 f"The selection differs (untuned {sel_u}, tuned {sel_t}): a full-data baseline was tuned, so Table II "

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .gains import transfer_gain
+from sv.gains import transfer_gain
 
 RAW_COLUMNS = (
     "run_id", "task_key", "kind", "sources", "n_src", "target", "sl", "hl", "datasize", "seed", "epochs", "stage",

@@ -26,9 +26,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sv.batched import BatchedExecutor  # noqa: E402
-from sv.datasets.generate import generate  # noqa: E402
 from sv.executor import run_grid  # noqa: E402
 from sv.grids import get  # noqa: E402
+
+from sv.datasets.generate import generate  # noqa: E402
 from sv.tracking import Tracker  # noqa: E402
 
 

@@ -26,9 +26,11 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from .errors import ConfigError
-from .executor import Ledger
-from .tasks import Outcome, Task
+from sv.errors import ConfigError, failure_reason
+
+from ..outcomes import Outcome
+from ..tasks import Task
+from .base import Ledger
 
 
 def _ray():
@@ -113,7 +115,7 @@ class RayExecutor:
                     try:
                         out = ray.get(ref)
                     except Exception as exc:  # noqa: BLE001 - worker died, task raised past execute()
-                        out = Outcome(task.key, "failed", reason=f"ray: {type(exc).__name__}: {exc}"[:2000])
+                        out = Outcome(task.key, "failed", reason=failure_reason(exc, "ray: "))
                     book.finish(task, out)
         except BaseException:
             for ref in running:

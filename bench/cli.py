@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .errors import SVBenchError
+from sv.errors import SVBenchError
 
 
 def _robots_list(text: str) -> list[str]:
@@ -39,7 +39,7 @@ def _add_data(sub) -> None:
 
 
 def _cmd_data(args) -> int:
-    from .datasets.generate import DataConfig, generate
+    from sv.datasets.generate import DataConfig, generate
 
     cfg = DataConfig.from_cli(args)
     path = generate(cfg, robots_dir=args.robots_dir, data_dir=args.data_dir, out=args.out,
@@ -79,9 +79,10 @@ def _add_train(sub) -> None:
 
 
 def _cmd_train(args) -> int:
-    from .datasets import load
-    from .tracking import DEFAULT_EXPERIMENT, Tracker
-    from .train import TrainConfig, run_task
+    from sv.datasets.store import load
+    from sv.runs import run_task
+    from sv.tracking import DEFAULT_EXPERIMENT, Tracker
+    from sv.train import TrainConfig
 
     common = dict(datasize=args.datasize, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
                   seed=args.seed, device=args.device)
@@ -157,8 +158,8 @@ def _add_tasks(sub) -> None:
 def _cmd_tasks(args) -> int:
     from collections import Counter
 
-    from .executor import task_table
     from .grids import get
+    from .listing import task_table
 
     rows, selection, note = task_table(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
                                        experiment=args.experiment, robots_dir=args.robots_dir,
@@ -204,8 +205,10 @@ def _add_run(sub) -> None:
 
 
 def _cmd_run(args) -> int:
-    from .executor import GRID_STATUSES, make_executor, run_grid
+    from .executors.base import make_executor
     from .grids import get
+    from .outcomes import GRID_STATUSES
+    from .run import run_grid
 
     grid = get(args.grid)
     executor = None
@@ -249,7 +252,7 @@ def _add_report(sub) -> None:
 
 def _cmd_report(args) -> int:
     from .grids import get
-    from .report import build_report
+    from .reports.grid import build_report
 
     folder = build_report(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
                           experiment=args.experiment, robots_dir=args.robots_dir, out=args.out, data=args.data,
@@ -284,7 +287,7 @@ def _add_tune(sub) -> None:
 def _cmd_tune(args) -> int:
     import json
 
-    from .tune import summary, tune
+    from sv.tuning import summary, tune
 
     study = tune(args.kind, args.robot, args.datasize, args.trials, args.storage, study_name=args.study,
                  dataset=args.dataset, source=args.source, hl=args.hl, epochs=args.epochs, seed=args.seed,
@@ -305,7 +308,7 @@ def _add_compare_tuned(sub) -> None:
 
 
 def _cmd_compare_tuned(args) -> int:
-    from .tune import compare_grid
+    from .reports.tuned import compare_grid
 
     print(compare_grid(args.untuned, args.tuned, out=args.out, datasizes=args.datasize) / "README.md")
     return 0
@@ -327,14 +330,16 @@ def _add_analyze(sub) -> None:
 
 
 def _cmd_analyze(args) -> int:
-    from .analysis import run_analysis
     from .grids import get
+    from .reports.analysis import AnalysisOptions, run_analysis
+    from .session import GridSession
 
-    folder = run_analysis(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri, experiment=args.experiment,
-                          robots_dir=args.robots_dir, out=args.out, increments=args.increments, fixed=args.fixed,
-                          sequence=args.sequence, device=None if args.device == "auto" else args.device,
-                          data=args.data, tuned=args.tuned, tune_storage=args.tune_storage)
-    print(folder / "README.md")
+    options = AnalysisOptions(increments=args.increments, fixed=args.fixed, sequence=args.sequence,
+                              device=None if args.device == "auto" else args.device)
+    session = GridSession.open(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
+                               experiment=args.experiment, robots_dir=args.robots_dir, data=args.data,
+                               tuned=args.tuned, tune_storage=args.tune_storage, create=False)
+    print(run_analysis(session, options, out=args.out) / "README.md")
     return 0
 
 

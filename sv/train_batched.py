@@ -36,7 +36,6 @@ exactly like ``sv.train.run_task``.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -50,7 +49,15 @@ from .errors import ConfigError
 from .gains import fit_curve
 from .gradnorm import MIN_WEIGHT
 from .models import MTNet, SVNet
-from .train import TrainConfig, TrainResult, _deterministic, build_model, label_normaliser, log_result, run_params
+from .train import (
+    TrainConfig,
+    TrainResult,
+    _deterministic,
+    build_model,
+    default_batch_size,
+    label_normaliser,
+    pick_device,
+)
 
 ADAGRAD_EPS = 1e-10  # torch.optim.Adagrad's default
 EVAL_CHUNK_ELEMS = 1 << 25  # bound on T * rows * width of one eval forward chunk (128 MiB of float32)
@@ -66,8 +73,10 @@ def shape_key(cfg: TrainConfig) -> tuple:
 
 
 def group_key(cfg: TrainConfig) -> tuple:
-    """Resolved configs with equal keys can be trained in one batch."""
-    key = (*shape_key(cfg), cfg.batch_size, steps_per_epoch(cfg), cfg.device)
+    """Configs with equal keys can be trained in one batch. Resolved or not (the batch size and device
+    are taken as ``TrainConfig.resolve`` fills them), so a scheduler can group tasks before loading data."""
+    bs = cfg.batch_size or default_batch_size(cfg.datasize)
+    key = (*shape_key(cfg), bs, -(-cfg.datasize // bs), pick_device(cfg.device))
     return (*key, cfg.gradnorm_lr) if cfg.kind == "mt" else key
 
 
@@ -415,188 +424,3 @@ def train_many(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequence 
         for i, res in zip(group, train_batched([cfgs[i] for i in group], dataset, [sources[i] for i in group], cb)):
             out[i] = res
     return out
-
-
-def run_tasks_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, tracker, task_keys: Sequence[str | None] | None = None,
-                      parent_run_id: str | None = None, source_run_ids: Sequence[str | None] | None = None,
-                      run_names: Sequence[str | None] | None = None, max_batch: int | None = 16) -> list[TrainResult]:
-    """``sv.train.run_task`` for many configs: grouped, trained batched, one MLflow run per config.
-
-    Every run is started (RUNNING, params and tags logged) before training, gets its
-    per-epoch metrics as they come, and is ended like run_task's. An exception while
-    training a group ends that group's still-open runs FAILED with the reason and propagates.
-    Returns the results in ``cfgs`` order, each with ``run_id`` set.
-    """
-    n = len(cfgs)
-    task_keys = list(task_keys) if task_keys is not None else [None] * n
-    source_run_ids = list(source_run_ids) if source_run_ids is not None else [None] * n
-    run_names = list(run_names) if run_names is not None else [None] * n
-    if not len(task_keys) == len(source_run_ids) == len(run_names) == n:
-        raise ConfigError("task_keys, source_run_ids and run_names must have one entry per config")
-    loaded: dict[str, MTNet] = {}
-    sources = []
-    for cfg, sid in zip(cfgs, source_run_ids):
-        if cfg.kind == "transfer":
-            if not sid:
-                raise ConfigError("a transfer run needs source_run_id (an MT-Net run)")
-            if sid not in loaded:
-                loaded[sid] = tracker.load_mt_net(sid)
-            sources.append(loaded[sid])
-        else:
-            sources.append(None)
-    resolved, _ = _resolve_all(cfgs, dataset, sources)
-    out: list[TrainResult | None] = [None] * n
-    for group in group_configs(resolved, dataset, sources, max_batch):
-        with contextlib.ExitStack() as stack:
-            runs = {}
-            for i in group:
-                tags = {"task_key": task_keys[i], "source_run_id": source_run_ids[i]}
-                runs[i] = stack.enter_context(tracker.start_run(run_params(resolved[i], dataset), tags=tags,
-                                                                parent_run_id=parent_run_id,
-                                                                run_name=run_names[i] or resolved[i].label()))
-            results = train_batched([resolved[i] for i in group], dataset, [sources[i] for i in group],
-                                    on_epoch=lambda k, epoch, metrics, g=group: runs[g[k]].log_metrics(epoch, metrics))
-            for i, res in zip(group, results):
-                log_result(runs[i], res)
-                out[i] = res
-    return out
-
-
-# ---------------------------------------------------------------- grid executor (opt-in)
-def _task_group_key(task, device: str) -> tuple:
-    """sv.batched.group_key from a harness Task (before its config is resolved)."""
-    from .train import default_batch_size, pick_device
-
-    bs = task.batch_size or default_batch_size(task.datasize)
-    shape = ("mt", len(task.sources), task.sl) if task.kind == "mt" else ("svnet",)
-    return (*shape, bs, -(-task.datasize // bs), pick_device(device), task.needs[0])
-
-
-class BatchedExecutor:
-    """An ``sv.executor.Executor`` that trains ready tasks of one group together, in this process.
-
-    Data tasks (and anything ``fn`` is not an ``sv.executor`` partial for) run one at a
-    time through ``fn``. Ready training tasks are grouped (shape, batch size, steps per
-    epoch, device, dataset) and each group of at most ``max_batch`` goes through
-    ``run_tasks_batched``: one MLflow run per task, tagged like ``sv.tasks._run_training``'s.
-    Largest groups first; MT-Nets become ready before their transfers as usual. An
-    exception in a group fails that group's tasks (their runs end FAILED) and the grid
-    goes on. ``Outcome.seconds`` of a batched task is its group's wall time.
-
-    ``workers`` > 1 trains up to that many groups at once, each in a spawn worker
-    process (``sv.executor.LocalExecutor``'s pool): a group of a few tasks leaves a GPU
-    waiting on Python between kernel launches, which another process's group fills.
-    Which tasks share a group then depends on which groups end first; a task's numbers
-    depend on its group only within float tolerance (see tests/test_batched.py).
-    """
-
-    def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None, workers: int = 1):
-        from .executor import LocalExecutor
-
-        self.max_batch = max_batch
-        self.threads = threads
-        self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
-        self.workers = workers
-        self._procs = LocalExecutor(workers=workers, threads=threads)  # its spawn pool, for workers > 1
-
-    def close(self, wait: bool = True) -> None:
-        self._procs.close(wait=wait)
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def _next_group(self, ready, device) -> list:
-        """The largest group of same-key ready tasks (at most max_batch of them)."""
-        groups: dict[tuple, list] = {}
-        for t in ready:
-            groups.setdefault(_task_group_key(t, device), []).append(t)
-        return max(groups.values(), key=len)[: self.max_batch]
-
-    def run(self, tasks, fn, done=None, on_done=None):
-        import concurrent.futures as cf
-        import time
-
-        from .executor import Ledger, torch_threads
-        from .tasks import TRAIN_KINDS, Outcome
-
-        ctx = getattr(fn, "keywords", {}).get("ctx")
-        book = Ledger(tasks, done, on_done)
-
-        def finish(group, outs, t0):
-            for t, out in zip(group, outs):
-                book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
-
-        running: dict[cf.Future, tuple[list, float]] = {}
-        try:
-            with torch_threads(self.threads):
-                while book.pending or running:
-                    stopped = book.stop_if_past(self.deadline)
-                    ready = [] if stopped else book.runnable()
-                    single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
-                    if single:  # data tasks (and plain fns) one at a time, here
-                        t = single[0]
-                        book.pending.remove(t)
-                        book.finish(t, fn(t, book.deps(t)))
-                        continue
-                    while ready and (self.workers <= 1 or len(running) < self.workers):
-                        group = self._next_group(ready, ctx.device)
-                        for t in group:
-                            book.pending.remove(t)
-                            ready.remove(t)
-                        if self.workers <= 1:
-                            t0 = time.perf_counter()
-                            finish(group, self._train_group(group, book.outcomes, ctx), t0)
-                            break  # what became ready is grouped afresh
-                        deps = {k: book.outcomes[k] for t in group for k in t.needs}
-                        running[self._procs.pool().submit(self._train_group, group, deps, ctx)] = \
-                            (group, time.perf_counter())
-                    if not running:
-                        continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
-                    finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                    broken = False
-                    for fut in finished:
-                        group, t0 = running.pop(fut)
-                        try:
-                            outs = fut.result()
-                        except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
-                            broken = broken or isinstance(exc, cf.process.BrokenProcessPool)
-                            reason = f"worker process failed: {type(exc).__name__}: {exc}"[:2000]
-                            outs = [Outcome(t.key, "failed", None, reason) for t in group]
-                        finish(group, outs, t0)
-                    if broken:
-                        for fut, (group, t0) in list(running.items()):  # the pool is gone: its other groups too
-                            running.pop(fut)
-                            finish(group, [Outcome(t.key, "failed", None, "worker process died") for t in group], t0)
-                        self._procs.close(wait=False)
-        except BaseException:
-            self._procs.kill()
-            raise
-        return book.results
-
-    @staticmethod
-    def _train_group(group, outcomes, ctx):
-        from .tasks import Outcome, dataset_at, tracker_for
-
-        try:
-            tracker = tracker_for(ctx)
-            ds = dataset_at(outcomes[group[0].needs[0]].info["dataset"])
-            results = run_tasks_batched(
-                [t.train_config(ctx.device) for t in group], ds, tracker, task_keys=[t.key for t in group],
-                parent_run_id=ctx.parent_run_id,
-                source_run_ids=[outcomes[t.needs[1]].run_id if t.kind == "transfer" else None for t in group],
-                run_names=[t.label() for t in group], max_batch=None)
-        except KeyboardInterrupt:
-            raise
-        except Exception as exc:  # noqa: BLE001 - recorded in every outcome of the group
-            reason = f"{type(exc).__name__}: {exc}"[:2000]
-            return [Outcome(t.key, "failed", None, reason) for t in group]
-        out = []
-        for t, res in zip(group, results):
-            tracker.client.set_tag(res.run_id, "sv_grid", ctx.grid)
-            for k, v in t.tags().items():
-                tracker.client.set_tag(res.run_id, k, v)
-            out.append(Outcome(t.key, "finished" if res.ok else "failed", res.run_id, res.failure_reason))
-        return out

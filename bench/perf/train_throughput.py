@@ -32,6 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from sv.batched import train_batched  # noqa: E402
+
 from sv.datasets import load  # noqa: E402
 from sv.datasets.synthetic import make_synthetic  # noqa: E402
 from sv.train import TrainConfig, pick_device, train  # noqa: E402

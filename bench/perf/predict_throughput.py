@@ -71,10 +71,10 @@ def engine_rate(args, robot: str, h: float, device: str) -> tuple[float | None, 
         return None, "not measured (give --robots-dir or --engine-json)"
     from sv.robots.catalogue import resolve
     from sv.robots.limits import TABLE_I
-    from sv.sweep import SweepConfig, SweptVolumeEngine, _wp
+    from sv.sweep import SweepConfig, SweptVolumeEngine, warp_runtime
     from sv.trajectories import sample_pairs
 
-    wp = _wp()
+    wp = warp_runtime()
     engine = SweptVolumeEngine(resolve(robot, robots_dir=args.robots_dir), SweepConfig(h=h, device=device))
     pairs = sample_pairs(args.engine_pairs, TABLE_I, seed=12345, split="train")
     engine.volumes(pairs[:4])  # compile + warm-up

@@ -1,0 +1,63 @@
+"""The runs of a grid's tasks, read back from the tracking store, as the raw frame the tables read."""
+
+from __future__ import annotations
+
+import json
+
+# IMPORTS
+from collections.abc import Sequence
+
+import pandas as pd
+
+from .state import scan
+from .tables import raw_frame
+from .tasks import Task
+
+
+def _train_robots(task: Task) -> tuple[str, ...]:
+    if task.kind == "mt":
+        return task.sources
+    return (task.target,) if task.target else ()
+
+
+def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
+    """The raw table for ``tasks``: per task its newest FINISHED run, else its newest
+    failed one, else the run left behind (running/interrupted), else a 'missing' row."""
+    states = scan(tracker, [t.key for t in tasks])
+    rows = []
+    for task in tasks:
+        st = states[task.key]
+        if st.finished:
+            run, status = st.finished[0], "finished"
+        elif st.failed:
+            run, status = st.failed[0], "failed"
+        elif st.running or st.stale:
+            run, status = (st.running or st.stale)[0], "running"
+        elif st.other:
+            run, status = st.other[0], "interrupted"
+        else:
+            run, status = None, "missing"
+        row = {"task_key": task.key, "kind": task.kind, "sources": "+".join(task.sources),
+               "n_src": task.n_src or "", "target": task.target or "", "sl": task.sl or "", "hl": task.hl or "",
+               "datasize": task.datasize or "", "seed": task.seed if task.kind != "data" else "",
+               "epochs": task.epochs or "", "stage": task.stage, "selection": task.selection or "",
+               "status": status, "attempts": len(st.failed)}
+        if run is not None:
+            row.update(run_id=run.run_id, failure_reason=run.tags.get("failure_reason", ""),
+                       source_run_id=run.tags.get("source_run_id", ""), parent_run_id=run.parent_run_id or "",
+                       dataset_hash=run.params.get("dataset_hash", run.tags.get("dataset_hash", "")))
+            if task.kind == "data":
+                row["approximate_robots"] = run.tags.get("approximate_robots", "")
+            elif status in ("finished", "failed"):
+                acc, loss, epochs = {}, {}, []
+                for robot in _train_robots(task):
+                    steps, values = tracker.metric_history(run.run_id, f"eval_acc_{robot}")
+                    acc[robot] = values
+                    loss[robot] = tracker.metric_history(run.run_id, f"eval_loss_{robot}")[1]
+                    epochs = epochs if len(epochs) >= len(steps) else steps
+                row.update(epochs_json=json.dumps(epochs), eval_acc_json=json.dumps(acc),
+                           eval_loss_json=json.dumps(loss))
+                if task.kind != "mt" and status == "finished" and acc.get(task.target):
+                    row["final_accuracy"] = repr(float(acc[task.target][-1]))
+        rows.append(row)
+    return raw_frame(rows)

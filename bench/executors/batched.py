@@ -1,0 +1,135 @@
+"""``BatchedExecutor``: ready training tasks of one group trained together (``sv.runs.run_tasks_batched``)."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import time
+
+from sv.errors import failure_reason
+from sv.runs import run_tasks_batched
+from sv.train_batched import group_key
+
+from ..outcomes import Outcome, Status
+from ..runners import dataset_at, run_tags, tracker_for, training_outcome
+from ..tasks import TRAIN_KINDS
+from .base import Ledger, torch_threads
+from .procs import SpawnPool
+
+
+def _task_group_key(task, device: str) -> tuple:
+    """``sv.train_batched.group_key`` of a task's config, plus its dataset (the tasks of a group share one)."""
+    return (*group_key(task.train_config(device)), task.needs[0])
+
+
+class BatchedExecutor:
+    """An ``Executor`` (``executors.base``) that trains ready tasks of one group together, in this process.
+
+    Data tasks (and anything ``fn`` is not a ``run`` partial for) run one at a
+    time through ``fn``. Ready training tasks are grouped (shape, batch size, steps per
+    epoch, device, dataset) and each group of at most ``max_batch`` goes through
+    ``run_tasks_batched``: one MLflow run per task, tagged like ``runners._run_training``'s.
+    Largest groups first; MT-Nets become ready before their transfers as usual. An
+    exception in a group fails that group's tasks (their runs end FAILED) and the grid
+    goes on. ``Outcome.seconds`` of a batched task is its group's wall time.
+
+    ``workers`` > 1 trains up to that many groups at once, each in a spawn worker
+    process (``procs.SpawnPool``): a group of a few tasks leaves a GPU
+    waiting on Python between kernel launches, which another process's group fills.
+    Which tasks share a group then depends on which groups end first; a task's numbers
+    depend on its group only within float tolerance (see tests/test_batched.py).
+    """
+
+    def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None, workers: int = 1):
+        self.max_batch = max_batch
+        self.threads = threads
+        self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
+        self.workers = workers
+        self._procs = SpawnPool(workers, threads)  # for workers > 1
+
+    def close(self, wait: bool = True) -> None:
+        self._procs.close(wait=wait)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _next_group(self, ready, device) -> list:
+        """The largest group of same-key ready tasks (at most max_batch of them)."""
+        groups: dict[tuple, list] = {}
+        for t in ready:
+            groups.setdefault(_task_group_key(t, device), []).append(t)
+        return max(groups.values(), key=len)[: self.max_batch]
+
+    def run(self, tasks, fn, done=None, on_done=None):
+        ctx = getattr(fn, "keywords", {}).get("ctx")
+        book = Ledger(tasks, done, on_done)
+
+        def finish(group, outs, t0):
+            for t, out in zip(group, outs):
+                book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
+
+        running: dict[cf.Future, tuple[list, float]] = {}
+        try:
+            with torch_threads(self.threads):
+                while book.pending or running:
+                    stopped = book.stop_if_past(self.deadline)
+                    ready = [] if stopped else book.runnable()
+                    single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
+                    if single:  # data tasks (and plain fns) one at a time, here
+                        t = single[0]
+                        book.pending.remove(t)
+                        book.finish(t, fn(t, book.deps(t)))
+                        continue
+                    while ready and (self.workers <= 1 or len(running) < self.workers):
+                        group = self._next_group(ready, ctx.device)
+                        for t in group:
+                            book.pending.remove(t)
+                            ready.remove(t)
+                        if self.workers <= 1:
+                            t0 = time.perf_counter()
+                            finish(group, self._train_group(group, book.outcomes, ctx), t0)
+                            break  # what became ready is grouped afresh
+                        deps = {k: book.outcomes[k] for t in group for k in t.needs}
+                        running[self._procs.get().submit(self._train_group, group, deps, ctx)] = \
+                            (group, time.perf_counter())
+                    if not running:
+                        continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
+                    finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                    broken = False
+                    for fut in finished:
+                        group, t0 = running.pop(fut)
+                        try:
+                            outs = fut.result()
+                        except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
+                            broken = broken or isinstance(exc, cf.process.BrokenProcessPool)
+                            reason = failure_reason(exc, "worker process failed: ")
+                            outs = [Outcome(t.key, Status.FAILED, None, reason) for t in group]
+                        finish(group, outs, t0)
+                    if broken:
+                        for fut, (group, t0) in list(running.items()):  # the pool is gone: its other groups too
+                            running.pop(fut)
+                            finish(group, [Outcome(t.key, Status.FAILED, None, "worker process died") for t in group], t0)
+                        self._procs.close(wait=False)
+        except BaseException:
+            self._procs.kill()
+            raise
+        return book.results
+
+    @staticmethod
+    def _train_group(group, outcomes, ctx):
+        try:
+            tracker = tracker_for(ctx)
+            ds = dataset_at(outcomes[group[0].needs[0]].info["dataset"])
+            results = run_tasks_batched(
+                [t.train_config(ctx.device) for t in group], ds, tracker, task_keys=[t.key for t in group],
+                parent_run_id=ctx.parent_run_id,
+                source_run_ids=[outcomes[t.needs[1]].run_id if t.kind == "transfer" else None for t in group],
+                run_names=[t.label() for t in group], max_batch=None, tags=[run_tags(t, ctx) for t in group])
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # noqa: BLE001 - recorded in every outcome of the group
+            reason = failure_reason(exc)
+            return [Outcome(t.key, Status.FAILED, None, reason) for t in group]
+        return [training_outcome(t, res) for t, res in zip(group, results)]

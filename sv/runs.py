@@ -1,0 +1,157 @@
+"""Run one training task and log it: MLflow params, per-epoch metrics, fits, weights, curves.
+
+``run_task`` (one net, ``sv.train.train``) and ``run_tasks_batched`` (many, ``sv.train_batched``) log
+the same things; ``load_mt_net`` / ``load_baseline_net`` rebuild trained nets from their runs."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+
+from matplotlib.figure import Figure
+
+from .datasets.store import Dataset
+from .errors import ConfigError
+from .models import MTNet, SVNet
+from .tracking import Tracker
+from .train import TrainConfig, TrainResult, label_normaliser, train
+from .train_batched import _resolve_all, group_configs, train_batched
+
+CURVES_ARTIFACT = "curves.png"
+
+
+def run_tags(task_key: str | None, source_run_id: str | None, extra: dict[str, str] | None = None) -> dict:
+    return {"task_key": task_key, "source_run_id": source_run_id, **(extra or {})}
+
+
+def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | None = None,
+             parent_run_id: str | None = None, source_run_id: str | None = None,
+             run_name: str | None = None, tags: dict[str, str] | None = None) -> TrainResult:
+    """Train with MLflow tracking: one run (a child of ``parent_run_id`` if given; ``tags``: more tags).
+
+    ``tracker`` is a ``sv.tracking.Tracker``. A transfer loads its MT-Net from
+    ``source_run_id``. Returns the result with ``run_id`` set. An exception while
+    training ends the run FAILED (with the reason) and propagates.
+    """
+    source = None
+    if cfg.kind == "transfer":
+        if not source_run_id:
+            raise ConfigError("a transfer run needs source_run_id (an MT-Net run)")
+        source = load_mt_net(tracker, source_run_id)
+    cfg = cfg.resolve(dataset, source)
+    with tracker.start_run(run_params(cfg, dataset), tags=run_tags(task_key, source_run_id, tags), parent_run_id=parent_run_id,
+                           run_name=run_name or cfg.label()) as run:
+        result = train(cfg, dataset, source, on_epoch=run.log_metrics)
+        log_result(run, result)
+    return result
+
+
+def run_params(cfg: TrainConfig, dataset: Dataset) -> dict[str, str]:
+    """MLflow params of a resolved config on ``dataset`` (both training paths)."""
+    norm_robot, scale = label_normaliser(dataset)
+    return {**cfg.params(), "dataset_hash": dataset.content_hash,
+            "normaliser_robot": norm_robot, "normaliser_litres": repr(scale)}
+
+
+def log_result(run, result: TrainResult) -> None:
+    """Everything logged after training: fits, model.pt (if finished), curves.png, end status."""
+    result.run_id = run.run_id
+    single = result.config.kind != "mt"
+    for robot, fit in result.fits.items():
+        run.log_fit(fit, suffix="" if single else f"_{robot}")
+    if result.ok:
+        run.log_state_dict(result.model.state_dict())
+    run.log_figure(curves_figure(result.epochs, result.curves), CURVES_ARTIFACT)
+    run.end(result.status, result.failure_reason)
+
+
+def run_tasks_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, tracker, task_keys: Sequence[str | None] | None = None,
+                      parent_run_id: str | None = None, source_run_ids: Sequence[str | None] | None = None,
+                      run_names: Sequence[str | None] | None = None, max_batch: int | None = 16,
+                      tags: Sequence[dict[str, str] | None] | None = None) -> list[TrainResult]:
+    """``run_task`` for many configs: grouped, trained batched (``sv.train_batched``), one MLflow run per config.
+
+    Every run is started (RUNNING, params and tags logged) before training, gets its
+    per-epoch metrics as they come, and is ended like run_task's. An exception while
+    training a group ends that group's still-open runs FAILED with the reason and propagates.
+    Returns the results in ``cfgs`` order, each with ``run_id`` set.
+    """
+    n = len(cfgs)
+    task_keys = list(task_keys) if task_keys is not None else [None] * n
+    source_run_ids = list(source_run_ids) if source_run_ids is not None else [None] * n
+    run_names = list(run_names) if run_names is not None else [None] * n
+    tags = list(tags) if tags is not None else [None] * n
+    if not len(task_keys) == len(source_run_ids) == len(run_names) == len(tags) == n:
+        raise ConfigError("task_keys, source_run_ids, run_names and tags must have one entry per config")
+    loaded: dict[str, MTNet] = {}
+    sources = []
+    for cfg, sid in zip(cfgs, source_run_ids):
+        if cfg.kind == "transfer":
+            if not sid:
+                raise ConfigError("a transfer run needs source_run_id (an MT-Net run)")
+            if sid not in loaded:
+                loaded[sid] = load_mt_net(tracker, sid)
+            sources.append(loaded[sid])
+        else:
+            sources.append(None)
+    resolved, _ = _resolve_all(cfgs, dataset, sources)
+    out: list[TrainResult | None] = [None] * n
+    for group in group_configs(resolved, dataset, sources, max_batch):
+        with contextlib.ExitStack() as stack:
+            runs = {}
+            for i in group:
+                runs[i] = stack.enter_context(tracker.start_run(run_params(resolved[i], dataset),
+                                                                tags=run_tags(task_keys[i], source_run_ids[i], tags[i]),
+                                                                parent_run_id=parent_run_id,
+                                                                run_name=run_names[i] or resolved[i].label()))
+            results = train_batched([resolved[i] for i in group], dataset, [sources[i] for i in group],
+                                    on_epoch=lambda k, epoch, metrics, g=group: runs[g[k]].log_metrics(epoch, metrics))
+            for i, res in zip(group, results):
+                log_result(runs[i], res)
+                out[i] = res
+    return out
+
+
+def load_baseline_net(tracker: Tracker, run_id: str) -> SVNet:
+    """Rebuild a trained baseline SVNet from its run's model.pt (CPU)."""
+    run = tracker.get_run(run_id)
+    if run.params.get("kind") != "baseline":
+        raise ConfigError(f"run {run_id} is not a baseline run (kind={run.params.get('kind')})")
+    if run.status != "FINISHED":
+        raise ConfigError(f"baseline run {run_id} did not finish (status {run.status})")
+    net = SVNet()
+    net.load_state_dict(tracker.load_state_dict(run_id))
+    net.eval()
+    return net
+
+
+def load_mt_net(tracker: Tracker, run_id: str) -> MTNet:
+    """Rebuild a trained MT-Net (robots and sl from the run's params) on the CPU."""
+    run = tracker.get_run(run_id)
+    kind = run.params.get("kind")
+    if kind != "mt":
+        raise ConfigError(f"source run {run_id} is not an MT-Net run (kind={kind})")
+    if run.status != "FINISHED":
+        reason = run.tags.get("failure_reason", "")
+        raise ConfigError(f"source run {run_id} did not finish (status {run.status}{': ' + reason if reason else ''})")
+    net = MTNet(run.params["robots"].split(","), int(run.params["sl"]))
+    net.load_state_dict(tracker.load_state_dict(run_id))
+    return net
+
+
+def curves_figure(epochs: list[int], curves: dict[str, list[float]]) -> Figure:
+    """Losses (log scale) left, accuracies right; made with the Agg canvas, no pyplot state."""
+    fig = Figure(figsize=(10, 4))  # fixed margins: constrained layout triples the time per run
+    ax_loss, ax_acc = fig.subplots(1, 2)
+    for key, values in curves.items():
+        if "loss" in key:
+            ax_loss.plot(epochs, values, label=key)
+        elif key.startswith("eval_acc_"):
+            ax_acc.plot(epochs, values, label=key)
+    ax_loss.set(xlabel="epoch", ylabel="MSE (litres$^2$)", yscale="log", title="loss")
+    ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="eval accuracy")
+    for ax in (ax_loss, ax_acc):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize="small")
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.91, wspace=0.22)
+    return fig
