@@ -16,7 +16,7 @@ from sv_bench.run import run_grid
 from sv_bench.grids import get
 from sv.tracking import Tracker
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _finished_keys(uri):

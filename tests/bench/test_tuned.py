@@ -17,7 +17,7 @@ from sv.tuning import best_params, tune
 from sv_bench.reports.tuned import compare_grid
 from tests.conftest import fake_study
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMMITTED = ROOT / "reports" / "tuned_vs_untuned" / "grid"
 STUDY = "baseline-kuka-n10"  # the default name for the tiny grid's kuka baseline at its reduced size
 

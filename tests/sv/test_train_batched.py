@@ -189,7 +189,7 @@ def test_tiny_grid_with_batched_executor(tmp_path, workers):
     # training is not chaotic: at batch 1 (n=10 here) a 1e-7 change of the initial weights already
     # moves sv.train.train's own final accuracy by points, so those runs are only checked for being finite.
     folder = build_report(grid, tracking_uri=uri, out=tmp_path / "report")
-    expected = json.loads((Path(__file__).parent / "data" / "expected_tiny.json").read_text())["final_accuracy"]
+    expected = json.loads((Path(__file__).resolve().parents[1] / "data" / "expected_tiny.json").read_text())["final_accuracy"]
     got = {r["task_key"].rsplit("/data=", 1)[0]: float(r["final_accuracy"])
            for _, r in read_raw(folder / RAW_FILE).iterrows() if r["final_accuracy"]}
     assert set(got) == set(expected)

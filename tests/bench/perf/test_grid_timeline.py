@@ -1,20 +1,17 @@
-"""bench/grid_timeline.py: the per-group table behind the H100 grid timing in reports/performance.md."""
+"""bench/perf/grid_timeline.py (sv_bench.perf.grid_timeline): the per-group table behind the H100 grid timing in reports/performance.md."""
 
-import importlib.util
+import importlib
 import re
 from pathlib import Path
 
 import pandas as pd
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 CSV = ROOT / "reports" / "perf" / "grid_full_h100_partial_run_times.csv"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("grid_timeline", ROOT / "bench" / "grid_timeline.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return importlib.import_module("sv_bench.perf.grid_timeline")
 
 
 def test_groups_cover_every_run_once(tmp_path):

@@ -34,8 +34,8 @@ from sv_bench.tables import RAW_FILE, SPEC_FILE, TABLE_FILES, read_raw, recomput
 from sv.runs import load_mt_net
 from sv.tracking import Tracker
 
-ROOT = Path(__file__).resolve().parents[1]
-EXPECTED = Path(__file__).parent / "data" / "expected_tiny.json"
+ROOT = Path(__file__).resolve().parents[2]
+EXPECTED = Path(__file__).resolve().parents[1] / "data" / "expected_tiny.json"
 UPDATE = os.environ.get("SV_BENCH_UPDATE_EXPECTED") == "1"
 TOLERANCES = {"accuracy": 1.0, "transferability": 10.0, "gain": 2.0}  # absolute: pp, pp, epochs or pp
 REPORTS = sorted(p.parent for p in ROOT.glob("reports/*/" + RAW_FILE))
