@@ -191,8 +191,8 @@ def _add_run(sub) -> None:
                    help="treat every RUNNING run of this grid as stale (e.g. left by a killed run on another host)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--executor", choices=["local", "ray", "batched"], default="local",
-                   help="local: worker processes on this machine (default); ray: Ray tasks (sv/ray_executor.py); "
-                        "batched: same-shape tasks trained together in one process (sv/batched.py, for a GPU)")
+                   help="local: worker processes on this machine (default); ray: Ray tasks (bench/executors/ray.py); "
+                        "batched: same-shape tasks trained together in one process (bench/executors/batched.py, for a GPU)")
     p.add_argument("--address", default=None,
                    help="Ray cluster address (auto, host:6379, ray://host:10001); default: start a local Ray instance")
     p.add_argument("--max-batch", type=int, default=None,

@@ -15,7 +15,7 @@ reduced data sizes and speedup thresholds. It expands into tasks in two stages:
   ties go to the higher accuracy-gain transferability, then fewer shared layers,
   then the lower HL. Cells with no usable occurrence (all failed) are not eligible.
   The paper's Table II gives [2 src, 1 SL, 1st HL] and [3 src, 1 SL, 1st HL] by
-  this rule (both maxima of their column). See ``sv.tables.select_triplets``.
+  this rule (both maxima of their column). See ``sv_bench.tables.select_triplets``.
 * **Stage 2** (paper Sec. V-C, Tables III and IV): for each selected triplet, a
   transfer from every MT-Net with that (sources size, SL) to every unseen target at
   every reduced data size. These tasks carry ``selection="best-triplets"``.
@@ -112,8 +112,8 @@ class Grid:
         """Data, MT-Nets, full-data transfers, baselines; in priority order (long tasks that gate others first).
 
         ``tuned``: {(robot, datasize): hyperparameters (``lr``, ``batch_size``, ``adagrad_init``, ``study``
-        attributes: ``sv.tune.TunedBaseline``)}; those baselines (every seed) use them instead of the
-        paper's, as other tasks (``sv.tasks.Task.key``). None or {}: the paper's protocol, keys unchanged."""
+        attributes: ``sv_bench.tuned.TunedBaseline``)}; those baselines (every seed) use them instead of the
+        paper's, as other tasks (``sv_bench.tasks.Task.key``). None or {}: the paper's protocol, keys unchanged."""
         check_seeds(seeds)
         data = self.data_task(data_id)
         mts, transfers, baselines = [], [], []

@@ -274,7 +274,7 @@ def compute_table2(raw: pd.DataFrame, spec: Mapping, occ: pd.DataFrame | None = 
 
 
 def select_triplets(table2: pd.DataFrame) -> dict[int, tuple[int, int]]:
-    """The best (SL, HL) per number of source robots (rule: ``sv.grids`` docstring)."""
+    """The best (SL, HL) per number of source robots (rule: ``sv_bench.grids`` docstring)."""
     out = {}
     for n, g in table2.groupby("n_src"):
         cells = {}

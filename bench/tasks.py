@@ -20,7 +20,7 @@ A baseline with tuned hyperparameters (``sv-bench run --tuned``) has them in its
 Dependencies are explicit keys in ``needs``: every training task needs its dataset
 task; a transfer also needs its MT-Net task (same sources, SL, seed, epochs and
 dataset). Stage-2 tasks (reduced-data transfers) carry ``selection``: the name of
-the selection step (``sv.grids``) that chose their triplet from stage-1 results.
+the selection step (``sv_bench.selection``) that chose their triplet from stage-1 results.
 
 What a task does is in ``runners`` (a registry by kind), what became of it in ``outcomes``,
 what the tracking store holds for it in ``state``.

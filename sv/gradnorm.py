@@ -11,6 +11,11 @@ Per training step, with task losses L_i and weights w_i:
 * after the step the w_i are clamped positive and renormalised to sum to n tasks.
 
 The paper sets alpha = 1. L_i(0) is the loss of the first step.
+
+The one implementation for both training paths: ``sv.train.train`` (one model) and
+``sv.train_batched`` (``n_models`` = T independent models stacked along a leading
+dimension, weights (T, n_tasks)). Every formula above is applied row by row; Adam is
+elementwise, so one Adam over the (T, n_tasks) weights is T independent Adams.
 """
 
 from __future__ import annotations
@@ -26,45 +31,69 @@ class GradNorm:
 
     The weight optimiser is Adam with lr 0.025 (the GradNorm paper does not fix
     it; this is the common choice in public implementations).
+
+    ``n_models`` None: one model, ``shared_weight`` its last shared layer's weight,
+    ``weights`` and losses of shape (n_tasks,). ``n_models`` T: T models stacked,
+    ``shared_weight`` the stacked (T, in, out) tensor whose slice t is model t's,
+    ``weights`` and losses of shape (T, n_tasks); ``keep_models`` drops models.
     """
 
-    def __init__(self, n_tasks: int, shared_weight: nn.Parameter, alpha: float = 1.0, lr: float = 0.025):
+    def __init__(self, n_tasks: int, shared_weight: torch.Tensor, alpha: float = 1.0, lr: float = 0.025,
+                 n_models: int | None = None):
         if n_tasks < 1:
             raise ValueError(f"n_tasks must be >= 1, got {n_tasks}")
+        if n_models is not None and (n_models < 1 or shared_weight.shape[0] != n_models):
+            raise ValueError(f"n_models={n_models} must be >= 1 and match the shared weight's leading dimension "
+                             f"(shape {tuple(shared_weight.shape)})")
         self.n_tasks = n_tasks
+        self.n_models = n_models
         self.shared_weight = shared_weight
         self.alpha = alpha
-        self.weights = nn.Parameter(torch.ones(n_tasks, device=shared_weight.device))
+        self.lr = lr
+        shape = (n_tasks,) if n_models is None else (n_models, n_tasks)
+        self.weights = nn.Parameter(torch.ones(shape, device=shared_weight.device))
         self.optimizer = torch.optim.Adam([self.weights], lr=lr)
         self.initial_losses: torch.Tensor | None = None
+
+    def _norms(self, losses: torch.Tensor) -> torch.Tensor:
+        """||grad_W L_i|| per task (per model and task when stacked), no graph."""
+        w = self.shared_weight
+        if self.n_models is None:
+            return torch.stack([torch.autograd.grad(losses[i], w, retain_graph=True)[0].norm()
+                                for i in range(self.n_tasks)])
+        # d(sum_t L_ti)/dW is, in slice t, d L_ti / dW_t: one grad call per task gives every model's norm.
+        return torch.stack([
+            torch.autograd.grad(losses[:, i].sum(), w, retain_graph=True)[0].reshape(self.n_models, -1).norm(dim=1)
+            for i in range(self.n_tasks)
+        ], dim=1)
 
     def backward(self, losses: torch.Tensor) -> torch.Tensor:
         """Fill model gradients with grad(sum w_i L_i) and ``weights.grad`` with grad L_grad.
 
-        ``losses`` is the (n_tasks,) vector of task losses (with graph). Returns the
-        weighted total loss (detached). Model gradients are accumulated, so zero
-        them before calling, as with ``loss.backward()``.
+        ``losses`` is the (n_tasks,) vector of task losses, (n_models, n_tasks) when
+        stacked (with graph). Returns the weighted total loss (detached; summed over
+        models). Model gradients are accumulated, so zero them before calling, as
+        with ``loss.backward()``.
         """
-        if losses.shape != (self.n_tasks,):
-            raise ValueError(f"expected {self.n_tasks} task losses, got shape {tuple(losses.shape)}")
+        if losses.shape != self.weights.shape:
+            raise ValueError(f"expected task losses of shape {tuple(self.weights.shape)}, got {tuple(losses.shape)}")
+        tiny = torch.finfo(losses.dtype).tiny
         if self.initial_losses is None:
-            self.initial_losses = losses.detach().clone().clamp_min(torch.finfo(losses.dtype).tiny)
-        # ||grad_W L_i||, no graph: G_i = w_i * this is linear in w_i, so no second-order terms.
-        norms = torch.stack([
-            torch.autograd.grad(losses[i], self.shared_weight, retain_graph=True)[0].norm()
-            for i in range(self.n_tasks)
-        ])
+            self.initial_losses = losses.detach().clone().clamp_min(tiny)
+        # G_i = w_i * norm_i is linear in w_i, so no second-order terms.
+        norms = self._norms(losses)
         w = self.weights.detach()
         total = (w * losses).sum()
         total.backward()
 
         g = self.weights * norms
         ratio = losses.detach() / self.initial_losses
-        r = ratio / ratio.mean()
-        target = (g.mean() * r**self.alpha).detach()
+        r = ratio / ratio.mean(dim=-1, keepdim=True)
+        target = (g.mean(dim=-1, keepdim=True) * r**self.alpha).detach()
         # Divided by G_avg (a constant): same minimiser, but a scale-free gradient, so
         # Adam's moments are not ruled for good by the huge losses of the first steps.
-        grad_loss = (g - target).abs().sum() / target.mean().clamp_min(torch.finfo(g.dtype).tiny)
+        # Summed over stacked models: each row's weights get only their own row's gradient.
+        grad_loss = ((g - target).abs().sum(dim=-1) / target.mean(dim=-1).clamp_min(tiny)).sum()
         self.optimizer.zero_grad(set_to_none=True)
         grad_loss.backward()
         return total.detach()
@@ -73,4 +102,29 @@ class GradNorm:
     def step(self) -> None:
         self.optimizer.step()
         self.weights.clamp_(min=MIN_WEIGHT)
-        self.weights.mul_(self.n_tasks / self.weights.sum())
+        self.weights.mul_(self.n_tasks / self.weights.sum(dim=-1, keepdim=True))
+
+    def keep_models(self, models: torch.Tensor, shared_weight: torch.Tensor) -> None:
+        """Keep only the stacked models ``models`` (row indices, in their new order).
+
+        ``shared_weight`` is the new stacked shared weight (its rows: those models).
+        Their weights, initial losses and Adam state (step, moments) carry over, so
+        each kept model goes on exactly as if the others had never been there.
+        """
+        if self.n_models is None:
+            raise ValueError("keep_models needs stacked models (n_models)")
+        rows = torch.as_tensor(models, dtype=torch.long, device=self.weights.device)
+        if len(rows) < 1 or shared_weight.shape[0] != len(rows):
+            raise ValueError(f"keeping {len(rows)} models, but the shared weight has shape "
+                             f"{tuple(shared_weight.shape)}")
+        state = self.optimizer.state[self.weights]
+        weights = nn.Parameter(self.weights.detach()[rows].clone())
+        self.optimizer = torch.optim.Adam([weights], lr=self.lr)
+        if state:  # no state before the first step
+            self.optimizer.state[weights] = {"step": state["step"].clone(), "exp_avg": state["exp_avg"][rows].clone(),
+                                             "exp_avg_sq": state["exp_avg_sq"][rows].clone()}
+        self.weights = weights
+        self.shared_weight = shared_weight
+        self.n_models = len(rows)
+        if self.initial_losses is not None:
+            self.initial_losses = self.initial_losses[rows].clone()

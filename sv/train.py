@@ -175,6 +175,21 @@ class TrainConfig:
         return {k: "none" if v is None or v == "" else str(v) for k, v in out.items()}
 
 
+def eval_acc_key(robot: str) -> str:
+    """Metric/curve name of a robot's eval accuracy."""
+    return f"eval_acc_{robot}"
+
+
+def eval_loss_key(robot: str) -> str:
+    """Metric/curve name of a robot's eval MSE (litres^2)."""
+    return f"eval_loss_{robot}"
+
+
+def gradnorm_key(robot: str) -> str:
+    """Metric/curve name of a robot's GradNorm task weight (MT-Nets only)."""
+    return f"gradnorm_w_{robot}"
+
+
 @dataclass
 class TrainResult:
     """Curves are keyed like the MLflow metrics: train_loss, eval_loss_<robot>,
@@ -261,12 +276,16 @@ def _deterministic(seed: int):
         torch.use_deterministic_algorithms(was)
 
 
-def _divergence(train_loss: float, eval_loss: list[float], model: nn.Module) -> str | None:
+def divergence(train_loss: float, eval_loss: list[float], weights_finite: bool) -> str | None:
+    """Why a run diverged after an epoch (the text after "diverged at epoch N: "), or None.
+
+    The one check of ``train`` and ``sv.train_batched`` (there per stacked task).
+    """
     if not np.isfinite(train_loss):
         return f"train loss is {train_loss}"
     if not np.isfinite(eval_loss).all():
         return f"eval loss is {eval_loss}"
-    if not all(torch.isfinite(p).all() for p in model.parameters()):
+    if not weights_finite:
         return "non-finite network weights"
     return None
 
@@ -308,18 +327,19 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
             eval_loss, eval_acc = evaluate(model, x_eval, y_eval, scale)
             metrics = {"train_loss": train_loss}
             for j, robot in enumerate(robots):
-                metrics[f"eval_loss_{robot}"] = eval_loss[j]
-                metrics[f"eval_acc_{robot}"] = eval_acc[j]
+                metrics[eval_loss_key(robot)] = eval_loss[j]
+                metrics[eval_acc_key(robot)] = eval_acc[j]
                 if gn is not None:
-                    metrics[f"gradnorm_w_{robot}"] = float(gn.weights[j].detach())
+                    metrics[gradnorm_key(robot)] = float(gn.weights[j].detach())
             epochs.append(epoch)
             for key, value in metrics.items():
                 curves.setdefault(key, []).append(value)
             if on_epoch is not None:
                 on_epoch(epoch, metrics)
-            if why := _divergence(train_loss, eval_loss, model):
+            weights_finite = all(torch.isfinite(p).all() for p in model.parameters())
+            if why := divergence(train_loss, eval_loss, weights_finite):
                 status, reason = "failed", f"diverged at epoch {epoch}: {why}"
                 break
-    final = {r: curves[f"eval_acc_{r}"][-1] for r in robots}
-    fits = {r: fit_curve(epochs, curves[f"eval_acc_{r}"]) for r in robots} if status == "finished" else {}
+    final = {r: curves[eval_acc_key(r)][-1] for r in robots}
+    fits = {r: fit_curve(epochs, curves[eval_acc_key(r)]) for r in robots} if status == "finished" else {}
     return TrainResult(cfg, status, reason, epochs, curves, final, fits, norm_robot, scale, model)

@@ -11,8 +11,9 @@ trained in lock step:
 * **Independence.** The loss that is back-propagated is the SUM of the per-task
   losses, so each task's slice of the gradient is its own gradient. Adagrad is
   elementwise, so one Adagrad over the stacked tensors is T Adagrads (done here by
-  hand so that ``lr`` and ``adagrad_init`` can differ per task); GradNorm's task
-  weights are a (T, R) tensor with one Adam (also elementwise), renormalised per row.
+  hand so that ``lr`` and ``adagrad_init`` can differ per task); GradNorm is
+  ``sv.gradnorm.GradNorm`` with ``n_models=T``: (T, R) task weights, one Adam (also
+  elementwise), renormalised per row.
 * **Same numbers as sv.train.train.** Each net is built by ``sv.train.build_model``
   under ``sv.train._deterministic(seed)`` (same initial weights, transfer layer
   included), each task draws its batches from its own ``torch.Generator().manual_seed(seed)``
@@ -23,7 +24,7 @@ trained in lock step:
   steps per epoch (and, for MT-Nets, ``gradnorm_lr``); their data sizes, targets /
   robots, seeds, lr and epochs may differ (a task with fewer epochs retires early; a
   ragged last batch is masked). ``group_configs`` sorts a list of configs into such groups.
-* **Failures.** After every epoch each task is checked like ``sv.train._divergence``
+* **Failures.** After every epoch each task is checked by ``sv.train.divergence``
   (non-finite train loss, eval loss or weights). A failed task gets status ``failed``
   with the same reason text, keeps its curves up to that epoch and its (diverged)
   weights, and is dropped from the stacks, so the others go on unaffected.
@@ -36,7 +37,6 @@ exactly like ``sv.train.run_task``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -47,7 +47,7 @@ from torch import nn
 from .datasets.store import Dataset
 from .errors import ConfigError
 from .gains import fit_curve
-from .gradnorm import MIN_WEIGHT
+from .gradnorm import GradNorm
 from .models import MTNet, SVNet
 from .train import (
     TrainConfig,
@@ -55,6 +55,10 @@ from .train import (
     _deterministic,
     build_model,
     default_batch_size,
+    divergence,
+    eval_acc_key,
+    eval_loss_key,
+    gradnorm_key,
     label_normaliser,
     pick_device,
 )
@@ -242,8 +246,8 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
     results = []
     for t in tasks:
         names = t.cfg.train_robots
-        final = {r: t.curves[f"eval_acc_{r}"][-1] for r in names}
-        fits = {r: fit_curve(t.epochs, t.curves[f"eval_acc_{r}"]) for r in names} if t.status == "finished" else {}
+        final = {r: t.curves[eval_acc_key(r)][-1] for r in names}
+        fits = {r: fit_curve(t.epochs, t.curves[eval_acc_key(r)]) for r in names} if t.status == "finished" else {}
         results.append(TrainResult(t.cfg, t.status, t.reason, t.epochs, t.curves, final, fits, norm_robot, scale,
                                    t.model))
     return results
@@ -281,10 +285,8 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, dev
              for j, p in enumerate(stack.params)]
     # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA.
     neg_lr = [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous() for j, p in enumerate(stack.params)]
-    gn_w = gn_opt = initial = None
-    if is_mt:
-        gn_w = nn.Parameter(torch.ones(len(live), R, device=device))
-        gn_opt = torch.optim.Adam([gn_w], lr=live[0].cfg.gradnorm_lr)
+    # gradnorm_lr is part of the group key: one for all tasks.
+    gn = GradNorm(R, stack.last_shared_weight(), lr=live[0].cfg.gradnorm_lr, n_models=len(live)) if is_mt else None
     ar = torch.arange(bs, device=device)
     epoch = 0
     while live:
@@ -312,10 +314,10 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, dev
                 losses = sq.mean(dim=1)
             for p in stack.params:
                 p.grad = None
-            if gn_w is None:
+            if gn is None:
                 losses.sum().backward()
             else:
-                initial = _gradnorm_backward(stack, gn_w, losses, initial)
+                gn.backward(losses)
             with torch.no_grad():  # Adagrad (torch's update, with a per-task lr)
                 grads = [p.grad for p in stack.params]
                 torch._foreach_addcmul_(accum, grads, grads, value=1)
@@ -323,30 +325,28 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, dev
                 torch._foreach_add_(std, ADAGRAD_EPS)
                 torch._foreach_mul_(grads, neg_lr)
                 torch._foreach_addcdiv_(stack.params, grads, std)
-                if gn_w is not None:
-                    gn_opt.step()
-                    gn_w.clamp_(min=MIN_WEIGHT)
-                    gn_w.mul_(R / gn_w.sum(dim=1, keepdim=True))
+                if gn is not None:
+                    gn.step()
                 loss_sum += losses.detach().mean(dim=1) * cnt
         # As sv.train: the float32 sum, then Python floats / n * scale**2.
         train_loss = [v / t.cfg.datasize * scale**2 for v, t in zip(loss_sum.tolist(), live)]
         eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, cols, scale)
         finite = stack.finite().tolist()
-        weights = gn_w.detach().tolist() if gn_w is not None else None
+        weights = gn.weights.detach().tolist() if gn is not None else None
         keep = []
         for i, t in enumerate(live):
             metrics = {"train_loss": train_loss[i]}
             for j, robot in enumerate(t.cfg.train_robots):
-                metrics[f"eval_loss_{robot}"] = eval_loss[i][j]
-                metrics[f"eval_acc_{robot}"] = eval_acc[i][j]
+                metrics[eval_loss_key(robot)] = eval_loss[i][j]
+                metrics[eval_acc_key(robot)] = eval_acc[i][j]
                 if weights is not None:
-                    metrics[f"gradnorm_w_{robot}"] = weights[i][j]
+                    metrics[gradnorm_key(robot)] = weights[i][j]
             t.epochs.append(epoch)
             for key, value in metrics.items():
                 t.curves.setdefault(key, []).append(value)
             if on_epoch is not None:
                 on_epoch(t.index, epoch, metrics)
-            why = _divergence(train_loss[i], eval_loss[i], finite[i])
+            why = divergence(train_loss[i], eval_loss[i], finite[i])
             if why:
                 t.status, t.reason = "failed", f"diverged at epoch {epoch}: {why}"
             elif epoch >= t.cfg.epochs:
@@ -366,50 +366,8 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, dev
                 accum[j] = accum[j][r].clone()
                 neg_lr[j] = neg_lr[j][r].clone()
         live = [live[i] for i in keep]
-        if gn_w is not None and live:
-            state = gn_opt.state[gn_w]
-            new_w = nn.Parameter(gn_w.detach()[kt].clone())
-            gn_opt = torch.optim.Adam([new_w], lr=live[0].cfg.gradnorm_lr)
-            if state:
-                gn_opt.state[new_w] = {"step": state["step"].clone(), "exp_avg": state["exp_avg"][kt].clone(),
-                                       "exp_avg_sq": state["exp_avg_sq"][kt].clone()}
-            gn_w = new_w
-            initial = initial[kt].clone() if initial is not None else None
-
-
-def _gradnorm_backward(stack: _Stack, gn_w: nn.Parameter, losses: torch.Tensor, initial):
-    """sv.gradnorm.GradNorm.backward for T tasks at once (losses (T, R)); returns the initial losses."""
-    tiny = torch.finfo(losses.dtype).tiny
-    if initial is None:
-        initial = losses.detach().clone().clamp_min(tiny)
-    w_shared = stack.last_shared_weight()
-    T, R = losses.shape
-    # d(sum_t L_ti)/dW is, in slice t, d L_ti / dW_t: one grad call per robot gives every task's norm.
-    norms = torch.stack([
-        torch.autograd.grad(losses[:, i].sum(), w_shared, retain_graph=True)[0].reshape(T, -1).norm(dim=1)
-        for i in range(R)
-    ], dim=1)
-    w = gn_w.detach()
-    (w * losses).sum().backward()
-    g = gn_w * norms
-    ratio = losses.detach() / initial
-    r = ratio / ratio.mean(dim=1, keepdim=True)
-    target = (g.mean(dim=1, keepdim=True) * r).detach()  # alpha = 1 (sv.gradnorm default)
-    grad_loss = ((g - target).abs().sum(dim=1) / target.mean(dim=1).clamp_min(tiny)).sum()
-    gn_w.grad = None
-    grad_loss.backward()
-    return initial
-
-
-def _divergence(train_loss: float, eval_loss: list[float], finite: bool) -> str | None:
-    """sv.train._divergence for one task of the stack (same reasons)."""
-    if not math.isfinite(train_loss):
-        return f"train loss is {train_loss}"
-    if not np.isfinite(eval_loss).all():
-        return f"eval loss is {eval_loss}"
-    if not finite:
-        return "non-finite network weights"
-    return None
+        if gn is not None and live:
+            gn.keep_models(kt, stack.last_shared_weight())
 
 
 # ---------------------------------------------------------------- several groups, MLflow

@@ -7,7 +7,7 @@ Executor interface (a Ray or Slurm executor plugs in here)::
 
 ``fn(task, deps)`` runs one task and returns its ``Outcome`` (``deps``: the
 outcomes of ``task.needs``); it is a picklable ``functools.partial`` of
-``sv.tasks.execute``, so an executor only ships (task, deps) to a worker. A task
+``sv_bench.runners.execute``, so an executor only ships (task, deps) to a worker. A task
 runs once all its dependencies are ok; a task whose dependency failed is
 ``blocked`` without running. ``done`` holds outcomes of tasks outside ``tasks``
 (earlier stages, tasks skipped as already done).

@@ -36,7 +36,7 @@ class BatchedExecutor:
     process (``procs.SpawnPool``): a group of a few tasks leaves a GPU
     waiting on Python between kernel launches, which another process's group fills.
     Which tasks share a group then depends on which groups end first; a task's numbers
-    depend on its group only within float tolerance (see tests/test_batched.py).
+    depend on its group only within float tolerance (see tests/sv/test_train_batched.py).
     """
 
     def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None, workers: int = 1):

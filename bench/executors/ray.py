@@ -1,6 +1,6 @@
 """Run a grid's tasks as Ray tasks (``sv-bench run --executor ray [--address ADDR]``).
 
-``RayExecutor`` implements the executor interface of ``sv.executor``
+``RayExecutor`` implements the executor interface of ``sv_bench.executors.base``
 (``run(tasks, fn, done=None, on_done=None)``) with the same rules as the local
 executor: a task is submitted once all its dependencies have an outcome; a task
 whose dependency is not ok is ``blocked`` without running; tasks are submitted in
@@ -8,13 +8,13 @@ list order (priority). Each task is one ``ray.remote`` call declaring its
 resources: ``num_cpus`` = the torch threads of a task (``threads``, default 1) and
 ``num_gpus`` = ``gpus_per_task`` (default 1 on a cuda device, else 0), so Ray
 places them on a cluster by resources. The resume rules (skip FINISHED runs, mark
-stale RUNNING runs) live in ``sv.executor.run_grid`` and are unchanged: only the
+stale RUNNING runs) live in ``sv_bench.run.run_grid`` and are unchanged: only the
 place where ``fn(task, deps)`` runs differs.
 
 With no ``address`` a local Ray instance is started (``ray.init(num_cpus=...)``,
 no dashboard) and shut down by ``close()``; with an address (``auto``,
 ``ray://host:10001`` or ``host:6379``) the executor connects to that cluster and
-only disconnects. Workers must be able to import ``sv`` and reach the tracking
+only disconnects. Workers must be able to import ``sv`` and ``sv_bench`` and reach the tracking
 URI (use an MLflow tracking server, ``http://...``, for a multi-host cluster: a
 sqlite file is only shared on one host). A worker that dies (node lost, OOM kill)
 gives a ``failed`` outcome for its task; rerunning the grid retries it.

@@ -1,6 +1,6 @@
 """Swept-volume convergence in the voxel size h on real arms.
 
-    python bench/engine_convergence.py --robots-dir ROBOTS --n 50 --hs 0.04,0.02,0.01 [--device cuda]
+    python -m sv_bench.perf.engine_convergence --robots-dir ROBOTS --n 50 --hs 0.04,0.02,0.01 [--device cuda]
 
 For the same Table I pairs, SVs at each h are compared with the finest h:
 mean and max relative difference, and the mean SV. Prints a Markdown table.
@@ -16,12 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sv.robots.catalogue import PAPER_ROBOTS, resolve  # noqa: E402
-from sv.robots.limits import TABLE_I  # noqa: E402
-from sv.sweep import SweepConfig, SweptVolumeEngine  # noqa: E402
-from sv.trajectories import sample_pairs  # noqa: E402
+from sv.robots.catalogue import PAPER_ROBOTS, resolve
+from sv.robots.limits import TABLE_I
+from sv.sweep import SweepConfig, SweptVolumeEngine
+from sv.trajectories import sample_pairs
 
 
 def main() -> int:

@@ -1,6 +1,6 @@
 """Swept-volume engine throughput: SV samples per second per robot and device, peak memory.
 
-    python bench/engine_throughput.py --robots-dir ROBOTS --n 200 --devices cpu,cuda
+    python -m sv_bench.perf.engine_throughput --robots-dir ROBOTS --n 200 --devices cpu,cuda
 
 For each robot the engine is built once (link voxelisation, cached), warmed up
 on a few pairs (kernel compile), then timed on N Table I pairs, ``--repeats``
@@ -21,12 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sv.robots.catalogue import PAPER_ROBOTS, resolve  # noqa: E402
-from sv.robots.limits import TABLE_I  # noqa: E402
-from sv.sweep import DEFAULT_H, SweepConfig, SweptVolumeEngine, warp_runtime  # noqa: E402
-from sv.trajectories import sample_pairs  # noqa: E402
+from sv.robots.catalogue import PAPER_ROBOTS, resolve
+from sv.robots.limits import TABLE_I
+from sv.sweep import DEFAULT_H, SweepConfig, SweptVolumeEngine, warp_runtime
+from sv.trajectories import sample_pairs
 
 
 def peak_host_mib() -> float:

@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The GPU run behind reports/full/ (an H200, SV_GRID_WORKERS=4) and the GPU rows of reports/performance.md.
-#   bash bench/gpu_full_grid.sh benches OUT        training + prediction throughput (JSON + tables in OUT)
-#   bash bench/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
+#   bash bench/perf/gpu_full_grid.sh benches OUT        training + prediction throughput (JSON + tables in OUT)
+#   bash bench/perf/gpu_full_grid.sh grid OUT SEEDS LIMIT  the full grid on the committed dataset, resumable:
 #                                                  rerun until it exits 0 (3 = time limit reached, resume)
-#   bash bench/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT/full-SEEDS.tgz
-#   bash bench/gpu_full_grid.sh session DIR SEEDS [nobench]  all of it as one background job: benches (not
+#   bash bench/perf/gpu_full_grid.sh report OUT SEEDS   reports/full from the runs, packed into OUT/full-SEEDS.tgz
+#   bash bench/perf/gpu_full_grid.sh session DIR SEEDS [nobench]  all of it as one background job: benches (not
 #                                                  with nobench), then the grid with 1, 2 .. SEEDS seeds, a
 #                                                  report after each (DIR/steps logs the steps, DIR/done
 #                                                  marks the end)
-#   bash bench/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
+#   bash bench/perf/gpu_full_grid.sh watch DIR OUT SECONDS  wait for a session (at most SECONDS), then pack its
 #                                                  logs, JSONs, latest report, the task timings so far
 #                                                  (OUT/run_times.csv, read from the store) and a copy of the
 #                                                  store without artifacts (OUT/mlflow.db.gz.00, .01 ..) into OUT
@@ -19,19 +19,30 @@
 # between shells; start it with setsid, then check on it (and collect what it has) with watch.
 # SV_GRID_WORKERS=K: K groups trained at once (sv-bench run --workers K; default 1).
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
-# Needs torch with CUDA and mlflow.
+# Needs torch with CUDA and mlflow. Run from the repository root; the project itself need not be installed.
 set -uo pipefail
+# The import packages sv_bench and sv_kernels live in the folders bench/ and kernels/ (pyproject's
+# package-dir), so PYTHONPATH=. alone does not make them importable without an install. A folder of
+# symlinks with the installed names (idempotent: a link is only made or re-pointed where it differs)
+# goes first on PYTHONPATH; the steps of a session, which rerun this script, find it already made.
+shim=$HOME/.sv-src
+mkdir -p "$shim"
+for pair in sv:sv sv_bench:bench sv_kernels:kernels; do
+  name=${pair%%:*}; src=$PWD/${pair#*:}
+  [ "$(readlink "$shim/$name")" = "$src" ] || ln -sfn "$src" "$shim/$name"
+done
+case ":${PYTHONPATH:-}:" in *":$shim:"*) ;; *) export PYTHONPATH=$shim${PYTHONPATH:+:$PYTHONPATH} ;; esac
 what=$1; out=$2
 export PYTHONUNBUFFERED=1
 uri=${SV_GRID_URI:-sqlite:///$PWD/mlflow-full.db}
 case $what in
   benches)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-    timeout 150 python bench/train_throughput.py --device cuda --tasks 1,4,16,48 --n-train 100000 --n-eval 10000 \
+    timeout 150 python -m sv_bench.perf.train_throughput --device cuda --tasks 1,4,16,48 --n-train 100000 --n-eval 10000 \
       --epochs 1 --repeats 3 --seq-tasks 2 --json "$out/train_svnet.json"
-    timeout 150 python bench/train_throughput.py --device cuda --kind mt --robots 3 --sl 1 --tasks 1,4,12 --n-train 100000 \
+    timeout 150 python -m sv_bench.perf.train_throughput --device cuda --kind mt --robots 3 --sl 1 --tasks 1,4,12 --n-train 100000 \
       --n-eval 10000 --epochs 1 --repeats 3 --seq-tasks 2 --json "$out/train_mt.json"
-    timeout 150 python bench/predict_throughput.py --device cuda --engine-json reports/perf/engine_h100.json \
+    timeout 150 python -m sv_bench.perf.predict_throughput --device cuda --engine-json reports/perf/engine_h100.json \
       --json "$out/predict.json"
     ;;
   grid)
@@ -40,7 +51,7 @@ case $what in
     t0=$(date +%s)
     grid() {
       echo "$(date +%T) grid: $seeds seed(s), $1 worker(s)" | tee -a "$out/grid-$seeds.txt"
-      python -m sv.cli run --grid full --data data/paper --executor batched --max-batch 48 --device cuda \
+      python -m sv_bench.cli run --grid full --data data/paper --executor batched --max-batch 48 --device cuda \
         --workers "$1" --seeds "$seeds" --max-attempts 3 ${limit:+--time-limit "$limit"} --quiet \
         --tracking-uri "$uri" 2>&1 | tail -n 60 | tee -a "$out/grid-$seeds.txt"
       return "${PIPESTATUS[0]}"
@@ -54,7 +65,7 @@ case $what in
   report)
     seeds=$3
     rm -rf "$out/report-$seeds"
-    python -m sv.cli report --grid full --data data/paper --seeds "$seeds" --tracking-uri "$uri" \
+    python -m sv_bench.cli report --grid full --data data/paper --seeds "$seeds" --tracking-uri "$uri" \
       --out "$out/report-$seeds/full" && tar czf "$out/full-$seeds.tgz" -C "$out/report-$seeds" full
     ;;
   session)

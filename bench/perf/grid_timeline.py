@@ -1,10 +1,10 @@
 """Where a grid's wall time went: its task runs grouped by start time and task shape.
 
-    python bench/grid_timeline.py reports/perf/grid_full_h100_partial_run_times.csv
-    python bench/grid_timeline.py reports/perf/grid_full_h200_run_times.csv --until 400   # the first seed only
+    python -m sv_bench.perf.grid_timeline reports/perf/grid_full_h100_partial_run_times.csv
+    python -m sv_bench.perf.grid_timeline reports/perf/grid_full_h200_run_times.csv --until 400   # the first seed only
 
 Input: a ``run_times.csv`` (task_key, status, start_ms, end_ms, seconds), as written by
-``bench/gpu_full_grid.sh watch`` straight from the MLflow store. The batched executor trains
+``bench/perf/gpu_full_grid.sh watch`` straight from the MLflow store. The batched executor trains
 ready tasks of one shape together, so runs that start within a second of each other with the
 same shape (robots and targets masked out of the key) are one group. Prints a Markdown table:
 per group its start and end (seconds from the first run's start), its size and the median run

@@ -1,16 +1,16 @@
 """Grid wall time with the batched executor: one group at a time vs K groups at once.
 
-    python bench/grid_workers.py --grid tiny --workers 1,2 --device cpu
-    python bench/grid_workers.py --grid full --data data/paper --workers 1,4 --device cuda --max-batch 48
+    python -m sv_bench.perf.grid_workers --grid tiny --workers 1,2 --device cpu
+    python -m sv_bench.perf.grid_workers --grid full --data data/paper --workers 1,4 --device cuda --max-batch 48
 
 Every K of ``--workers`` runs the whole grid (both stages, ``--seeds``) into a fresh
 MLflow store, on one dataset made (or given by ``--data``) before any timing, so the
 times are training and logging only. ``--workers 1`` is ``sv-bench run --executor
 batched``; K > 1 trains up to K groups at once, each in a spawn worker process
-(``sv.batched.BatchedExecutor``). Ratios are against the first K, measured in this run.
+(``sv_bench.executors.batched.BatchedExecutor``). Ratios are against the first K, measured in this run.
 ``max |dacc|`` is the largest difference in final accuracy (points) from the first K's
 run of the same task: groups are made up differently, which moves numbers only within
-float tolerance, except where training is chaotic (batch 1; see tests/test_batched.py).
+float tolerance, except where training is chaotic (batch 1; see tests/sv/test_train_batched.py).
 One run per K (a grid is long); prints a Markdown table, ``--json`` writes the rows.
 """
 
@@ -23,14 +23,11 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sv.batched import BatchedExecutor  # noqa: E402
-from sv.executor import run_grid  # noqa: E402
-from sv.grids import get  # noqa: E402
-
-from sv.datasets.generate import generate  # noqa: E402
-from sv.tracking import Tracker  # noqa: E402
+from sv.datasets.generate import generate
+from sv.tracking import Tracker
+from sv_bench.executors.batched import BatchedExecutor
+from sv_bench.grids import get
+from sv_bench.run import run_grid
 
 
 def final_accuracies(uri: str, grid) -> dict[str, float]:

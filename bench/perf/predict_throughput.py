@@ -1,7 +1,7 @@
 """Prediction throughput: SV predictions per second of a trained net vs computing the SVs with the engine.
 
-    python bench/predict_throughput.py --device cpu --robots-dir ROBOTS --engine-pairs 100
-    python bench/predict_throughput.py --device cuda --engine-json reports/perf/engine_h100.json
+    python -m sv_bench.perf.predict_throughput --device cpu --robots-dir ROBOTS --engine-pairs 100
+    python -m sv_bench.perf.predict_throughput --device cuda --engine-json reports/perf/engine_h100.json
 
 The net is a baseline SVNet (14-1024-512-256-1) of ``--robot`` trained by sv.train for
 ``--epochs`` epochs on the first ``--datasize`` rows of ``--data`` (default: the committed
@@ -15,9 +15,9 @@ warm-up pass first), median of ``--repeats``:
 * ``from host`` (CUDA only): a numpy batch copied to the GPU and the predictions copied back, per call.
 
 The engine rate is SV/s for the same robot at the dataset's h on the same device: measured
-here (``--robots-dir``, with warp-lang; same method as bench/engine_throughput.py, on
+here (``--robots-dir``, with warp-lang; same method as ``python -m sv_bench.perf.engine_throughput``, on
 ``--engine-pairs`` Table I pairs) or read from a JSON file written by
-bench/engine_throughput.py ``--json`` (``--engine-json``; then say where it was measured).
+``python -m sv_bench.perf.engine_throughput --json`` (``--engine-json``; then say where it was measured).
 The last column is predictions/s divided by that rate.
 """
 
@@ -26,17 +26,14 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sv.datasets import load  # noqa: E402
-from sv.train import TrainConfig, pick_device, train  # noqa: E402
+from sv.datasets import load
+from sv.train import TrainConfig, pick_device, train
 
 
 def sync(device: str) -> None:
@@ -56,6 +53,26 @@ def time_calls(fn, calls: int, device: str, repeats: int) -> float:
         sync(device)
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def time_batch(net, host: np.ndarray, calls: int, device: str, repeats: int) -> list[dict]:
+    """The timing rows of one batch size: ``resident`` and, on CUDA, ``from host``.
+
+    The device copy of the batch is local here, so it is freed on return, before the next
+    (larger) batch is allocated, and no closure outlives the tensor it reads.
+    """
+    B = len(host)
+    x_dev = torch.from_numpy(host).to(device)
+    modes = [("resident", lambda: net(x_dev))]
+    if device.startswith("cuda"):
+        modes.append(("from host", lambda: net(torch.from_numpy(host).to(device)).cpu()))
+    rows = []
+    with torch.inference_mode():
+        for mode, fn in modes:
+            t = time_calls(fn, calls, device, repeats)
+            rows.append({"B": B, "mode": mode, "calls": calls, "seconds": t, "per_s": B * calls / t,
+                         "us_per_call": 1e6 * t / calls})
+    return rows
 
 
 def engine_rate(args, robot: str, h: float, device: str) -> tuple[float | None, str]:
@@ -102,7 +119,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--robots-dir", default=None, help="CAD robots, to time the engine here (needs warp-lang)")
     ap.add_argument("--engine-pairs", type=int, default=100)
-    ap.add_argument("--engine-json", default=None, help="engine rates from bench/engine_throughput.py --json")
+    ap.add_argument("--engine-json", default=None, help="engine rates from sv_bench.perf.engine_throughput --json")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     device = pick_device(args.device)
@@ -121,16 +138,7 @@ def main() -> int:
     for B in (int(s) for s in args.sizes.split(",")):
         host = np.resize(x_eval, (B, x_eval.shape[1]))  # the eval pairs, tiled
         calls = max(1, min(args.max_calls, -(-args.min_rows // B)))
-        x_dev = torch.from_numpy(host).to(device)
-        with torch.inference_mode():
-            t = time_calls(lambda: net(x_dev), calls, device, args.repeats)
-            rows.append({"B": B, "mode": "resident", "calls": calls, "seconds": t, "per_s": B * calls / t,
-                         "us_per_call": 1e6 * t / calls})
-            if device.startswith("cuda"):
-                t = time_calls(lambda: net(torch.from_numpy(host).to(device)).cpu(), calls, device, args.repeats)
-                rows.append({"B": B, "mode": "from host", "calls": calls, "seconds": t, "per_s": B * calls / t,
-                             "us_per_call": 1e6 * t / calls})
-        del x_dev
+        rows += time_batch(net, host, calls, device, args.repeats)
 
     rate, source = engine_rate(args, args.robot, h, device)
     dev = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"

@@ -1,8 +1,8 @@
-"""Training throughput: tasks per hour, one at a time (sv.train.train) vs batched (sv.batched).
+"""Training throughput: tasks per hour, one at a time (sv.train.train) vs batched (sv.train_batched).
 
-    python bench/train_throughput.py --device cpu --tasks 1,4,16 --n-train 1000 --epochs 1
-    python bench/train_throughput.py --device cuda --tasks 1,4,16,32 --n-train 100000 --n-eval 10000 --epochs 1
-    python bench/train_throughput.py --device cuda --kind mt --robots 3 --sl 1 --tasks 1,4,8
+    python -m sv_bench.perf.train_throughput --device cpu --tasks 1,4,16 --n-train 1000 --epochs 1
+    python -m sv_bench.perf.train_throughput --device cuda --tasks 1,4,16,32 --n-train 100000 --n-eval 10000 --epochs 1
+    python -m sv_bench.perf.train_throughput --device cuda --kind mt --robots 3 --sl 1 --tasks 1,4,8
 
 The same tasks (``--kind baseline``: SVNets with seeds 0.. and targets cycling through
 the robots; ``--kind mt``: MT-Nets of ``--robots`` robots and ``--sl``) are trained on a
@@ -13,7 +13,7 @@ for each T of ``--tasks``. Each timing is the median of ``--repeats`` runs after
 untimed warm-up; every ratio is against the one-at-a-time rate measured in this run
 on this device. ``max |dacc|`` is the largest difference in final accuracy (points)
 between the batched and the one-at-a-time run of the same task (float-level, except
-in chaotic settings such as batch 1 at lr 0.1, see tests/test_batched.py).
+in chaotic settings such as batch 1 at lr 0.1, see tests/sv/test_train_batched.py).
 Prints a Markdown table; ``--json`` writes the rows.
 """
 
@@ -22,20 +22,16 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sv.batched import train_batched  # noqa: E402
-
-from sv.datasets import load  # noqa: E402
-from sv.datasets.synthetic import make_synthetic  # noqa: E402
-from sv.train import TrainConfig, pick_device, train  # noqa: E402
+from sv.datasets import load
+from sv.datasets.synthetic import make_synthetic
+from sv.train import TrainConfig, pick_device, train
+from sv.train_batched import train_batched
 
 ROBOTS = ("kuka", "baxter", "sawyer", "wam")
 

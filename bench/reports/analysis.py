@@ -51,7 +51,7 @@ FIG5, FIG6, FIG_SV = "fig5_weight_densities.png", "fig6_neuron_proxy.png", "fig_
 
 def find_baselines(tracker, grid, seeds: int, data_id: str, tuned=None) -> tuple[dict[int, dict[str, object]], list[str]]:
     """{seed: {robot: RunRecord}} of the full-data baselines (``tuned``: those of a ``--tuned`` grid, see
-    ``sv.grids.Grid.stage1``); and notes on the missing ones."""
+    ``sv_bench.grids.Grid.stage1``); and notes on the missing ones."""
     found: dict[int, dict[str, object]] = {}
     missing = []
     for task in grid.stage1(seeds, data_id, tuned):
@@ -298,7 +298,7 @@ def _markdown(grid, seeds, seeds_used, tracker, run_id, robots, found, missing, 
     lines = [f"# Network analysis (paper Sec. V-D): grid `{grid.name}`"
              + (" with tuned baselines" if tuned_options is not None else ""), "",
              f"Written by `sv-bench analyze --grid {grid.name} --seeds {seeds} --increments {increments}{tuned_args}` "
-             f"(sv-bench {__version__}, `sv/analysis.py`) from the MLflow runs at `{tracker.uri}` (experiment "
+             f"(sv-bench {__version__}, `bench/reports/analysis.py`, maths in `sv/analysis.py`) from the MLflow runs at `{tracker.uri}` (experiment "
              f"`{tracker.experiment}`)" + (f"; logged as MLflow run `{run_id}` (tags kind=analysis, grid={grid.name})"
                                           if run_id else "") + ". Every number is computed; nothing is hand-written.", ""]
     if approx:

@@ -12,8 +12,8 @@ Files written (``--out`` to choose the folder)::
     table2.csv table3.csv table4.csv selection.csv claims.csv
     fig1_learning_curves.png fig3_accuracy_fit.png fig4_speedup_gain.png
 
-The tables are computed by ``sv.tables`` from ``raw_runs.csv`` as written (read back
-from disk), so ``sv.tables.recompute(folder)`` reproduces every table CSV exactly.
+The tables are computed by ``sv_bench.tables`` from ``raw_runs.csv`` as written (read back
+from disk), so ``sv_bench.tables.recompute(folder)`` reproduces every table CSV exactly.
 """
 
 from __future__ import annotations
@@ -141,8 +141,8 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
     lines = [f"# sv-bench report: grid `{grid.name}`" + (" with tuned baselines" if tuned_rows is not None else ""), "",
              f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}{tuned_args}` (sv-bench {__version__}) from the "
              f"MLflow runs at `{tracker_uri}` (experiment `{experiment}`). Every number below is computed by "
-             f"`sv/tables.py` from [`{RAW_FILE}`]({RAW_FILE}) and [`{SPEC_FILE}`]({SPEC_FILE}); "
-             "`sv.tables.recompute(<this folder>)` rebuilds the table CSVs exactly.", ""]
+             f"`bench/tables.py` from [`{RAW_FILE}`]({RAW_FILE}) and [`{SPEC_FILE}`]({SPEC_FILE}); "
+             "`sv_bench.tables.recompute(<this folder>)` rebuilds the table CSVs exactly.", ""]
     if approx:
         lines += [f"> **The robots are built-in approximations** ({', '.join(approx)}): primitive shapes sized from "
                   "the arms' published kinematics (dataset metadata `approximate_robots`), not the paper's CAD "
@@ -168,7 +168,7 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
         "Failed runs are counted in the tables' `n_failed` and listed at the end; they are never averaged.", ""]
     lines += _md_tuned(tuned_rows, tuned_options)
     lines += ["## Selection of the best triplets", "",
-              "Rule (`sv.tables.select_triplets`): for each number of source robots, the (SL, HL) cell of Table II with "
+              "Rule (`sv_bench.tables.select_triplets`): for each number of source robots, the (SL, HL) cell of Table II with "
               "the highest speedup transferability + accuracy-gain transferability; ties go to the higher "
               "accuracy-gain transferability, then fewer shared layers, then the lower HL. The paper's Table II "
               "gives [2 src, 1 SL, 1st HL] and [3 src, 1 SL, 1st HL] by this rule.", ""]
@@ -189,7 +189,7 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
               "Cells: ours (paper) and n = runs. Baselines: mean over all robots; transfers: mean over unseen "
               "targets and source sets of the selected triplet. [`table4.csv`](table4.csv)", "",
               _md_table4(t4, spec), ""]
-    lines += ["## Claims", "", "Computed by `sv.tables.compute_claims` ([`claims.csv`](claims.csv)).", "",
+    lines += ["## Claims", "", "Computed by `sv_bench.tables.compute_claims` ([`claims.csv`](claims.csv)).", "",
               table(["claim", "verdict", "our numbers", "rule", "paper"],
                         [[r["claim"], f"**{r['verdict']}**", r["evidence"], r["rule"], r["paper"]]
                          for _, r in claims.iterrows()]), ""]

@@ -265,7 +265,7 @@ def load_robot(
 def forward_kinematics(robot: Robot, q: np.ndarray) -> np.ndarray:
     """Reference FK in numpy: (n, dof) radians -> (n, n_links, 4, 4) link poses in the root frame.
 
-    The engine uses the Warp kernel in kernels.fk; this one is for checks and host-side bounds.
+    The engine uses the Warp kernel in sv_kernels.fk; this one is for checks and host-side bounds.
     """
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
     out = np.empty((len(q), len(robot.links), 4, 4))

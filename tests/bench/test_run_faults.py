@@ -34,7 +34,7 @@ from sv_bench.outcomes import Outcome
 from sv_bench.tasks import Task
 from sv_bench.state import owner_tags
 from sv.tracking import TrackedRun, Tracker
-from tests.test_executor import _counts, _dead_pid
+from tests.bench.test_run import _counts, _dead_pid
 
 GRID = "tiny"
 

@@ -1,6 +1,6 @@
 """The MLflow UI, in headless Chromium, shows the tiny grid logged to a tracking server.
 
-Uses the server and grid run of tests/test_tracking_server.py (one per session). Checks
+Uses the server and grid run of tests/e2e/test_tracking_server.py (one per session). Checks
 that the runs page lists the grid's parent run and, expanded, all its child runs; that
 a baseline and a transfer to the same robot open in the compare view; and that the
 compare view's eval accuracy metric plots both curves against the step. Screenshots
@@ -35,7 +35,7 @@ pytestmark = pytest.mark.skipif(not (Path(CHROMIUM).exists() and Path(CHROMEDRIV
 
 @pytest.fixture(scope="session")
 def served_ui(tmp_path_factory):
-    from tests.test_tracking_server import served_tiny_grid
+    from tests.e2e.test_tracking_server import served_tiny_grid
 
     return served_tiny_grid(tmp_path_factory.mktemp("served"))
 

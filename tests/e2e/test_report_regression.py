@@ -13,7 +13,7 @@
 
 Regenerate the expected values (after an intended change of numbers)::
 
-    SV_BENCH_UPDATE_EXPECTED=1 pytest tests/test_report_regression.py -k end_to_end
+    SV_BENCH_UPDATE_EXPECTED=1 pytest tests/e2e/test_report_regression.py -k end_to_end
 
 and commit tests/data/expected_tiny.json with the change that explains it.
 """

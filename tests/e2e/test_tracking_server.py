@@ -3,7 +3,7 @@
 A plain ``mlflow server`` subprocess (sqlite backend, proxied artifacts in a folder),
 the tiny grid with 2 concurrent worker processes against it, then every run, metric
 and artifact is checked through the server. ``served_tiny_grid`` is shared with
-tests/test_mlflow_ui.py (one server and one grid run per session).
+tests/e2e/test_mlflow_ui.py (one server and one grid run per session).
 """
 
 from __future__ import annotations

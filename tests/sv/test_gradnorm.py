@@ -1,3 +1,4 @@
+import pytest
 import torch
 from torch import nn
 
@@ -103,3 +104,104 @@ def test_weight_gradient_follows_l1_to_detached_targets():
     # d/dw_i sum_j |G_j - target_j| with targets held constant, scaled by 1 / G_avg.
     expected = torch.sign(g - target) * norms / target.mean()
     assert torch.allclose(gn.weights.grad, expected, rtol=1e-4)
+
+
+# ---------------------------------------------------------------- stacked models (n_models)
+SCALES = [[10.0, 1.0, 1.0], [1.0, 30.0, 1.0], [1.0, 1.0, 5.0], [3.0, 1.0, 0.2]]  # per model: imbalanced tasks
+
+
+def _problem(t, n_tasks=3):
+    """Model t's toy problem: its own initial weights and data (seed t)."""
+    torch.manual_seed(100 + t)
+    model = _Tiny(n_tasks)
+    x = torch.randn(64, 6)
+    y = (x @ torch.randn(6, 1)).repeat(1, n_tasks)
+    return model, x, y, torch.tensor(SCALES[t][:n_tasks])
+
+
+class _Stacked:
+    """_Tiny models as stacked tensors, as sv.train_batched stacks its nets: shared weight (T, 6, 16)."""
+
+    def __init__(self, models):
+        with torch.no_grad():
+            self.params = [torch.stack([m.shared.weight.T for m in models]),
+                           torch.stack([m.shared.bias[None] for m in models]),
+                           torch.stack([torch.cat([h.weight for h in m.heads]) for m in models]),  # (T, tasks, 16)
+                           torch.stack([torch.cat([h.bias for h in m.heads]) for m in models])]  # (T, tasks)
+        self.params = [p.clone().requires_grad_(True) for p in self.params]
+
+    def __call__(self, x):  # x (T, rows, 6) -> (T, rows, tasks)
+        w, b, hw, hb = self.params
+        z = torch.relu(torch.baddbmm(b, x, w))
+        return torch.bmm(z, hw.transpose(1, 2)) + hb[:, None, :]
+
+    def keep(self, rows):
+        self.params = [p.detach()[rows].clone().requires_grad_(True) for p in self.params]
+
+
+def _steps(forward, params, gn, x, y, scale, steps, loss_dim):
+    """``steps`` SGD + GradNorm steps; the weights after each."""
+    opt = torch.optim.SGD(params, lr=1e-3)
+    history = []
+    for _ in range(steps):
+        losses = scale * ((forward(x) - y) ** 2).mean(dim=loss_dim)
+        opt.zero_grad()
+        gn.backward(losses)
+        opt.step()
+        gn.step()
+        history.append(gn.weights.detach().clone())
+    return history
+
+
+def _stacked_run(models, steps, alpha=1.0, drop_after=None, keep=None):
+    """GradNorm over the stacked ``models``; with ``drop_after``, keeps only rows ``keep`` after that many steps."""
+    problems = [_problem(t) for t in models]
+    stack = _Stacked([p[0] for p in problems])
+    x, y, scale = (torch.stack([p[k] for p in problems]) for k in (1, 2, 3))
+    gn = GradNorm(3, stack.params[0], alpha=alpha, lr=0.05, n_models=len(models))
+    first = drop_after if drop_after is not None else steps
+    history = _steps(stack, stack.params, gn, x, y, scale, first, loss_dim=1)
+    if drop_after is not None:
+        rows = torch.tensor(keep)
+        stack.keep(rows)
+        gn.keep_models(rows, stack.params[0])
+        history += _steps(stack, stack.params, gn, x[rows], y[rows], scale[rows], steps - first, loss_dim=1)
+    return history
+
+
+@pytest.mark.parametrize("alpha", [1.0, 0.5])
+def test_stacked_models_match_separate_instances(alpha):
+    steps = 25
+    stacked = _stacked_run(range(4), steps, alpha=alpha)
+    for t in range(4):
+        model, x, y, scale = _problem(t)
+        gn = GradNorm(3, model.shared.weight, alpha=alpha, lr=0.05)
+        alone = _steps(model, model.parameters(), gn, x, y, scale, steps, loss_dim=0)
+        for step, (w_stacked, w_alone) in enumerate(zip(stacked, alone)):
+            torch.testing.assert_close(w_stacked[t], w_alone, rtol=1e-5, atol=1e-5, msg=f"model {t}, step {step}")
+    w = stacked[-1]
+    assert torch.allclose(w.sum(dim=1), torch.full((4,), 3.0), atol=1e-5)
+    # Each row rebalanced its own problem: the up-scaled task's weight went down.
+    assert [int(row.argmin()) for row in w] == [0, 1, 2, 0]
+
+
+def test_keep_models_continues_as_if_dropped_never_existed():
+    steps, drop_after = 20, 8
+    dropped = _stacked_run([0, 1, 2], steps, drop_after=drop_after, keep=[2, 0])  # drop model 1, reorder
+    never = _stacked_run([2, 0], steps)
+    for step in range(drop_after):
+        torch.testing.assert_close(dropped[step][[2, 0]], never[step], rtol=1e-5, atol=1e-6)
+    for step in range(drop_after, steps):
+        assert dropped[step].shape == (2, 3)
+        torch.testing.assert_close(dropped[step], never[step], rtol=1e-5, atol=1e-6, msg=f"step {step}")
+
+
+def test_stacked_shapes_are_checked():
+    stack = _Stacked([_problem(t)[0] for t in range(2)])
+    with pytest.raises(ValueError, match="n_models"):
+        GradNorm(3, stack.params[0], n_models=3)
+    gn = GradNorm(3, stack.params[0], n_models=2)
+    with pytest.raises(ValueError, match=r"\(2, 3\)"):
+        gn.backward(torch.ones(3, requires_grad=True))
+    with pytest.raises(ValueError, match="stacked"):
+        GradNorm(3, _problem(0)[0].shared.weight).keep_models(torch.tensor([0]), stack.params[0])

@@ -175,3 +175,20 @@ def test_mt_net_init_is_independent_of_the_baseline_init(ds):
     w_base, w_mt = base.layers()[0].weight, mt.last_shared().weight
     assert w_base.shape == w_mt.shape and not torch.allclose(w_base, w_mt)
     assert torch.equal(w_mt, again.last_shared().weight)  # still deterministic
+
+
+def test_divergence_reasons():
+    from sv.train import divergence
+
+    assert divergence(1.0, [2.0, 3.0], True) is None
+    assert divergence(float("nan"), [2.0], True) == "train loss is nan"
+    assert divergence(1.0, [2.0, float("inf")], True) == "eval loss is [2.0, inf]"
+    assert divergence(1.0, [2.0], False) == "non-finite network weights"
+    assert divergence(float("inf"), [float("nan")], False) == "train loss is inf"  # the first reason wins
+
+
+def test_metric_keys():
+    from sv.train import eval_acc_key, eval_loss_key, gradnorm_key
+
+    assert (eval_acc_key("kuka"), eval_loss_key("kuka"), gradnorm_key("kuka")) == (
+        "eval_acc_kuka", "eval_loss_kuka", "gradnorm_w_kuka")

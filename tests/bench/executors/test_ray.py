@@ -1,7 +1,7 @@
 """The Ray executor runs the tiny grid on a local 2-CPU Ray instance and gives the local executor's tables.
 
 The local executor's values are tests/data/expected_tiny.json (written by the local
-executor, see tests/test_report_regression.py); training runs with one torch thread
+executor, see tests/e2e/test_report_regression.py); training runs with one torch thread
 per task either way, so the numbers do not depend on the executor.
 """
 
@@ -20,7 +20,7 @@ from sv_bench.tables import recompute  # noqa: E402
 from sv_bench.outcomes import Outcome
 from sv_bench.tasks import Task  # noqa: E402
 from sv.tracking import Tracker  # noqa: E402
-from tests.test_report_regression import _values, assert_matches_expected  # noqa: E402
+from tests.e2e.test_report_regression import _values, assert_matches_expected  # noqa: E402
 
 
 def _double(task, deps):
