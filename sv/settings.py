@@ -18,6 +18,9 @@ ENV_ROBOTS_DIR = "SV_BENCH_ROBOTS_DIR"
 ENV_DATA_DIR = "SV_BENCH_DATA_DIR"
 ENV_TRACKING_URI = "SV_BENCH_TRACKING_URI"
 ENV_CACHE_DIR = "SV_BENCH_CACHE_DIR"
+ENV_MAX_MEMORY = "SV_BENCH_MAX_MEMORY_GB"
+DEFAULT_MEMORY_FRACTION = 0.8  # of physical memory: what one engine run may plan to use
+FALLBACK_MEMORY = 8 << 30  # where physical memory cannot be read
 BUILTIN = "builtin"  # robots_dir value that selects the built-in approximations explicitly
 
 
@@ -47,7 +50,8 @@ def robots_dir(explicit: str | os.PathLike | None = None) -> Path | None:
         return None
     path = Path(value).expanduser()
     if not path.is_dir():
-        raise ConfigError(f"robots folder {path} does not exist (set by flag, ${ENV_ROBOTS_DIR} or {CONFIG_FILE})")
+        what = "is a file, not a folder" if path.exists() else "does not exist"
+        raise ConfigError(f"robots folder {path} {what} (set by flag, ${ENV_ROBOTS_DIR} or {CONFIG_FILE})")
     return path
 
 
@@ -64,3 +68,70 @@ def cache_dir(explicit: str | os.PathLike | None = None) -> Path:
 def tracking_uri(explicit: str | None = None) -> str:
     """MLflow tracking URI; default is ./mlflow.db, which `mlflow ui` opens from the same folder."""
     return str(_resolve(explicit, ENV_TRACKING_URI, "tracking_uri", "sqlite:///mlflow.db"))
+
+
+def physical_memory() -> int:
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return FALLBACK_MEMORY
+
+
+def memory_limit() -> tuple[int, str]:
+    """(bytes, where the figure comes from): the most memory a run may plan to need before it is refused."""
+    value = _resolve(None, ENV_MAX_MEMORY, "max_memory_gb", None)
+    if value is None:
+        return int(DEFAULT_MEMORY_FRACTION * physical_memory()), \
+            f"{DEFAULT_MEMORY_FRACTION:.0%} of physical memory; set ${ENV_MAX_MEMORY} to change it"
+    try:
+        gb = float(value)
+    except (TypeError, ValueError):
+        gb = float("nan")
+    if not (gb > 0 and gb != float("inf")):
+        raise ConfigError(f"${ENV_MAX_MEMORY} (or max_memory_gb in {CONFIG_FILE}) must be a positive number of GB, got {value!r}")
+    return int(gb * (1 << 30)), f"${ENV_MAX_MEMORY}"
+
+
+# ---------------------------------------------------------------- output folders
+def _why_not_writable(folder: Path) -> str:
+    """'Read-only file system' or 'Permission denied': why ``os.access`` refused an existing folder."""
+    try:
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return "Read-only file system"
+    except OSError:
+        pass
+    return "Permission denied"
+
+
+def folder_problem(path: str | os.PathLike) -> str | None:
+    """Why the folder ``path`` cannot be created or written into, or None if it can. Creates nothing.
+
+    Refused: a file where the folder (or one of its parents) should be, an existing folder that is
+    not writable, a missing folder whose nearest existing parent is not writable (a read-only
+    folder or file system). ``os.access`` answers for the real user, root included (root is refused
+    only by a read-only mount or an immutable folder, exactly where its writes would fail too)."""
+    p = Path(path).expanduser()
+    if p.is_dir():
+        if not os.access(p, os.W_OK | os.X_OK):
+            return f"{p} is not writable ({_why_not_writable(p)})"
+        return None
+    if p.exists() or p.is_symlink():
+        return f"cannot create folder {p} (File exists): a file is in the way"
+    parent = p.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        return f"cannot create folder {p} (Not a directory): {parent} is a file"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"cannot create folder {p} ({_why_not_writable(parent)}): {parent} is not writable"
+    return None
+
+
+def check_output_folder(path: str | os.PathLike, what: str) -> Path:
+    """``path`` as a Path if the folder can be created and written (see ``folder_problem``), else a
+    one-line ``ConfigError`` naming ``what`` (e.g. ``--out``) and the path. Creates nothing: call it
+    before any work, so that a bad ``--out`` fails in a second, not after the work is done."""
+    problem = folder_problem(path)
+    if problem is not None:
+        raise ConfigError(f"{what} {path}: {problem}")
+    return Path(path).expanduser()

@@ -9,50 +9,105 @@ consecutive steps (bound: joint deltas x reach beyond each joint).
 Host code here only stages arrays and picks chunk sizes; kernels/ does the work.
 Memory is bounded whatever the number of pairs: trajectories are processed in
 chunks whose bit grids fit ``grid_bytes``, and time steps in blocks of
-``max_steps``; see ``SweepConfig`` for the bound.
+``max_steps``; see ``SweepConfig`` for the bound. What a robot needs at a given
+h (link solids, one trajectory's grid) is estimated from its geometry before
+anything is allocated (``footprint``), and refused above the memory limit.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import hashlib
 import logging
 import math
-from dataclasses import dataclass
+import os
+import re
+import sys
+import tempfile
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import settings
 from .errors import ConfigError
-from .robots.solids import LinkSolid, link_solids
+from .robots.solids import LinkShape, LinkSolid, link_shape, link_solids
 from .robots.urdf import Robot
 from .trajectories import reach_bounds, step_counts, step_schedule
 
 DEFAULT_H = 0.02  # metres; see reports/performance.md and the convergence test for the choice
 DEFAULT_STEP_FRACTION = 0.5
 POSE_BYTES = 7 * 8  # one transformd
+STEP_BYTES = 64  # host bytes per time step of a chunk's schedule (step_schedule's arrays and temporaries)
+# Voxel visits per kernel launch (~1 s on a 2-core CPU): bounds a launch's time so progress can be
+# reported at tiny h, where one pair is many minutes of work; results do not depend on it.
+LAUNCH_WORK = {"cpu": 2e8, "cuda": 1e11}
+DEVICE_MEMORY_FRACTION = 0.9  # of a CUDA device's memory that one run may plan to use
 ENGINE_VERSION = "1"  # bump when the numbers the engine produces change
+CUDA_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 
-def warp_runtime():
-    """The warp module, initialised once (quiet, forward only); public for the engine benchmarks."""
+def warp_runtime(device: str | None = None):
+    """The warp module, initialised once (quiet, forward only); public for the engine benchmarks.
+
+    With ``device="cpu"`` Warp's native notice that no CUDA driver was found is dropped: the
+    user asked for the CPU. (Warp has no setting to skip the driver probe.)
+    """
     import warp as wp
 
     if not getattr(warp_runtime, "ready", False):
         wp.config.log_level = logging.WARNING  # no banner or per-module compile lines on stdout
         wp.config.enable_backward = False  # no adjoints needed: faster compiles
-        wp.init()
+        with _dropping_native_lines(CUDA_DRIVER_NOTICE) if device == "cpu" else contextlib.nullcontext():
+            wp.init()
         warp_runtime.ready = True
     return wp
 
 
+@contextlib.contextmanager
+def _dropping_native_lines(needle: bytes):
+    """Pass on what native code writes to stdout/stderr meanwhile, less the lines holding ``needle``."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    redirected = []  # (fd, saved copy, capture file)
+    try:
+        for fd in (1, 2):
+            saved = os.dup(fd)
+            capture = tempfile.TemporaryFile()
+            os.dup2(capture.fileno(), fd)
+            redirected.append((fd, saved, capture))
+    except OSError:
+        pass  # a closed stdout/stderr: whatever was redirected is restored below
+    try:
+        yield
+    finally:
+        with contextlib.suppress(Exception):
+            ctypes.CDLL(None).fflush(None)  # C stdio buffers reach the capture files
+        for fd, saved, capture in redirected:
+            os.dup2(saved, fd)
+            os.close(saved)
+            capture.seek(0)
+            kept = b"".join(line for line in capture.read().splitlines(keepends=True) if needle not in line)
+            capture.close()
+            if kept:
+                os.write(fd, kept)
+
+
 def resolve_device(device: str | None) -> str:
-    wp = warp_runtime()
-    if device in (None, "", "auto"):
-        return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
-    if device.startswith("cuda") and wp.get_cuda_device_count() == 0:
-        raise ConfigError(f"--device {device}: no CUDA device is available here (use cpu)")
-    if device != "cpu" and not device.startswith("cuda"):
+    if device not in (None, "", "auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", str(device)):
         raise ConfigError(f"--device must be cpu, cuda or cuda:N, got {device!r}")
-    return device if device != "cuda" else "cuda:0"
+    wp = warp_runtime(device)
+    if device == "cpu":
+        return device
+    count = wp.get_cuda_device_count()
+    if device in (None, "", "auto"):
+        return "cuda:0" if count > 0 else "cpu"
+    if count == 0:
+        raise ConfigError(f"--device {device}: no CUDA device is available here (use cpu)")
+    device = device if device != "cuda" else "cuda:0"
+    if int(device.split(":")[1]) >= count:
+        raise ConfigError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    return device
 
 
 @dataclass(frozen=True)
@@ -64,16 +119,141 @@ class SweepConfig:
     max_steps: int | None = None  # time steps per kernel launch; None: 2^18 on CPU, 2^21 on CUDA
 
     def __post_init__(self):
-        if not (isinstance(self.h, (int, float)) and math.isfinite(self.h) and self.h > 0):
+        if not (_is_number(self.h) and math.isfinite(self.h) and self.h > 0):
             raise ConfigError(f"voxel size h must be a positive number of metres, got {self.h!r}")
-        if not (0 < self.step_fraction <= 1):
+        if not (_is_number(self.step_fraction) and 0 < self.step_fraction <= 1):
             raise ConfigError(f"step_fraction must be in (0, 1], got {self.step_fraction!r}")
+        for name in ("grid_bytes", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ConfigError(f"{name} must be a positive integer, got {value!r}")
 
     def budgets(self, device: str) -> tuple[int, int]:
         cuda = device.startswith("cuda")
         grid = self.grid_bytes or (2 << 30 if cuda else 256 << 20)
         steps = self.max_steps or (1 << 21 if cuda else 1 << 18)
         return grid, steps
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+# ------------------------------------------------------------------ memory, before allocation
+Need = tuple[str, float]  # (what, bytes)
+
+
+@dataclass
+class Footprint:
+    """Memory a run needs, from geometry alone: what is held throughout plus the largest of the phases
+    that come one at a time (voxelising a link, sweeping a chunk, writing a dataset). On CPU the
+    engine's device memory is host memory."""
+
+    held: list[Need] = field(default_factory=list)
+    phases: list[list[Need]] = field(default_factory=list)
+    device_held: list[Need] = field(default_factory=list)
+    device_phases: list[list[Need]] = field(default_factory=list)
+
+    def __add__(self, other: "Footprint") -> "Footprint":
+        return Footprint(self.held + other.held, self.phases + other.phases,
+                         self.device_held + other.device_held, self.device_phases + other.device_phases)
+
+    @staticmethod
+    def _peak(held, phases) -> float:
+        return sum(b for _, b in held) + max((sum(b for _, b in p) for p in phases), default=0.0)
+
+    def host(self) -> float:
+        return self._peak(self.held, self.phases)
+
+    def device(self) -> float:
+        return self._peak(self.device_held, self.device_phases)
+
+    def largest(self, device: bool = False) -> str:
+        held, phases = (self.device_held, self.device_phases) if device else (self.held, self.phases)
+        what, size = max([*held, *(n for p in phases for n in p)], key=lambda n: n[1])
+        return f"{what}: {format_bytes(size)}"
+
+
+def format_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB", "ZiB"):
+        if n < 1024 or unit == "ZiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.3g} ZiB"
+
+
+def robot_shapes(robot: Robot) -> dict[str, LinkShape]:
+    """Bounds of every moving link that has geometry (meshes are read, not voxelised)."""
+    return {l.name: s for l in robot.links if (s := link_shape(l)) is not None}
+
+
+def geometric_reach(robot: Robot, shapes: dict[str, LinkShape], h: float) -> np.ndarray:
+    """reach_bounds from the geometry's bounds, not bounding the solids' (known only once voxelised)."""
+    # A solid's radius counts whole inside voxels (pitch h/2): at most a voxel diagonal beyond the geometry.
+    return reach_bounds(robot, {n: s.radius() + h / 2 * math.sqrt(3) for n, s in shapes.items()})
+
+
+def grid_size(robot: Robot, shapes: dict[str, LinkShape], h: float) -> float:
+    """Edge in voxels of the occupancy grid Grid.around makes, from the geometry's bounds (inf if absurd)."""
+    edge = 2 * (float(geometric_reach(robot, shapes, h)[0]) + h) / h
+    return float(math.ceil(edge) + 3) if math.isfinite(edge) else math.inf
+
+
+def footprint(robot: Robot, config: SweepConfig, device: str, shapes: dict[str, LinkShape],
+              pairs_per_call: int, max_travel: float | None = None) -> Footprint:
+    """Memory of SweptVolumeEngine(robot, config) and of volumes() on ``pairs_per_call`` pairs, before either runs.
+
+    ``max_travel``: the longest joint-space motion (sum_j |dq_j| R_j, metres) of the pairs, which sizes the
+    time-step schedule; None leaves it out.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd sizes become inf, and are refused
+        return _footprint(robot, config, device, shapes, pairs_per_call, max_travel)
+
+
+def _footprint(robot, config, device, shapes, pairs_per_call, max_travel) -> Footprint:
+    pitch, fp = config.h / 2, Footprint()
+    if shapes:
+        biggest = max(shapes.values(), key=lambda s: s.voxelize_bytes(pitch))
+        dims = "x".join(f"{v:.0f}" for v in biggest.grid_shape(pitch))
+        fp.phases.append([(f"voxelising {robot.name} link {biggest.name} ({dims} voxels at pitch {pitch:g} m)",
+                           biggest.voxelize_bytes(pitch))])
+        solids = sum(float(np.prod(s.grid_shape(pitch))) * 4 for s in shapes.values())
+        fp.held.append((f"{robot.name} link solids", 2 * solids))  # the solids and their flat copy
+        fp.device_held.append((f"{robot.name} staged link solids", solids))
+    n = grid_size(robot, shapes, config.h)
+    grid_bytes, max_steps = config.budgets(device)
+    one = n * n * n / 8 + 4  # bit-packed bytes of one trajectory's grid (products: a huge n gives inf, not OverflowError)
+    pairs = min(max(1, int(grid_bytes // one)), pairs_per_call)
+    grids = f"{pairs} {robot.name} trajectories" if pairs > 1 else f"one {robot.name} trajectory"
+    sweep = [(f"occupancy grid of {grids} ({n:.0f}^3 voxels at h = {config.h:g} m)", pairs * one),
+             (f"{robot.name} time-step poses", max_steps * (len(robot.links) * POSE_BYTES + 12.0))]
+    host_sweep = []
+    if max_travel is not None:
+        steps = pairs * (max_travel / (config.step_fraction * config.h) + 2)
+        host_sweep.append((f"{robot.name} time-step schedule ({steps:.3g} steps)", steps * STEP_BYTES))
+    if device.startswith("cuda"):
+        fp.device_phases.append(sweep)
+        fp.phases.append(host_sweep)
+    else:
+        fp.held += fp.device_held
+        fp.device_held = []
+        fp.phases.append(sweep + host_sweep)
+    return fp
+
+
+def check_footprint(fp: Footprint, what: str, device: str) -> None:
+    """Refuse, in one line with the figure and the limit, a run that would not fit in memory."""
+    limit, source = settings.memory_limit()
+    if fp.host() > limit:
+        raise ConfigError(f"{what} needs about {format_bytes(fp.host())} of memory, above the limit of "
+                          f"{format_bytes(limit)} ({source}); the largest part is {fp.largest()}; "
+                          "use a larger --h or fewer pairs")
+    if device.startswith("cuda") and fp.device() > 0:
+        total = warp_runtime(device).get_device(device).total_memory
+        if fp.device() > DEVICE_MEMORY_FRACTION * total:
+            raise ConfigError(f"{what} needs about {format_bytes(fp.device())} of {device} memory, above the "
+                              f"{format_bytes(DEVICE_MEMORY_FRACTION * total)} it may use ({DEVICE_MEMORY_FRACTION:.0%} "
+                              f"of the device); the largest part is {fp.largest(device=True)}; use a larger --h or --device cpu")
 
 
 @dataclass(frozen=True)
@@ -97,7 +277,9 @@ class _StagedSolids:
     """Link grids as flat device arrays, in the order of the poses' link axis."""
 
     def __init__(self, solids: list[LinkSolid], device: str):
-        wp = warp_runtime()
+        wp = warp_runtime(device)
+        if not solids:
+            raise ConfigError("no link solid has a voxel inside it: the voxel size is too coarse for these shapes")
         sizes = [s.sdf.size for s in solids]
         base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32)
         self.sdf = wp.array(np.concatenate([s.sdf.ravel() for s in solids]).astype(np.float32), dtype=wp.float32, device=device)
@@ -128,7 +310,7 @@ def grid_phases(pairs: np.ndarray, h: float) -> np.ndarray:
 
 
 def _mark(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, bits, counts, device: str) -> None:
-    wp = warp_runtime()
+    wp = warp_runtime(device)
     from sv_kernels.occupancy import mark_sweep
 
     wp.launch(
@@ -147,8 +329,8 @@ def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, de
     ``poses[b]`` is (steps, n_solids, 4, 4). Used for closed-form checks and by
     callers with their own motions; robots go through ``SweptVolumeEngine``.
     """
-    wp = warp_runtime()
     device = resolve_device(device)
+    wp = warp_runtime(device)
     staged = _StagedSolids(solids, device)
     traj = np.concatenate([np.full(len(p), b, np.int32) for b, p in enumerate(poses)])
     flat = np.concatenate([matrices_to_transforms(p) for p in poses])
@@ -161,16 +343,29 @@ def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, de
 
 
 class SweptVolumeEngine:
-    """SV of one robot for batches of configuration pairs."""
+    """SV of one robot for batches of configuration pairs.
 
-    def __init__(self, robot: Robot, config: SweepConfig = SweepConfig(), cache_dir=None):
-        wp = warp_runtime()
+    ``shapes`` (robot_shapes(robot)), when the caller has them, spares reading the meshes twice;
+    ``solid_progress(1)`` is called after each link is voxelised (or read from the cache).
+    """
+
+    def __init__(self, robot: Robot, config: SweepConfig = SweepConfig(), cache_dir=None, *,
+                 shapes: dict[str, LinkShape] | None = None, solid_progress=None):
         self.robot = robot
         self.config = config
         self.device = resolve_device(config.device)
+        wp = warp_runtime(self.device)
+        shapes = robot_shapes(robot) if shapes is None else shapes
+        check_footprint(footprint(robot, config, self.device, shapes, pairs_per_call=sys.maxsize),
+                        f"robot {robot.name} at h = {config.h:g} m", self.device)
         # Link grids at h/2: fine enough that the world grid, not the link grid, limits accuracy.
-        solids = link_solids(robot, pitch=config.h / 2, cache=cache_dir)
+        solids = link_solids(robot, pitch=config.h / 2, cache=cache_dir, progress=solid_progress)
+        # Links with geometry but no voxel centre inside at this h: they vanish from every SV.
+        self.vanished = tuple(l.name for l, s in zip(robot.links, solids) if l.geometry and s.empty)
         self.solids = [s for s in solids if not s.empty]
+        if not self.solids:
+            raise ConfigError(f"voxel size h = {config.h:g} m is too coarse for robot {robot.name}: none of its moving links "
+                              f"contains a voxel centre at this size ({_thickest(shapes)}); use a smaller --h")
         keep = [i for i, s in enumerate(solids) if not s.empty]
         links = [robot.links[i] for i in keep]
         self.reach = reach_bounds(robot, {s.name: s.radius() for s in self.solids})
@@ -184,21 +379,25 @@ class SweptVolumeEngine:
         self._link_offset = wp.array(matrices_to_transforms(np.array([l.offset for l in links])), dtype=wp.transformd, device=d)
         grid_bytes, self.max_steps = config.budgets(d)
         self.chunk = max(1, grid_bytes // (4 * self.grid.words))
+        # Voxels a step may visit (each link's world box): launches of about LAUNCH_WORK visits.
+        visits = sum((float(np.linalg.norm(np.array(s.sdf.shape) * s.pitch)) / config.h + 2) ** 3 for s in self.solids)
+        work = LAUNCH_WORK["cuda" if d.startswith("cuda") else "cpu"]
+        self.launch_steps = min(self.max_steps, max(1, int(work // visits)))
 
     @property
     def max_move(self) -> float:
         return self.config.step_fraction * self.config.h
 
     def intervals(self, pairs: np.ndarray) -> np.ndarray:
-        dof = self.robot.dof
-        return step_counts(pairs[:, :dof], pairs[:, dof:], self.reach, self.max_move)
+        dof, expand = self.robot.dof, self.robot.expand
+        return step_counts(expand(pairs[:, :dof]), expand(pairs[:, dof:]), self.reach, self.max_move)
 
     def link_poses(self, q: np.ndarray) -> np.ndarray:
         """(n, dof) -> (n, n_solids, 7) link transforms from the FK kernel (for checks)."""
-        wp = warp_runtime()
+        wp = warp_runtime(self.device)
         from sv_kernels.fk import fk_steps
 
-        q = np.atleast_2d(np.asarray(q, np.float64))
+        q = self.robot.expand(np.atleast_2d(np.asarray(q, np.float64)))
         n, d = len(q), self.device
         qa = wp.array(q, dtype=wp.float64, device=d)
         poses = wp.zeros((n, self._link_joint.shape[0]), dtype=wp.transformd, device=d)
@@ -207,39 +406,54 @@ class SweptVolumeEngine:
                           self._joint_origin, self._joint_axis, self._link_joint, self._link_offset, poses])
         return poses.numpy()
 
-    def volumes(self, pairs: np.ndarray, progress=None) -> np.ndarray:
-        """SV in litres for each row (c1, c2) of ``pairs``; ``progress(n_done)`` after each chunk."""
+    def volumes(self, pairs: np.ndarray, progress=None, step_progress=None) -> np.ndarray:
+        """SV in litres for each row (c1, c2) of ``pairs``; ``progress(n_done)`` after each chunk.
+
+        ``step_progress(done, total)``: time steps of the current chunk, after each kernel launch of a
+        chunk that takes several (one pair at tiny h can take minutes).
+        """
         pairs = np.asarray(pairs, dtype=np.float64)
         out = np.empty(len(pairs))
         for start in range(0, len(pairs), self.chunk):
             block = pairs[start : start + self.chunk]
-            out[start : start + len(block)] = self._chunk(block)
+            out[start : start + len(block)] = self._chunk(block, step_progress)
             if progress is not None:
                 progress(len(block))
         return out
 
-    def _chunk(self, pairs: np.ndarray) -> np.ndarray:
-        wp = warp_runtime()
+    def _chunk(self, pairs: np.ndarray, step_progress=None) -> np.ndarray:
+        wp = warp_runtime(self.device)
         from sv_kernels.fk import fk_steps
 
-        d, dof = self.device, self.robot.dof
+        d, dof, expand = self.device, self.robot.dof, self.robot.expand
         traj, t = step_schedule(self.intervals(pairs))
-        c1 = wp.array(pairs[:, :dof], dtype=wp.float64, device=d)
-        c2 = wp.array(pairs[:, dof:], dtype=wp.float64, device=d)
+        c1 = wp.array(expand(pairs[:, :dof]), dtype=wp.float64, device=d)
+        c2 = wp.array(expand(pairs[:, dof:]), dtype=wp.float64, device=d)
         bits = wp.zeros(len(pairs) * self.grid.words, dtype=wp.uint32, device=d)
         counts = wp.zeros(len(pairs), dtype=wp.int32, device=d)
         phase = wp.array(grid_phases(pairs, self.grid.h), dtype=wp.vec3, device=d)
         n_links = self._link_joint.shape[0]
-        for s0 in range(0, len(traj), self.max_steps):
-            st = wp.array(traj[s0 : s0 + self.max_steps], dtype=wp.int32, device=d)
-            tt = wp.array(t[s0 : s0 + self.max_steps], dtype=wp.float64, device=d)
+        block = self.launch_steps
+        for s0 in range(0, len(traj), block):
+            st = wp.array(traj[s0 : s0 + block], dtype=wp.int32, device=d)
+            tt = wp.array(t[s0 : s0 + block], dtype=wp.float64, device=d)
             poses = wp.empty((st.shape[0], n_links), dtype=wp.transformd, device=d)
             wp.launch(fk_steps, dim=st.shape[0], device=d,
                       inputs=[c1, c2, st, tt, self._joint_origin, self._joint_axis, self._link_joint, self._link_offset, poses])
             _mark(self._staged, self.grid, poses, st, phase, bits, counts, d)
+            if step_progress is not None and len(traj) > block:
+                wp.synchronize_device(d)  # report work done, not work queued
+                step_progress(min(s0 + block, len(traj)), len(traj))
         return counts.numpy().astype(np.float64) * self.grid.h**3 * 1000.0
 
     def memory_bound(self) -> int:
         """Upper bound on the engine's working memory in bytes (device and, on CPU, host)."""
         grid, steps = self.chunk * 4 * self.grid.words, self.max_steps * (self._link_joint.shape[0] * POSE_BYTES + 12)
         return grid + steps + int(self._staged.sdf.shape[0]) * 4 + self.chunk * 2 * self.robot.dof * 8
+
+
+def _thickest(shapes: dict[str, LinkShape]) -> str:
+    if not shapes:
+        return "none has geometry"
+    s = max(shapes.values(), key=lambda s: s.thickness)
+    return f"the thickest, {s.name}, is {s.thickness:.3g} m thick"

@@ -39,7 +39,7 @@ def reach_bounds(robot: Robot, link_radius: dict[str, float]) -> np.ndarray:
     each link's frame, plus that link's geometry radius about its frame.
     """
     offsets = [float(np.linalg.norm(j.origin[:3, 3])) for j in robot.joints]
-    R = np.zeros(robot.dof)
+    R = np.zeros(len(robot.joints))  # every chain joint, mimic joints included (they move links too)
     for link in robot.links:
         r_link = float(np.linalg.norm(link.offset[:3, 3])) + link_radius.get(link.name, 0.0)
         for j in range(link.joint + 1):

@@ -1,15 +1,25 @@
 """Generate SV datasets with the engine: chunked, resumable, cached.
 
 Work is split into parts of ``PART`` pairs per robot and split; each finished
-part is saved atomically under ``<folder>/.parts/`` and skipped on a rerun, so
-a killed run loses at most the parts in flight. When every part exists the
-Parquet files and meta.json are written (meta.json last) and the parts are
-removed. The folder name is a hash of everything that determines the numbers,
-so the same configuration finds its finished dataset and does no work.
+part is saved atomically under ``<folder>/.parts/<key>/`` and skipped on a rerun
+of the same configuration, so a killed run loses at most the parts in flight.
+When every part exists the Parquet files and meta.json are written (meta.json
+last) and the parts are removed. The folder name is a hash of everything that
+determines the numbers, so the same configuration finds its finished dataset
+and does no work. One process writes a folder at a time (a lock on it).
+
+Everything that can be refused is checked before any work and before the
+folder is made: option types and ranges, robot names, joint ranges, folder
+writability, and the memory the run will need (from the geometry's bounds, see
+sweep.footprint). What is legal but degrades the data (links too thin for h,
+moving links without geometry, a joint fixed by [0, 0] limits) is printed once
+as ``sv-bench: warning: ...`` and recorded in meta.json's ``notes``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -22,24 +32,40 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, settings
-from ..errors import ConfigError, DatasetError
-from ..robots.catalogue import PAPER_ROBOTS, check_ranges, resolve
+from ..errors import ConfigError, DatasetError, RobotError
+from ..robots.catalogue import PAPER_ROBOTS, check_ranges, resolve, spec_name
 from ..robots.limits import TABLE_I
 from ..robots.solids import ALGORITHM as SOLID_ALGORITHM
-from ..robots.urdf import Robot, require_dof
+from ..robots.urdf import GEOMETRY_CHOICES, Robot, require_dof
 from ..sweep import (
     DEFAULT_H,
     DEFAULT_STEP_FRACTION,
     ENGINE_VERSION,
+    Footprint,
     SweepConfig,
     SweptVolumeEngine,
+    check_footprint,
+    footprint,
+    geometric_reach,
     resolve_device,
+    robot_shapes,
 )
 from ..trajectories import sample_pairs
-from .store import META_FILE, read_meta, verify, write_dataset
+from .store import INPUT_COLS, META_FILE, read_meta, verify, write_dataset
 
 PART = 1000  # pairs per resumable part
 RANGE_POLICIES = ("common", "strict")
+MAX_PAIRS = 100_000_000  # per split: 1,000x the paper's; a split is an (n, 14) float64 array in memory
+MAX_SEED = 2**63 - 1
+# A link whose bounding box is thinner than this x h is reported: too few voxel centres across it to
+# resolve it (measured: the CAD Kuka's 0.055 m flange counts 59 % too much at h = 0.1 m and vanishes at
+# 0.2 m; the CAD WAM's 0.017 m palm only 14 % at the default h = 0.02, which is not worth a warning).
+THIN_LINK = 0.5
+TABLE_COPIES = 5  # a split's table while written: arrays, DataFrame, Arrow table, Parquet buffer, its bytes
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -56,16 +82,23 @@ class DataConfig:
     ranges: str = "common"
 
     def __post_init__(self):
-        if not self.robots:
-            raise ConfigError("--robots: give at least one robot")
-        if len(set(self.robots)) != len(self.robots):
-            raise ConfigError(f"--robots: duplicate robot in {','.join(self.robots)}")
-        for name, value in (("--train", self.n_train), ("--eval", self.n_eval)):
-            if not isinstance(value, int) or value <= 0:
-                raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        _check_robot_list(self.robots)
+        for name, attr in (("--train", "n_train"), ("--eval", "n_eval")):
+            value = getattr(self, attr)
+            if not _is_int(value) or not 1 <= value <= MAX_PAIRS:
+                raise ConfigError(f"{name} must be a positive integer of at most {MAX_PAIRS:,} pairs, got {value!r}")
+            object.__setattr__(self, attr, int(value))  # numpy integers would not survive json
+        if not _is_int(self.seed) or not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"--seed must be an integer from 0 to 2**63 - 1, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+        if self.geometry not in GEOMETRY_CHOICES:
+            raise ConfigError(f"--geometry must be one of {', '.join(GEOMETRY_CHOICES)}, got {self.geometry!r}")
         if self.ranges not in RANGE_POLICIES:
             raise ConfigError(f"--ranges must be one of {', '.join(RANGE_POLICIES)}, got {self.ranges!r}")
         SweepConfig(h=self.h, step_fraction=self.step_fraction)  # validates h and the step rule
+        for attr in ("h", "step_fraction"):
+            if isinstance(getattr(self, attr), np.generic):
+                object.__setattr__(self, attr, float(getattr(self, attr)))  # json, and the key, take Python floats
 
     @classmethod
     def from_cli(cls, args) -> "DataConfig":
@@ -74,6 +107,24 @@ class DataConfig:
             h=DEFAULT_H if args.h is None else args.h, seed=args.seed, geometry=args.geometry,
             ranges=getattr(args, "ranges", "common"),
         )
+
+
+def _check_robot_list(robots) -> None:
+    """Robot specs are non-empty strings, and no two give the same name (one sv_<name> column each)."""
+    if not isinstance(robots, (tuple, list)) or not robots:
+        raise ConfigError("--robots: give at least one robot")
+    for spec in robots:
+        if not isinstance(spec, str) or not spec.strip():
+            raise ConfigError(f"--robots: each robot must be a catalogue name or a URDF spec, got {spec!r}")
+    if len(set(robots)) != len(robots):
+        raise ConfigError(f"--robots: duplicate robot in {','.join(robots)}")
+    seen = {}
+    for spec in robots:
+        name = spec_name(spec) or spec
+        if name in seen:
+            raise ConfigError(f"--robots: {seen[name]!r} and {spec!r} are both named {name!r} (one sv_{name} column); "
+                              "name one of them with name=path.urdf:root:tip")
+        seen[name] = spec
 
 
 def sampling_ranges(robots: list[Robot], policy: str) -> tuple[np.ndarray, list[str]]:
@@ -91,9 +142,36 @@ def sampling_ranges(robots: list[Robot], policy: str) -> tuple[np.ndarray, list[
                 new = pick(ranges[j, side], lim[j, side])
                 if new != ranges[j, side]:
                     notes.append(f"J{j} {'min' if side == 0 else 'max'} {np.rad2deg(ranges[j, side]):.3f} -> "
-                                 f"{np.rad2deg(new):.3f} deg ({robot.name}: {robot.joints[j].name})")
+                                 f"{np.rad2deg(new):.3f} deg ({robot.name}: {robot.joint_names[j]})")
                     ranges[j, side] = new
     return ranges, notes
+
+
+def range_warnings(robots: list[Robot], ranges: np.ndarray) -> list[str]:
+    """A joint whose common range is a point fixes it for every robot; one that is empty has no common range."""
+    out = []
+    for j, (lo, hi) in enumerate(ranges):
+        if lo < hi:
+            continue
+        who = "; ".join(f"{r.name}: {r.joint_names[j]} has limits [{np.rad2deg(r.limits[j, 0]):.3f}, "
+                        f"{np.rad2deg(r.limits[j, 1]):.3f}] deg" for r in robots
+                        if r.limits[j, 0] == lo or r.limits[j, 1] == hi)
+        if lo > hi:
+            raise RobotError(f"J{j}: the robots' joint limits do not overlap ({who}); no configuration suits them all")
+        out.append(f"J{j} is fixed at {np.rad2deg(lo):.3f} deg for every robot of the dataset ({who})")
+    return out
+
+
+def shapeless_warnings(robots: list[Robot]) -> list[str]:
+    """Bodies a revolute joint moves that have no geometry (frames hung by fixed joints are not bodies)."""
+    out = []
+    for r in robots:
+        links = r.shapeless_links
+        if links:
+            one = len(links) == 1
+            out.append(f"{r.name}: moving link{'' if one else 's'} {', '.join(links)} {'has' if one else 'have'} "
+                       f"no {r.geometry_source} geometry and add{'s' if one else ''} nothing to its swept volumes")
+    return out
 
 
 @dataclass
@@ -104,11 +182,17 @@ class Plan:
     range_notes: list[str]
     key: str
     info: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)  # printed when generating, and kept in meta.json's notes
 
 
 def plan(cfg: DataConfig, robots_dir=None) -> Plan:
     robots = [resolve(name, robots_dir=robots_dir, geometry=cfg.geometry) for name in cfg.robots]
+    names = [r.name for r in robots]
+    if len(set(names)) != len(names):  # spec_name and resolve agree; this is the last word
+        dup = next(n for n in names if names.count(n) > 1)
+        raise ConfigError(f"--robots: two robots are named {dup!r} (one sv_{dup} column); name one with name=path.urdf:root:tip")
     ranges, notes = sampling_ranges(robots, cfg.ranges)
+    warnings = range_warnings(robots, ranges) + shapeless_warnings(robots)
     identity = {
         "config": asdict(cfg),
         "robots": {r.name: {"sources": r.sources, "approximate": r.approximate, "geometry": r.geometry_source,
@@ -133,7 +217,7 @@ def plan(cfg: DataConfig, robots_dir=None) -> Plan:
         "robot_info": {r.name: r.describe() for r in robots},
         "approximate_robots": [r.name for r in robots if r.approximate],
     }
-    return Plan(cfg, robots, ranges, notes, key, info)
+    return Plan(cfg, robots, ranges, notes, key, info, warnings)
 
 
 COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
@@ -147,6 +231,8 @@ def pinned(cfg: DataConfig, folder) -> tuple[Path, dict]:
     task keys equal those of a run that generated (or found) the same dataset.
     """
     folder = Path(folder)
+    if folder.is_file():
+        raise DatasetError(f"--data {folder}: is a file, not a dataset folder")
     if not folder.is_dir():
         raise DatasetError(f"--data {folder}: no such folder")
     meta = verify(folder)
@@ -173,8 +259,9 @@ def find_committed(key: str) -> Path | None:
     return None
 
 
-def _part_path(folder: Path, robot: str, split: str, start: int) -> Path:
-    return folder / ".parts" / robot / f"{split}-{start:09d}.npy"
+def _part_path(folder: Path, key: str, robot: str, split: str, start: int) -> Path:
+    # Under the configuration's key: parts of another configuration on the same --out are never reused.
+    return folder / ".parts" / key[:16] / robot / f"{split}-{start:09d}.npy"
 
 
 def _save_part(path: Path, values: np.ndarray) -> None:
@@ -206,29 +293,140 @@ def generate(cfg: DataConfig, *, robots_dir=None, data_dir=None, out=None, devic
                            "free space or fix permissions, then rerun to resume") from None
 
 
+def _finished(folder: Path, key: str) -> Path | None:
+    """``folder`` if it holds this configuration's finished dataset (verified); an error if another's."""
+    if not (folder / META_FILE).is_file():
+        return None
+    meta = read_meta(folder)
+    if meta.get("key") != key:
+        raise DatasetError(f"{folder}: holds a different dataset (key {str(meta.get('key'))[:16]}); choose another --out")
+    verify(folder)
+    return folder
+
+
 def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir) -> Path:
     p = plan(cfg, robots_dir)
     device = resolve_device(device)  # a bad --device fails before any work or output
     if not out and (found := find_committed(p.key)) is not None:
         return found
     folder = Path(out) if out else settings.data_dir(data_dir) / f"sv-{p.key[:16]}"
-    if (folder / META_FILE).is_file():
-        meta = read_meta(folder)
-        if meta.get("key") != p.key:
-            raise DatasetError(f"{folder}: holds a different dataset (key {str(meta.get('key'))[:16]}); choose another --out")
-        verify(folder)
-        return folder  # cached: same config, nothing to do
+    if (done := _finished(folder, p.key)) is not None:
+        return done  # cached: same config, nothing to do
+    cache = settings.cache_dir(cache_dir)
+    settings.check_output_folder(folder, "--out" if out else "dataset folder")
+    settings.check_output_folder(cache, "cache folder")
+    sweep_cfg = SweepConfig(h=cfg.h, step_fraction=cfg.step_fraction, device=device)
+    shapes = {r.name: robot_shapes(r) for r in p.robots}
+    check_footprint(dataset_footprint(p, sweep_cfg, device, shapes), _describe(cfg), device)
+    t0 = time.perf_counter()
+    engines = _engines(p, sweep_cfg, cache, shapes, progress)  # refuses an h at which a robot vanishes
+    notes = p.warnings + link_warnings(engines, shapes, cfg.h)
+    _announce(p, notes)
+    folder.mkdir(parents=True, exist_ok=True)
+    with _exclusive(folder):
+        if (done := _finished(folder, p.key)) is not None:
+            return done  # another run finished it while this one waited
+        _sweep_parts(p, folder, engines, progress)
+        return _assemble(p, folder, engines, notes, time.perf_counter() - t0)
+
+
+def _describe(cfg: DataConfig) -> str:
+    return (f"the dataset ({', '.join(cfg.robots)}; h = {cfg.h:g} m; {cfg.n_train:,} train + "
+            f"{cfg.n_eval:,} eval pairs)")
+
+
+def dataset_footprint(p: Plan, sweep_cfg: SweepConfig, device: str, shapes: dict) -> Footprint:
+    """Every robot's engine (all are built before the sweep) plus the tables written at the end."""
+    cfg = p.config
+    total = Footprint()
+    per_call = min(PART, max(cfg.n_train, cfg.n_eval))
+    for r in p.robots:
+        reach = geometric_reach(r, shapes[r.name], cfg.h)
+        travel = float(np.abs(r.expand(p.ranges[:, 1]) - r.expand(p.ranges[:, 0])) @ reach)
+        total = total + footprint(r, sweep_cfg, device, shapes[r.name], per_call, max_travel=travel)
+    cols = len(INPUT_COLS) + len(p.robots)
+    rows = cfg.n_train + cfg.n_eval
+    tables = 8.0 * cols * (rows + TABLE_COPIES * max(cfg.n_train, cfg.n_eval))
+    total.phases.append([(f"the dataset tables ({rows:,} rows x {cols} columns)", tables)])
+    return total
+
+
+def link_warnings(engines: dict, shapes: dict, h: float) -> list[str]:
+    """Links h cannot resolve: no voxel centre inside (left out of every SV), or thinner than half a voxel
+    (too few samples across: lost at some poses, or mis-measured)."""
+    out = []
+    for name, engine in engines.items():
+        lost = list(engine.vanished)
+        thin = [s.name for s in shapes[name].values() if s.thickness < THIN_LINK * h and s.name not in lost]
+        if lost:
+            out.append(f"{name}: at h = {h:g} m no voxel centre falls inside {_links(lost, shapes[name])}: "
+                       "left out of every swept volume; use a smaller --h")
+        if thin:
+            out.append(f"{name}: {_links(thin, shapes[name])} {'is' if len(thin) == 1 else 'are'} thinner than "
+                       f"half the voxel size h = {h:g} m: may vanish at some poses or be mis-measured; use a smaller --h")
+    return out
+
+
+def _links(names: list[str], shapes: dict) -> str:
+    sizes = ", ".join(f"{n} ({shapes[n].thickness:.3g} m thick)" for n in names)
+    return f"link{'s' if len(names) > 1 else ''} {sizes}"
+
+
+def _engines(p: Plan, sweep_cfg: SweepConfig, cache: Path, shapes: dict, progress: bool) -> dict:
+    """Every robot's engine (link solids voxelised or read from the cache), before any part is written."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(len(r.links) for r in p.robots), unit="link", desc="link solids", leave=False,
+                   dynamic_ncols=True, file=sys.stderr)
+    try:
+        return {r.name: SweptVolumeEngine(r, sweep_cfg, cache, shapes=shapes[r.name],
+                                          solid_progress=bar.update if bar is not None else None)
+                for r in p.robots}
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _announce(p: Plan, notes: list[str]) -> None:
     for note in p.range_notes:
         print(f"sv-bench: sampling range narrowed to the robots' limits: {note}", file=sys.stderr)
     for r in p.robots:
         if r.approximate:
             print(f"sv-bench: {r.name}: using the built-in APPROXIMATION (primitive shapes); set --robots-dir for CAD",
                   file=sys.stderr)
+    for note in notes:
+        print(f"sv-bench: warning: {note}", file=sys.stderr)
 
-    sizes = {"train": cfg.n_train, "eval": cfg.n_eval}
-    jobs = [(r, split, start, min(PART, sizes[split] - start))
+
+@contextlib.contextmanager
+def _exclusive(folder: Path):
+    """One writer per dataset folder: a second run on the same --out waits, then finds the dataset made."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"sv-bench: {folder}: another sv-bench data is writing it; waiting for it", file=sys.stderr)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass  # a filesystem without flock: unguarded, as before
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _jobs(p: Plan) -> list[tuple]:
+    sizes = {"train": p.config.n_train, "eval": p.config.n_eval}
+    return [(r, split, start, min(PART, sizes[split] - start))
             for r in p.robots for split in ("train", "eval") for start in range(0, sizes[split], PART)]
-    todo = [j for j in jobs if _load_part(_part_path(folder, j[0].name, j[1], j[2]), j[3]) is None]
+
+
+def _sweep_parts(p: Plan, folder: Path, engines: dict, progress: bool) -> None:
+    cfg = p.config
+    jobs = _jobs(p)
+    todo = [j for j in jobs if _load_part(_part_path(folder, p.key, j[0].name, j[1], j[2]), j[3]) is None]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -236,32 +434,44 @@ def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir) -> Pa
         total = sum(j[3] for j in jobs)
         bar = tqdm(total=total, initial=total - sum(j[3] for j in todo), unit="SV", desc="swept volumes",
                    dynamic_ncols=True, file=sys.stderr)
-    t0 = time.perf_counter()
-    sweep_cfg = SweepConfig(h=cfg.h, step_fraction=cfg.step_fraction, device=device)
-    cache = settings.cache_dir(cache_dir)
-    engines: dict[str, SweptVolumeEngine] = {}
     for robot, split, start, n in todo:
-        engine = engines.get(robot.name) or engines.setdefault(robot.name, SweptVolumeEngine(robot, sweep_cfg, cache))
         pairs = sample_pairs(n, p.ranges, cfg.seed, split, start)
-        if bar is not None:
-            bar.set_postfix_str(f"{robot.name}/{split}")
-        values = engine.volumes(pairs, progress=bar.update if bar is not None else None)
-        _save_part(_part_path(folder, robot.name, split, start), values)
+        values = engines[robot.name].volumes(pairs, **_progress_hooks(bar, f"{robot.name}/{split}"))
+        _save_part(_part_path(folder, p.key, robot.name, split, start), values)
     if bar is not None:
         bar.close()
 
+
+def _progress_hooks(bar, label: str) -> dict:
+    """Pairs done on the bar; within a long chunk (tiny h), its time steps done in the bar's postfix."""
+    if bar is None:
+        return {}
+    bar.set_postfix_str(label)
+
+    def steps(done: int, total: int) -> None:
+        bar.set_postfix_str(f"{label}, time steps {done / total:.0%}")
+
+    return {"progress": bar.update, "step_progress": steps}
+
+
+def _assemble(p: Plan, folder: Path, engines: dict, notes: list[str], seconds: float) -> Path:
+    cfg = p.config
+    sizes = {"train": cfg.n_train, "eval": cfg.n_eval}
     splits = {}
     for split, n_total in sizes.items():
         pairs = sample_pairs(n_total, p.ranges, cfg.seed, split, 0)
         labels = {}
         for robot in p.robots:
-            parts = [_load_part(_part_path(folder, robot.name, split, s), min(PART, n_total - s)) for s in range(0, n_total, PART)]
+            parts = [_load_part(_part_path(folder, p.key, robot.name, split, s), min(PART, n_total - s))
+                     for s in range(0, n_total, PART)]
             if any(v is None for v in parts):
                 raise DatasetError(f"{folder}/.parts: a part changed while assembling; rerun the same command")
             labels[robot.name] = np.concatenate(parts)
         splits[split] = (pairs, labels)
-    provenance = {"device": next(iter(engines.values())).device if engines else "cached-parts",
-                  "generation_seconds": round(time.perf_counter() - t0, 3)}
-    write_dataset(folder, splits, dict(p.info), provenance)
-    shutil.rmtree(folder / ".parts", ignore_errors=True)
+    info = dict(p.info)
+    if notes:  # only when there is something to say: other datasets' metadata stays as it was
+        info["notes"] = list(notes)
+    provenance = {"device": next(iter(engines.values())).device, "generation_seconds": round(seconds, 3)}
+    write_dataset(folder, splits, info, provenance)
+    shutil.rmtree(folder / ".parts", ignore_errors=True)  # this run holds the folder's lock: no other writer
     return folder

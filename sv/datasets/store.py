@@ -206,6 +206,8 @@ class Dataset:
 def load(folder: str | os.PathLike) -> Dataset:
     """Verify then read a dataset. Raises DatasetError naming the file on any problem."""
     folder = Path(folder)
+    if folder.is_file():
+        raise DatasetError(f"dataset {folder} is a file, not a dataset folder (give the folder `sv-bench data` printed)")
     if not folder.is_dir():
         raise DatasetError(f"dataset folder {folder} does not exist; create it with `sv-bench data`")
     meta = verify(folder)

@@ -59,6 +59,16 @@ def _parse_spec(spec: str) -> tuple[str, Path, str, str]:
     return name, path, parts[1], parts[2]
 
 
+def spec_name(spec: str) -> str | None:
+    """The name a spec gives its robot (its dataset column), without loading it; None if the spec is malformed."""
+    if spec in CATALOGUE:
+        return spec
+    try:
+        return _parse_spec(spec)[0]
+    except RobotError:
+        return None  # resolve() reports it
+
+
 def resolve(spec: str, *, robots_dir: str | Path | None = None, geometry: str = "visual") -> Robot:
     """Load a robot by catalogue name or URDF spec."""
     if spec in CATALOGUE:
@@ -79,6 +89,6 @@ def check_ranges(robot: Robot, ranges: np.ndarray = TABLE_I) -> None:
     for j, ((lo, hi), (llo, lhi)) in enumerate(zip(ranges, limits)):
         if lo < llo - TABLE_I_SLACK or hi > lhi + TABLE_I_SLACK:
             raise RobotError(
-                f"{robot.urdf}: joint {robot.joints[j].name} limits [{llo:.4f}, {lhi:.4f}] rad do not contain "
+                f"{robot.urdf}: joint {robot.joint_names[j]} limits [{llo:.4f}, {lhi:.4f}] rad do not contain "
                 f"the sampling range J{j} [{lo:.4f}, {hi:.4f}] rad (Table I)"
             )

@@ -221,6 +221,68 @@ def voxelize_link(link: MovingLink, pitch: float) -> LinkSolid:
     return LinkSolid(link.name, origin, float(pitch), sdf)
 
 
+# ------------------------------------------------------------------ size, before voxelising
+# Peak bytes of voxelize_link per voxel, measured on primitives and CAD meshes (scipy's EDT keeps
+# float64 distances and int32 feature indices per fine voxel; primitives keep float64 centres).
+PRIMITIVE_BYTES = 144  # per link-grid voxel (a box, the largest, measured 140)
+MESH_BYTES = 48  # per fine-lattice voxel (SUB^3 per link-grid voxel)
+POINT_BYTES = 72  # per surface sample point of the largest mesh
+
+
+@dataclass(frozen=True)
+class LinkShape:
+    """What a link's geometry occupies, from its elements' bounds: known before voxelising."""
+
+    name: str
+    lo: np.ndarray  # (3,) link-frame bounding box
+    hi: np.ndarray
+    has_mesh: bool
+    mesh_edges: tuple[np.ndarray, ...] = ()  # per mesh: longest edge of each triangle (sizes the surface sampling)
+
+    @property
+    def thickness(self) -> float:
+        """Smallest extent of the bounding box: below the voxel pitch the link can fall between samples."""
+        return float((self.hi - self.lo).min())
+
+    def radius(self) -> float:
+        """Farthest bounding-box corner from the link frame origin."""
+        far = np.maximum(np.abs(self.lo), np.abs(self.hi))
+        return float(np.sqrt((far**2).sum()))
+
+    def grid_shape(self, pitch: float) -> np.ndarray:
+        """Link-grid shape voxelize_link makes at ``pitch`` (float: it may be astronomically large)."""
+        origin = np.floor(self.lo / pitch) * pitch - 2 * pitch
+        return np.ceil((self.hi - origin) / pitch) + 2
+
+    def voxelize_bytes(self, pitch: float) -> float:
+        """Peak memory of voxelize_link at ``pitch``."""
+        n = float(np.prod(self.grid_shape(pitch)))
+        if not self.has_mesh:
+            return n * PRIMITIVE_BYTES
+        points = max((_surface_point_count(e, pitch / SUB / 2) for e in self.mesh_edges), default=0.0)
+        return n * (PRIMITIVE_BYTES + SUB**3 * MESH_BYTES) + points * POINT_BYTES
+
+
+def _surface_point_count(edges: np.ndarray, spacing: float) -> float:
+    """How many points _surface_points samples on triangles with these longest edges."""
+    k = np.maximum(1, np.ceil(edges / spacing))
+    return float(((k + 1) * (k + 2) / 2).sum())
+
+
+def link_shape(link: MovingLink) -> LinkShape | None:
+    """Bounds of a link's geometry (meshes are loaded, not voxelised); None without geometry."""
+    if not link.geometry:
+        return None
+    meshes = [_load_mesh(g) for g in link.geometry if g.kind == "mesh"]
+    bounds = [m.bounds for m in meshes] + [_primitive_bounds(g) for g in link.geometry if g.kind != "mesh"]
+    edges = []
+    for m in meshes:
+        tri = np.asarray(m.vertices)[np.asarray(m.faces)]
+        edges.append(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1))
+    return LinkShape(link.name, np.min([b[0] for b in bounds], axis=0), np.max([b[1] for b in bounds], axis=0),
+                     bool(meshes), tuple(edges))
+
+
 # ------------------------------------------------------------------ cache
 def _geometry_key(link: MovingLink, pitch: float) -> str:
     h = hashlib.sha256()
@@ -234,25 +296,30 @@ def _geometry_key(link: MovingLink, pitch: float) -> str:
     return h.hexdigest()[:32]
 
 
-def link_solids(robot: Robot, pitch: float, cache: Path | None = None) -> list[LinkSolid]:
-    """Solids of every moving link, cached on disk by geometry content and pitch."""
+def link_solids(robot: Robot, pitch: float, cache: Path | None = None, progress=None) -> list[LinkSolid]:
+    """Solids of every moving link, cached on disk by geometry content and pitch; ``progress(1)`` after each."""
     out = []
     for link in robot.links:
-        path = None
-        if cache is not None:
-            path = Path(cache) / "solids" / f"{_geometry_key(link, pitch)}.npz"
-            if path.is_file():
-                try:
-                    with np.load(path) as z:
-                        out.append(LinkSolid(link.name, z["origin"], float(z["pitch"]), z["sdf"]))
-                    continue
-                except (OSError, ValueError, KeyError):
-                    pass  # a damaged cache entry is rebuilt below
-        solid = voxelize_link(link, pitch)
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez_compressed(tmp, origin=solid.origin, pitch=solid.pitch, sdf=solid.sdf)
-            os.replace(tmp, path)
-        out.append(solid)
+        out.append(_cached_solid(link, pitch, cache))
+        if progress is not None:
+            progress(1)
     return out
+
+
+def _cached_solid(link: MovingLink, pitch: float, cache: Path | None) -> LinkSolid:
+    path = None
+    if cache is not None:
+        path = Path(cache) / "solids" / f"{_geometry_key(link, pitch)}.npz"
+        if path.is_file():
+            try:
+                with np.load(path) as z:
+                    return LinkSolid(link.name, z["origin"], float(z["pitch"]), z["sdf"])
+            except (OSError, ValueError, KeyError):
+                pass  # a damaged cache entry is rebuilt below
+    solid = voxelize_link(link, pitch)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+        np.savez_compressed(tmp, origin=solid.origin, pitch=solid.pitch, sdf=solid.sdf)
+        os.replace(tmp, path)
+    return solid

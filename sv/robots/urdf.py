@@ -13,7 +13,7 @@ import hashlib
 import io
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from xml.etree import ElementTree
 
@@ -43,6 +43,8 @@ class ChainJoint:
     axis: np.ndarray  # unit 3-vector in the joint frame
     lower: float
     upper: float
+    # <mimic>: q = multiplier * q[source] + offset, source an index into Robot.joints; not sampled
+    mimic: tuple[int, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,7 @@ class MovingLink:
     joint: int  # index of the last revolute joint before this link
     offset: np.ndarray  # 4x4: that joint's frame -> link frame (fixed joints folded in)
     geometry: tuple[Geometry, ...]
+    fixed: bool = False  # hung on the chain by a fixed joint (a frame such as a tool flange when it has no geometry)
 
 
 @dataclass(frozen=True)
@@ -61,24 +64,51 @@ class Robot:
     urdf: Path
     root: str
     tip: str
-    joints: tuple[ChainJoint, ...]
+    joints: tuple[ChainJoint, ...]  # every revolute joint of the chain, in FK order (mimic joints included)
     links: tuple[MovingLink, ...]
     geometry_source: str  # "visual" | "collision"
     approximate: bool = False  # True for the built-in primitive approximations
     sources: dict = field(default_factory=dict)  # relative path -> sha256 of the URDF and every mesh used
 
     @property
+    def free_joints(self) -> tuple[ChainJoint, ...]:
+        """The joints a configuration gives (sampled); mimic joints follow them."""
+        return tuple(j for j in self.joints if j.mimic is None)
+
+    @property
     def dof(self) -> int:
-        return len(self.joints)
+        return len(self.free_joints)
 
     @property
     def joint_names(self) -> tuple[str, ...]:
-        return tuple(j.name for j in self.joints)
+        return tuple(j.name for j in self.free_joints)
 
     @property
     def limits(self) -> np.ndarray:
         """(dof, 2) URDF joint limits in radians."""
-        return np.array([(j.lower, j.upper) for j in self.joints], dtype=np.float64)
+        return np.array([(j.lower, j.upper) for j in self.free_joints], dtype=np.float64)
+
+    @property
+    def shapeless_links(self) -> tuple[str, ...]:
+        """Moving bodies (children of a revolute joint) with no geometry: they add nothing to an SV."""
+        return tuple(l.name for l in self.links if not l.geometry and not l.fixed)
+
+    def expand(self, q: np.ndarray) -> np.ndarray:
+        """(..., dof) configurations -> (..., len(joints)) values of every chain joint (mimic joints filled in).
+
+        Affine, so a straight line in the free joints is a straight line in all of them.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        if len(self.free_joints) == len(self.joints):
+            return q  # no mimic joints: the configuration itself (bit-for-bit)
+        free = [i for i, j in enumerate(self.joints) if j.mimic is None]
+        out = np.zeros(q.shape[:-1] + (len(self.joints),))
+        out[..., free] = q
+        for i, j in enumerate(self.joints):
+            if j.mimic is not None:
+                src, mult, off = j.mimic
+                out[..., i] = mult * out[..., src] + off
+        return out
 
     def describe(self) -> dict:
         """JSON-able provenance for dataset metadata and reports."""
@@ -87,6 +117,9 @@ class Robot:
             "urdf": str(self.urdf),
             "chain": [self.root, self.tip],
             "joints": list(self.joint_names),
+            **({"mimic_joints": {j.name: {"joint": self.joints[j.mimic[0]].name, "multiplier": j.mimic[1],
+                                          "offset": j.mimic[2]} for j in self.joints if j.mimic is not None}}
+               if self.dof != len(self.joints) else {}),
             "moving_links": [l.name for l in self.links],
             "geometry": self.geometry_source,
             "approximate": self.approximate,
@@ -105,9 +138,10 @@ def _parse(path: Path):
         raise RobotError(f"URDF file {path} does not exist")
     text = path.read_bytes()
     try:
-        ElementTree.fromstring(text)
+        root = ElementTree.fromstring(text)
     except ElementTree.ParseError as exc:
         raise RobotError(f"{path}: not valid XML ({exc})") from None
+    _check_unique_names(root, path)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -117,6 +151,17 @@ def _parse(path: Path):
     if urdf.robot is None or not urdf.robot.links:
         raise RobotError(f"{path}: URDF has no links")
     return urdf.robot
+
+
+def _check_unique_names(root, path: Path) -> None:
+    """A repeated link or joint name makes the tree ambiguous (it used to surface as "joint graph has a cycle")."""
+    for tag in ("link", "joint"):
+        seen = set()
+        for el in root.findall(tag):
+            name = el.get("name")
+            if name in seen:
+                raise RobotError(f"{path}: duplicate {tag} name {name!r}")
+            seen.add(name)
 
 
 def _chain(robot, path: Path, root: str, tip: str) -> list:
@@ -195,6 +240,30 @@ def _geometry(link, path: Path, source: str) -> tuple[Geometry, ...]:
     return tuple(out)
 
 
+def _resolve_mimics(joints: list[ChainJoint], mimics: dict, path: Path, chain: str) -> list[ChainJoint]:
+    """Each <mimic> joint as (free source joint index, multiplier, offset), following mimics of mimics."""
+    if not mimics:
+        return joints
+    index = {j.name: i for i, j in enumerate(joints)}
+
+    def follow(name: str, seen: tuple) -> tuple[int, float, float]:
+        m = mimics[name]
+        if m.joint not in index:
+            raise RobotError(f"{path}: joint {name!r} mimics {m.joint!r}, which is not a revolute joint of the chain {chain}")
+        mult = 1.0 if m.multiplier is None else float(m.multiplier)
+        off = 0.0 if m.offset is None else float(m.offset)
+        if not (math.isfinite(mult) and math.isfinite(off)):
+            raise RobotError(f"{path}: joint {name!r} has a non-finite <mimic> multiplier or offset ({mult}, {off})")
+        if m.joint not in mimics:
+            return index[m.joint], mult, off
+        if m.joint in seen:
+            raise RobotError(f"{path}: <mimic> joints {' -> '.join(seen + (m.joint,))} form a loop")
+        src, mult2, off2 = follow(m.joint, seen + (m.joint,))
+        return src, mult * mult2, mult * off2 + off  # q = mult * (mult2 * q_src + off2) + off
+
+    return [replace(j, mimic=follow(j.name, (j.name,))) if j.name in mimics else j for j in joints]
+
+
 def load_robot(
     path: str | Path,
     root: str,
@@ -214,6 +283,7 @@ def load_robot(
 
     joints: list[ChainJoint] = []
     links: list[MovingLink] = []
+    mimics = {}  # joint name -> yourdfpy Mimic
     pending = np.eye(4)  # fixed transforms since the last revolute joint frame (or the root)
     sources = {path.name: _sha256(path)}
     for j in chain:
@@ -234,6 +304,8 @@ def load_robot(
                 if lower > upper:
                     raise RobotError(f"{path}: joint {j.name!r} has inverted limits lower={lower} > upper={upper}")
             joints.append(ChainJoint(j.name, pending @ origin, axis / norm, lower, upper))
+            if j.mimic is not None:
+                mimics[j.name] = j.mimic
             pending = np.eye(4)
         elif j.type == "fixed":
             pending = pending @ origin
@@ -244,9 +316,10 @@ def load_robot(
             for g in geoms:
                 if g.mesh is not None:
                     sources[str(g.mesh.relative_to(path.parent)) if g.mesh.is_relative_to(path.parent) else str(g.mesh)] = _sha256(g.mesh)
-            links.append(MovingLink(j.child, len(joints) - 1, pending.copy(), geoms))
+            links.append(MovingLink(j.child, len(joints) - 1, pending.copy(), geoms, fixed=j.type == "fixed"))
     if not joints:
         raise RobotError(f"{path}: chain {root}->{tip} has no revolute joints")
+    joints = _resolve_mimics(joints, mimics, path, f"{root}->{tip}")
     if not any(l.geometry for l in links):
         raise RobotError(f"{path}: no {geometry} geometry on the moving links of {root}->{tip}")
     return Robot(
@@ -267,7 +340,7 @@ def forward_kinematics(robot: Robot, q: np.ndarray) -> np.ndarray:
 
     The engine uses the Warp kernel in sv_kernels.fk; this one is for checks and host-side bounds.
     """
-    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+    q = robot.expand(np.atleast_2d(np.asarray(q, dtype=np.float64)))
     out = np.empty((len(q), len(robot.links), 4, 4))
     for n, cfg in enumerate(q):
         frames = []
