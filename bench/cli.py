@@ -8,14 +8,86 @@ from __future__ import annotations
 import argparse
 import sys
 
+from sv import __version__
 from sv.errors import SVBenchError
+
+PROG = "sv-bench"
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the CLI's one error form: a bad or missing argument prints ONE line,
+    ``sv-bench: error: <message>``, and exits 2 (no usage block), like every other user error.
+    ``add_subparsers`` makes its sub-parsers of the same class, so the rule holds at every level."""
+
+    def error(self, message: str):
+        # "argument --seeds: must be >= 1, got 0" (a type function's message) -> "--seeds must be >= 1, got 0"
+        if message.startswith("argument ") and ": " in message:
+            name, rest = message[len("argument "):].split(": ", 1)
+            if rest.startswith(("must ", "is ")):
+                message = f"{name.split('/')[-1]} {rest}"
+        self.exit(2, f"{PROG}: error: {' '.join(message.split())}\n")
+
+
+# ---------------------------------------------------------------- argument types (checked while parsing)
+def _int_type(lo: int, hi: int | None = None):
+    """An int in lo..hi (hi None: no upper bound); argparse reports a refusal as ``--flag must ...``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if hi is not None and not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in {lo}..{hi}, got {value}")
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {value}")
+        return value
+
+    return parse
+
+
+positive_int = _int_type(1)
+nonneg_int = _int_type(0)
+layer_int = _int_type(1, 3)  # a hidden layer (SL, HL) of the paper's 3-hidden-layer nets
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be > 0 and finite, got {text}")
+    return value
+
+
+def text(value: str) -> str:
+    """A non-empty string (a name, an id, a URL)."""
+    if not value.strip():
+        raise argparse.ArgumentTypeError("must not be empty")
+    return value
+
+
+def torch_device(value: str) -> str:
+    import re
+
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", value):
+        raise argparse.ArgumentTypeError(f"must be auto, cpu, cuda or cuda:N, got {value!r}")
+    return value
 
 
 def _robots_list(text: str) -> list[str]:
     names = [t.strip() for t in text.split(",") if t.strip()]
     if not names:
-        raise argparse.ArgumentTypeError("expected a comma-separated list of robot names")
+        raise argparse.ArgumentTypeError("must be a comma-separated list of robot names")
     return names
+
+
+def _check_out(path, what: str = "--out") -> None:
+    """An output folder that cannot be created or written fails now, before any work (sv.settings)."""
+    from sv.settings import check_output_folder
+
+    check_output_folder(path, what)
 
 
 # ---------------------------------------------------------------- data (engine)
@@ -26,8 +98,9 @@ def _add_data(sub) -> None:
     p.add_argument("--train", type=int, default=100_000, help="training pairs (default 100000)")
     p.add_argument("--eval", type=int, default=10_000, help="evaluation pairs (default 10000)")
     p.add_argument("--h", type=float, default=None, help="voxel size in metres (default 0.02)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--geometry", choices=["visual", "collision"], default="visual")
+    p.add_argument("--seed", type=int, default=0, help="sampling seed of the configuration pairs (default 0)")
+    p.add_argument("--geometry", choices=["visual", "collision"], default="visual",
+                   help="URDF geometry to voxelise: visual (default) or collision")
     p.add_argument("--ranges", choices=["common", "strict"], default="common",
                    help="common: Table I narrowed to the robots' URDF limits (reported); strict: Table I or an error")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if present)")
@@ -35,7 +108,7 @@ def _add_data(sub) -> None:
     p.add_argument("--data-dir", default=None, help="where datasets are stored (default ./sv-data)")
     p.add_argument("--out", default=None, help="explicit dataset folder (default: <data-dir>/<config hash>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_data)
+    p.set_defaults(func=_cmd_data, interrupted="rerun the same command to resume (finished parts are kept)")
 
 
 def _cmd_data(args) -> int:
@@ -53,37 +126,50 @@ def _add_train(sub) -> None:
     p = sub.add_parser("train", help="train one network (baseline, MT-Net or transfer) with MLflow tracking")
     kinds = p.add_subparsers(dest="kind", required=True)
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--dataset", required=True, help="dataset folder (made by `sv-bench data`)")
-    common.add_argument("--epochs", type=int, default=100, help="training epochs (default 100)")
-    common.add_argument("--seed", type=int, default=0)
-    common.add_argument("--lr", type=float, default=0.1, help="Adagrad learning rate (default 0.1)")
-    common.add_argument("--batch-size", type=int, default=None, help="default: max(1, datasize // 100)")
-    common.add_argument("--device", default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
-    common.add_argument("--tracking-uri", default=None, help="MLflow URI (default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
-    common.add_argument("--experiment", default=None, help="MLflow experiment (default sv-bench)")
+    common.add_argument("--dataset", type=text, required=True, help="dataset folder (made by `sv-bench data`)")
+    common.add_argument("--epochs", type=positive_int, default=100, help="training epochs (default 100)")
+    common.add_argument("--seed", type=nonneg_int, default=0,
+                        help="seed of the initial weights and the data order (default 0)")
+    common.add_argument("--lr", type=positive_float, default=0.1, help="Adagrad learning rate (default 0.1)")
+    common.add_argument("--batch-size", type=positive_int, default=None, help="default: max(1, datasize // 100)")
+    common.add_argument("--device", type=torch_device, default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
+    common.add_argument("--tracking-uri", type=text, default=None,
+                        help="MLflow URI: sqlite:///path/mlflow.db or http(s)://host:port "
+                             "(default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
+    common.add_argument("--experiment", type=text, default=None, help="MLflow experiment (default sv-bench)")
+    common.add_argument("--quiet", action="store_true", help="no progress bar (it is shown on a terminal only)")
     size = "training samples: the first N rows of the train split (default: all)"
 
     b = kinds.add_parser("baseline", parents=[common], help="one robot, random init")
-    b.add_argument("--robot", required=True)
-    b.add_argument("--datasize", type=int, default=None, help=size)
+    b.add_argument("--robot", type=text, required=True, help="the robot to learn (a robot of the dataset)")
+    b.add_argument("--datasize", type=positive_int, default=None, help=size)
     m = kinds.add_parser("mt", parents=[common], help="MT-Net over several source robots (GradNorm)")
     m.add_argument("--robots", type=_robots_list, required=True, help="comma-separated source robots (>= 2)")
-    m.add_argument("--sl", type=int, required=True, help="shared hidden layers, 1..3")
-    m.add_argument("--datasize", type=int, default=None, help=size)
+    m.add_argument("--sl", type=layer_int, required=True, help="shared hidden layers, 1..3")
+    m.add_argument("--datasize", type=positive_int, default=None, help=size)
     t = kinds.add_parser("transfer", parents=[common], help="copy one shared layer of an MT-Net run, then train")
-    t.add_argument("--source", required=True, help="run id of a finished MT-Net run")
-    t.add_argument("--hl", type=int, required=True, help="hidden layer to transfer, 1..sl of the source")
-    t.add_argument("--target", required=True, help="unseen robot to learn")
-    t.add_argument("--datasize", type=int, default=None, help=size)
-    p.set_defaults(func=_cmd_train)
+    t.add_argument("--source", type=text, required=True,
+                   help="run id of a finished MT-Net run in the --tracking-uri store")
+    t.add_argument("--hl", type=layer_int, required=True, help="hidden layer to transfer, 1..sl of the source")
+    t.add_argument("--target", type=text, required=True, help="unseen robot to learn")
+    t.add_argument("--datasize", type=positive_int, default=None, help=size)
+    p.set_defaults(func=_cmd_train, interrupted="the MLflow run, if one had started, is marked KILLED; `sv-bench "
+                                                 "train` does not resume: rerun the command to train again from the start")
 
 
 def _cmd_train(args) -> int:
+    from sv import settings
     from sv.datasets.store import load
-    from sv.runs import run_task
-    from sv.tracking import DEFAULT_EXPERIMENT, Tracker
-    from sv.train import TrainConfig
+    from sv.errors import ConfigError
+    from sv.runs import load_mt_net, run_task
+    from sv.tracking import DEFAULT_EXPERIMENT, MissingStoreError, Tracker, check_uri
+    from sv.train import TrainConfig, pick_device
 
+    # Checked in order of cost, all before anything is written: the store (no network but a health check
+    # for a server; nothing created), the device, the config, the dataset, the transfer's source run.
+    uri = settings.tracking_uri(args.tracking_uri)
+    check_uri(uri, create=True)
+    pick_device(args.device)
     common = dict(datasize=args.datasize, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
                   seed=args.seed, device=args.device)
     if args.kind == "baseline":
@@ -93,10 +179,23 @@ def _cmd_train(args) -> int:
     else:
         cfg = TrainConfig("transfer", target=args.target, hl=args.hl, **common)
     dataset = load(args.dataset)
-    if cfg.kind != "transfer":  # a transfer is checked once its source is loaded
-        cfg.resolve(dataset)  # a bad robot or data size fails before MLflow is touched
-    tracker = Tracker(args.tracking_uri, args.experiment or DEFAULT_EXPERIMENT)
-    result = run_task(cfg, dataset, tracker, source_run_id=getattr(args, "source", None))
+    source = None
+    if cfg.kind == "transfer":  # read the source from the store as it is: a wrong id or store creates nothing
+        try:
+            store = Tracker(uri, create=False, need_experiment=False)
+        except MissingStoreError:
+            raise ConfigError(f"--source {args.source}: no MLflow store at {uri} to find it in; train the MT-Net "
+                              f"there first (`sv-bench train mt`) or fix --tracking-uri") from None
+        source = load_mt_net(store, args.source)
+    resolved = cfg.resolve(dataset, source)  # a bad robot, size or layer fails before MLflow is written
+    experiment = args.experiment or DEFAULT_EXPERIMENT
+    tracker = Tracker(uri, experiment)  # a writer: checks the artifact folder too, before the run starts
+    bar = _EpochBar(resolved, quiet=args.quiet)
+    try:
+        result = run_task(cfg, dataset, tracker, task_key=train_task_key(resolved, dataset, args),
+                          source_run_id=getattr(args, "source", None), on_epoch=bar)
+    finally:
+        bar.close()
     print(f"run {result.run_id}")
     if not result.ok:
         print(f"sv-bench: run {result.run_id} failed: {result.failure_reason}", file=sys.stderr)
@@ -106,29 +205,76 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def train_task_key(cfg, dataset, args) -> str:
+    """The ``task_key`` tag of a ``sv-bench train`` run: the harness's key format (``sv_bench.tasks``) of
+    its resolved config, with ``data=`` the first 10 hex digits of the dataset's *content* hash (a grid's
+    keys use its generation key, so a hand-trained run is never mistaken for a grid task). ``bs=`` and
+    ``lr=`` appear when given (``--batch-size``, an ``--lr`` other than the paper's 0.1)."""
+    from .tasks import Task
+
+    sources = cfg.robots if cfg.kind in ("mt", "transfer") else ()
+    return Task(cfg.kind, sources=sources, sl=cfg.sl, hl=cfg.hl, target=cfg.target, datasize=cfg.datasize,
+                seed=cfg.seed, epochs=cfg.epochs, batch_size=args.batch_size, data_id=dataset.content_hash[:10],
+                lr=None if args.lr == 0.1 else args.lr).key
+
+
+class _EpochBar:
+    """A per-epoch tqdm bar on stderr for ``sv-bench train`` (on a terminal, unless --quiet); an
+    ``on_epoch`` callback."""
+
+    def __init__(self, cfg, quiet: bool):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=cfg.epochs, desc=cfg.label(), unit="epoch", file=sys.stderr, dynamic_ncols=True,
+                        disable=True if quiet else None)  # None: shown on a terminal only
+
+    def __call__(self, epoch: int, metrics: dict[str, float]) -> None:
+        acc = [f"{k[len('eval_acc_'):]} {v:.1f} %" for k, v in metrics.items() if k.startswith("eval_acc_")]
+        self.bar.set_postfix_str(", ".join(acc), refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 # ---------------------------------------------------------------- grid (harness)
-def _grid_common(p, *, tracking: bool = True) -> None:
-    p.add_argument("--grid", required=True, help="grid name (see `sv-bench grids`)")
-    p.add_argument("--seeds", type=int, default=1, help="repeat every training task with seeds 0..N-1 (default 1)")
-    p.add_argument("--robots-dir", default=None, help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
-    p.add_argument("--data", default=None, metavar="DIR",
-                   help="train on this finished dataset (e.g. data/paper) instead of generating one; it must match "
-                        "the grid's data config. Needs neither the robots nor the engine")
-    if tracking:
-        p.add_argument("--tracking-uri", default=None,
-                       help="MLflow URI (default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
-        p.add_argument("--experiment", default=None, help="MLflow experiment (default sv-bench)")
+_SEEDS_HELP = {"run": "repeat every training task with seeds 0..N-1 (default 1)",
+               "tasks": "list the tasks of seeds 0..N-1 (default 1)",
+               "report": "report seeds 0..N-1 (default 1); each must have runs",
+               "analyze": "analyse the full-data baselines of seeds 0..N-1 (default 1); each must have them"}
 
 
-def _tuned_args(p) -> None:
-    p.add_argument("--tuned", action="append", default=[], metavar="STUDY",
-                   help="train the baselines tuned by this Optuna study (made by `sv-bench tune --kind baseline`) "
-                        "with its best lr, batch size and initial accumulator; the study applies to the robot and "
-                        "data size it was made for and must match the grid's epochs and dataset. Repeatable; "
-                        "`auto`: every baseline with a study of the default name baseline-<robot>-n<size>. "
-                        "Other baselines, MT-Nets and transfers keep the paper's values")
-    p.add_argument("--tune-storage", default=None, metavar="URL",
-                   help="Optuna storage holding the --tuned studies, e.g. sqlite:///tune.db")
+def _grid_common(p, command: str) -> None:
+    p.add_argument("--grid", type=text, required=True, help="grid name (see `sv-bench grids`)")
+    p.add_argument("--seeds", type=positive_int, default=1, help=_SEEDS_HELP[command])
+    p.add_argument("--robots-dir", type=text, default=None,
+                   help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
+    if command == "run":
+        data_help = ("train on this finished dataset (e.g. data/paper) instead of generating one; it must match "
+                     "the grid's data config. Needs neither the robots nor the engine")
+    else:
+        data_help = "the finished dataset the grid was run with (`sv-bench run --data DIR`), if it was"
+    p.add_argument("--data", type=text, default=None, metavar="DIR", help=data_help)
+    writer = "; created if absent" if command == "run" else "; only read, never created"
+    p.add_argument("--tracking-uri", type=text, default=None,
+                   help="MLflow URI: sqlite:///path/mlflow.db or http(s)://host:port (default: $SV_BENCH_TRACKING_URI "
+                        f"or sqlite:///mlflow.db){writer}")
+    p.add_argument("--experiment", type=text, default=None, help="MLflow experiment (default sv-bench)")
+
+
+def _tuned_args(p, command: str) -> None:
+    if command == "run":
+        tuned_help = ("train the baselines tuned by this Optuna study (made by `sv-bench tune --kind baseline`) "
+                      "with its best lr, batch size and initial accumulator; the study applies to the robot and "
+                      "data size it was made for and must match the grid's epochs and dataset. Repeatable; "
+                      "`auto`: every baseline with a study of the default name baseline-<robot>-n<size>. "
+                      "Other baselines, MT-Nets and transfers keep the paper's values")
+    else:
+        tuned_help = ("the grid was run with the baselines tuned by this Optuna study (`sv-bench run --tuned`); "
+                      "repeatable, or `auto`, as given to `run`")
+    p.add_argument("--tuned", type=text, action="append", default=[], metavar="STUDY", help=tuned_help)
+    p.add_argument("--tune-storage", type=text, default=None, metavar="URL",
+                   help="Optuna storage holding the --tuned studies, e.g. sqlite:///tune.db (only read)")
 
 
 def _add_grids(sub) -> None:
@@ -148,10 +294,11 @@ def _cmd_grids(args) -> int:
 
 
 def _add_tasks(sub) -> None:
-    p = sub.add_parser("tasks", help="list a grid's tasks and their status (done/pending/failed/...)")
-    _grid_common(p)
-    p.add_argument("--max-attempts", type=int, default=2, help="attempts before a failed task is final (default 2)")
-    _tuned_args(p)
+    p = sub.add_parser("tasks", help="list a grid's tasks and their status (done/pending/failed/...); only reads")
+    _grid_common(p, "tasks")
+    p.add_argument("--max-attempts", type=positive_int, default=2,
+                   help="attempts before a failed task is final, as given to `run` (default 2)")
+    _tuned_args(p, "tasks")
     p.set_defaults(func=_cmd_tasks)
 
 
@@ -180,12 +327,13 @@ def _cmd_tasks(args) -> int:
 
 def _add_run(sub) -> None:
     p = sub.add_parser("run", help="run a grid (resumable: finished tasks are skipped)")
-    _grid_common(p)
-    p.add_argument("--workers", type=int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per task (default 1; results do not depend on --workers)")
-    p.add_argument("--device", default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
-    p.add_argument("--data-dir", default=None, help="where datasets are stored (default ./sv-data)")
-    p.add_argument("--max-attempts", type=int, default=2,
+    _grid_common(p, "run")
+    p.add_argument("--workers", type=positive_int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads per task (default 1; results do not depend on --workers)")
+    p.add_argument("--device", type=torch_device, default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
+    p.add_argument("--data-dir", type=text, default=None,
+                   help="where generated datasets are stored (default: $SV_BENCH_DATA_DIR or ./sv-data)")
+    p.add_argument("--max-attempts", type=positive_int, default=2,
                    help="attempts per task over all invocations; a failed task is retried until then (default 2)")
     p.add_argument("--reclaim", action="store_true",
                    help="treat every RUNNING run of this grid as stale (e.g. left by a killed run on another host)")
@@ -193,15 +341,15 @@ def _add_run(sub) -> None:
     p.add_argument("--executor", choices=["local", "ray", "batched"], default="local",
                    help="local: worker processes on this machine (default); ray: Ray tasks (bench/executors/ray.py); "
                         "batched: same-shape tasks trained together in one process (bench/executors/batched.py, for a GPU)")
-    p.add_argument("--address", default=None,
+    p.add_argument("--address", type=text, default=None,
                    help="Ray cluster address (auto, host:6379, ray://host:10001); default: start a local Ray instance")
-    p.add_argument("--max-batch", type=int, default=None,
+    p.add_argument("--max-batch", type=positive_int, default=None,
                    help="--executor batched: at most this many tasks trained together (default 16; more on a big GPU)")
-    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--time-limit", type=positive_float, default=None, metavar="SECONDS",
                    help="start no task after this many seconds (local, batched); the rest is left for the next "
                         "invocation, which resumes (exit status 3)")
-    _tuned_args(p)
-    p.set_defaults(func=_cmd_run)
+    _tuned_args(p, "run")
+    p.set_defaults(func=_cmd_run, interrupted="rerun the same command to resume (finished tasks are kept)")
 
 
 def _cmd_run(args) -> int:
@@ -243,11 +391,13 @@ def _cmd_run(args) -> int:
 
 
 def _add_report(sub) -> None:
-    p = sub.add_parser("report", help="write reports/<grid>/ (tables, figures, claims) from the MLflow runs")
-    _grid_common(p)
-    p.add_argument("--out", default=None, help="report folder (default reports/<grid>; with --tuned reports/<grid>-tuned)")
-    _tuned_args(p)
-    p.set_defaults(func=_cmd_report)
+    p = sub.add_parser("report", help="write reports/<grid>/ (tables, figures, claims) from the MLflow runs; "
+                                      "only reads the store")
+    _grid_common(p, "report")
+    p.add_argument("--out", type=text, default=None,
+                   help="report folder (default reports/<grid>; with --tuned reports/<grid>-tuned)")
+    _tuned_args(p, "report")
+    p.set_defaults(func=_cmd_report, interrupted="rerun the same command (a report is rebuilt from the runs)")
 
 
 def _cmd_report(args) -> int:
@@ -264,24 +414,30 @@ def _cmd_report(args) -> int:
 # ---------------------------------------------------------------- tune (Optuna)
 def _add_tune(sub) -> None:
     p = sub.add_parser("tune", help="Optuna study over lr, batch size and Adagrad's initial accumulator (resumable)")
-    p.add_argument("--kind", choices=["baseline", "transfer"], required=True)
-    p.add_argument("--robot", required=True, help="the robot learnt (a transfer's unseen target)")
-    p.add_argument("--datasize", type=int, required=True, help="training rows (the first N of the train split)")
-    p.add_argument("--trials", type=int, required=True, help="run until this many trials are complete or pruned")
-    p.add_argument("--storage", required=True, help="Optuna RDB storage, e.g. sqlite:///tune.db")
-    p.add_argument("--study", default=None, help="study name (default: kind-robot-nN[-hlK-from-RUN])")
-    p.add_argument("--dataset", required=True, help="dataset folder (made by `sv-bench data` or a grid's data task)")
-    p.add_argument("--source", default=None, help="transfer: run id of a finished MT-Net run")
-    p.add_argument("--source-tracking-uri", default=None, help="transfer: the store holding --source (default: --tracking-uri)")
-    p.add_argument("--hl", type=int, default=None, help="transfer: hidden layer to transfer")
-    p.add_argument("--epochs", type=int, default=100, help="fixed training epochs per trial (default 100)")
-    p.add_argument("--batch-size", type=int, default=None,
+    p.add_argument("--kind", choices=["baseline", "transfer"], required=True,
+                   help="tune a baseline, or a transfer from an MT-Net run (--source, --hl)")
+    p.add_argument("--robot", type=text, required=True, help="the robot learnt (a transfer's unseen target)")
+    p.add_argument("--datasize", type=positive_int, required=True, help="training rows (the first N of the train split)")
+    p.add_argument("--trials", type=positive_int, required=True, help="run until this many trials are complete or pruned")
+    p.add_argument("--storage", type=text, required=True,
+                   help="Optuna RDB storage, e.g. sqlite:///tune.db (a plain path is a SQLite file)")
+    p.add_argument("--study", type=text, default=None, help="study name (default: kind-robot-nN[-hlK-from-RUN])")
+    p.add_argument("--dataset", type=text, required=True,
+                   help="dataset folder (made by `sv-bench data` or a grid's data task)")
+    p.add_argument("--source", type=text, default=None, help="transfer: run id of a finished MT-Net run")
+    p.add_argument("--source-tracking-uri", type=text, default=None,
+                   help="transfer: the store holding --source, only read (default: --tracking-uri)")
+    p.add_argument("--hl", type=layer_int, default=None, help="transfer: hidden layer to transfer, 1..sl of the source")
+    p.add_argument("--epochs", type=positive_int, default=100, help="fixed training epochs per trial (default 100)")
+    p.add_argument("--batch-size", type=positive_int, default=None,
                    help="centre of the batch-size choices (x1/4..x4; default max(1, datasize // 100))")
-    p.add_argument("--seed", type=int, default=0, help="TPE sampler and training seed (default 0)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    p.add_argument("--tracking-uri", default=None, help="MLflow URI (default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
-    p.set_defaults(func=_cmd_tune)
+    p.add_argument("--seed", type=nonneg_int, default=0, help="TPE sampler and training seed (default 0)")
+    p.add_argument("--device", type=torch_device, default="cpu", help="training device: cpu (default), auto, cuda or cuda:N")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
+    p.add_argument("--tracking-uri", type=text, default=None,
+                   help="MLflow URI of the trials' runs: sqlite:///path/mlflow.db or http(s)://host:port "
+                        "(default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
+    p.set_defaults(func=_cmd_tune, interrupted="rerun the same command to resume the study")
 
 
 def _cmd_tune(args) -> int:
@@ -299,10 +455,10 @@ def _cmd_tune(args) -> int:
 
 def _add_compare_tuned(sub) -> None:
     p = sub.add_parser("compare-tuned", help="Tables III/IV of an untuned and a --tuned report of one grid, side by side")
-    p.add_argument("untuned", help="report folder of the grid run untuned (e.g. reports/smoke)")
-    p.add_argument("tuned", help="report folder of the same grid run with --tuned (e.g. reports/smoke-tuned)")
-    p.add_argument("--out", default="reports/tuned_vs_untuned/grid", help="output folder (default %(default)s)")
-    p.add_argument("--datasize", type=int, action="append", default=None,
+    p.add_argument("untuned", type=text, help="report folder of the grid run untuned (e.g. reports/smoke)")
+    p.add_argument("tuned", type=text, help="report folder of the same grid run with --tuned (e.g. reports/smoke-tuned)")
+    p.add_argument("--out", type=text, default="reports/tuned_vs_untuned/grid", help="output folder (default %(default)s)")
+    p.add_argument("--datasize", type=positive_int, action="append", default=None,
                    help="data size(s) to compare (default: every size with a tuned baseline)")
     p.set_defaults(func=_cmd_compare_tuned)
 
@@ -316,27 +472,34 @@ def _cmd_compare_tuned(args) -> int:
 
 def _add_analyze(sub) -> None:
     p = sub.add_parser("analyze", help="network analysis of the full-data baselines (paper Sec. V-D: Table V, Figs. 5, 6)")
-    _grid_common(p)
-    p.add_argument("--out", default=None, help="analysis folder (default reports/<grid>/analysis; with --tuned "
-                                               "reports/<grid>-tuned/analysis)")
-    p.add_argument("--increments", type=int, default=200, help="increments per joint sweep (default 200, the paper)")
+    _grid_common(p, "analyze")
+    p.add_argument("--out", type=text, default=None, help="analysis folder (default reports/<grid>/analysis; with "
+                                                          "--tuned reports/<grid>-tuned/analysis)")
+    p.add_argument("--increments", type=positive_int, default=200, help="increments per joint sweep (default 200, the paper)")
     p.add_argument("--fixed", choices=["zero", "midpoint"], default="zero",
                    help="where the other joints stay during a sweep: 0 clipped into the range (default) or the midpoint")
     p.add_argument("--sequence", choices=["consecutive", "from-start"], default="consecutive",
                    help="SV sequence: SV(q_n, q_n+1) of each motion step (default) or SV(q_0, q_n)")
-    p.add_argument("--device", default="cpu", help="engine device for the true SVs: cpu (default), cuda, auto")
-    _tuned_args(p)
-    p.set_defaults(func=_cmd_analyze)
+    p.add_argument("--device", type=torch_device, default="cpu",
+                   help="engine device for the true SVs: cpu (default), auto, cuda or cuda:N")
+    _tuned_args(p, "analyze")
+    p.set_defaults(func=_cmd_analyze, interrupted="rerun the same command (the analysis is rebuilt from the runs)")
 
 
 def _cmd_analyze(args) -> int:
     from .grids import get
-    from .reports.analysis import AnalysisOptions, run_analysis
+    from .reports.analysis import AnalysisOptions, analysis_folder, run_analysis
     from .session import GridSession
 
     options = AnalysisOptions(increments=args.increments, fixed=args.fixed, sequence=args.sequence,
                               device=None if args.device == "auto" else args.device)
-    session = GridSession.open(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
+    grid = get(args.grid)
+    _check_out(analysis_folder(grid, args.out, args.tuned), "--out" if args.out else "analysis folder")
+    if args.device != "cpu":  # an engine device that is not there fails before the runs are read
+        from sv.sweep import resolve_device
+
+        resolve_device(options.device)
+    session = GridSession.open(grid, seeds=args.seeds, tracking_uri=args.tracking_uri,
                                experiment=args.experiment, robots_dir=args.robots_dir, data=args.data,
                                tuned=args.tuned, tune_storage=args.tune_storage, create=False)
     print(run_analysis(session, options, out=args.out) / "README.md")
@@ -344,7 +507,8 @@ def _cmd_analyze(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sv-bench", description=__doc__.splitlines()[0])
+    parser = Parser(prog=PROG, description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in ADDERS:
         add(sub)
@@ -357,14 +521,17 @@ ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report, 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version (0) or a bad argument (2, one line already printed)
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
     try:
         return int(args.func(args) or 0)
     except SVBenchError as exc:
-        print(f"sv-bench: error: {exc}", file=sys.stderr)
+        print(f"sv-bench: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("sv-bench: interrupted; rerun the same command to resume", file=sys.stderr)
+        print(f"sv-bench: interrupted; {getattr(args, 'interrupted', 'rerun the same command')}", file=sys.stderr)
         return 130
 
 

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
-
-# IMPORTS
 from collections.abc import Sequence
 
 import pandas as pd
+
+# IMPORTS
+from sv.train import eval_acc_key, eval_loss_key
 
 from .state import scan
 from .tables import raw_frame
@@ -51,9 +52,9 @@ def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
             elif status in ("finished", "failed"):
                 acc, loss, epochs = {}, {}, []
                 for robot in _train_robots(task):
-                    steps, values = tracker.metric_history(run.run_id, f"eval_acc_{robot}")
+                    steps, values = tracker.metric_history(run.run_id, eval_acc_key(robot))
                     acc[robot] = values
-                    loss[robot] = tracker.metric_history(run.run_id, f"eval_loss_{robot}")[1]
+                    loss[robot] = tracker.metric_history(run.run_id, eval_loss_key(robot))[1]
                     epochs = epochs if len(epochs) >= len(steps) else steps
                 row.update(epochs_json=json.dumps(epochs), eval_acc_json=json.dumps(acc),
                            eval_loss_json=json.dumps(loss))

@@ -5,6 +5,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from sv import settings
+from sv.errors import ConfigError
+from sv.tracking import DEFAULT_EXPERIMENT
+
 from . import selection
 from .collect import collect_runs
 from .run import DEFAULT_MAX_ATTEMPTS
@@ -27,9 +31,17 @@ def task_table(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | Non
     """Every task of the grid with its status (``sv-bench tasks``); stage 2 once selectable.
 
     Returns (rows, selection or None, note about stage 2)."""
+    if max_attempts < 1:
+        raise ConfigError(f"--max-attempts must be >= 1, got {max_attempts}")
+    # A reader: the store is only read (it may be read-only) and never created; none yet: all pending.
     session = GridSession.open(grid, seeds=seeds, tracking_uri=tracking_uri, experiment=experiment,
                                robots_dir=robots_dir, data_dir=data_dir, data=data, tuned=tuned,
-                               tune_storage=tune_storage)
+                               tune_storage=tune_storage, create=False, optional=True)
+    if session.tracker is None:
+        rows = [TaskRow(t, "pending", None, None) for t in session.stage1()]
+        return rows, None, (f"no MLflow store or experiment at {settings.tracking_uri(tracking_uri)} yet "
+                            f"(experiment {experiment or DEFAULT_EXPERIMENT!r}): every task is pending; stage 2 "
+                            "is listed once the stage-1 baselines and transfers are done or failed")
     rows = _rows(session.tracker, session.stage1(), max_attempts)
     needed = [r for r in rows if r.task.kind in selection.INPUT_KINDS]
     open_ = [r for r in needed if r.status not in ("done", "failed")]

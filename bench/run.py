@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
+from sv import settings
 from sv.datasets.generate import generate, pinned
 from sv.datasets.store import verify
 from sv.errors import ConfigError, DatasetError, failure_reason
@@ -218,6 +219,8 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
         raise ConfigError(f"--max-attempts must be >= 1, got {max_attempts}")
     check_workers(workers, threads)
     pick_device(device)  # a bad device fails before anything is written
+    if data is None:  # where a generated dataset goes: a path through a file or a read-only folder fails now
+        settings.check_output_folder(settings.data_dir(data_dir), "--data-dir")
     workers = workers or default_workers(device)
     own = executor is None
     executor = executor or LocalExecutor(workers=workers, threads=threads)

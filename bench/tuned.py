@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 # IMPORTS
 from sv.errors import ConfigError
 from sv.tuning import (
     _optuna,
     best_params,
+    check_storage,
     default_study_name,
     load_study,
     storage_for,
@@ -38,14 +38,29 @@ class TunedBaseline:
         return asdict(self)
 
 
+def check_tuned_args(studies, storage: str | None) -> None:
+    """--tuned and --tune-storage as given: each needs the other, and the storage must be one that can be
+    opened and exists (``sv.tuning.check_storage``). Opens nothing, so grid commands call it before any
+    store is opened or created."""
+    studies = list(studies or ())
+    if any(not str(s).strip() for s in studies):
+        raise ConfigError("--tuned must not be empty (a study name, or auto)")
+    if studies and not storage:
+        raise ConfigError("--tuned needs --tune-storage URL (the Optuna storage `sv-bench tune --storage` wrote)")
+    if storage is not None and not studies:
+        raise ConfigError(f"--tune-storage {storage} needs --tuned STUDY (repeatable) or --tuned {AUTO}")
+    if storage is not None:
+        check_storage(storage, create=False, what="--tune-storage")
+
+
 def _open_storage(url: str):
-    """The study storage; a sqlite file that does not exist is refused (nothing is created)."""
-    path = url[len("sqlite:///"):] if url.startswith("sqlite:///") else (url if "://" not in url else None)
-    if path is not None and not Path(path).expanduser().is_file():
-        raise ConfigError(f"--tune-storage {url}: no such file (the storage `sv-bench tune --storage` wrote)")
+    """The study storage, only read; a sqlite file that does not exist is refused (nothing is created)."""
+    check_storage(url, create=False, what="--tune-storage")
     try:
-        return storage_for(url)
-    except Exception as exc:  # noqa: BLE001 - a bad URL or an unreadable database: one line
+        return storage_for(url, create=False, what="--tune-storage")
+    except ConfigError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - an unreadable database: one line
         raise ConfigError(f"--tune-storage {url}: cannot open it ({type(exc).__name__}: {exc})"[:500]) from None
 
 

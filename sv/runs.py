@@ -6,7 +6,7 @@ the same things; ``load_mt_net`` / ``load_baseline_net`` rebuild trained nets fr
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from matplotlib.figure import Figure
 
@@ -26,12 +26,14 @@ def run_tags(task_key: str | None, source_run_id: str | None, extra: dict[str, s
 
 def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | None = None,
              parent_run_id: str | None = None, source_run_id: str | None = None,
-             run_name: str | None = None, tags: dict[str, str] | None = None) -> TrainResult:
+             run_name: str | None = None, tags: dict[str, str] | None = None,
+             on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
     """Train with MLflow tracking: one run (a child of ``parent_run_id`` if given; ``tags``: more tags).
 
     ``tracker`` is a ``sv.tracking.Tracker``. A transfer loads its MT-Net from
-    ``source_run_id``. Returns the result with ``run_id`` set. An exception while
-    training ends the run FAILED (with the reason) and propagates.
+    ``source_run_id``. ``on_epoch(epoch, metrics)``: called after each epoch's metrics are logged
+    (e.g. a progress bar). Returns the result with ``run_id`` set. An exception while
+    training ends the run FAILED (with the reason) and propagates; Ctrl-C ends it KILLED.
     """
     source = None
     if cfg.kind == "transfer":
@@ -41,7 +43,12 @@ def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | Non
     cfg = cfg.resolve(dataset, source)
     with tracker.start_run(run_params(cfg, dataset), tags=run_tags(task_key, source_run_id, tags), parent_run_id=parent_run_id,
                            run_name=run_name or cfg.label()) as run:
-        result = train(cfg, dataset, source, on_epoch=run.log_metrics)
+        def log(epoch: int, metrics: dict[str, float]) -> None:
+            run.log_metrics(epoch, metrics)
+            if on_epoch is not None:
+                on_epoch(epoch, metrics)
+
+        result = train(cfg, dataset, source, on_epoch=log)
         log_result(run, result)
     return result
 

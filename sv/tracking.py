@@ -156,11 +156,57 @@ class TrackedRun:
             self.end("failed", failure_reason(exc))
 
 
-def check_uri(uri: str, create: bool = True) -> None:
-    """Fail fast, in one line, on a store that cannot work: MLflow itself retries for minutes.
+ACCEPTED_URIS = "use sqlite:///path/to/mlflow.db or http(s)://host:port"
+DB_SCHEMES = ("postgresql", "mysql", "mssql")  # MLflow's other database backends (need their driver installed)
 
-    ``create=False`` (readers: report, analyze): a local SQLite store must already exist, so a mistyped
-    URI is an error instead of a new, empty store and an empty report."""
+
+class MissingStoreError(ConfigError):
+    """A reader asked for a store or experiment that is not there (readers never create one)."""
+
+
+def _scheme_problem(uri: str) -> str | None:
+    """Why ``uri`` is not a tracking URI sv-bench can use, or None. No network, no files."""
+    if uri.startswith(("http://", "https://")):
+        return None if uri.split("://", 1)[1].strip("/") else "no host"
+    if uri.startswith("sqlite:"):
+        if uri == "sqlite:///:memory:" or (uri.startswith("sqlite:///") and len(uri) > len("sqlite:///")):
+            return None
+        return "a SQLite URI is sqlite:/// followed by the database file's path"
+    if "://" not in uri:
+        if uri.startswith("file:"):
+            return "file: stores are MLflow's deprecated filesystem backend, which sv-bench does not use"
+        return "a plain path is MLflow's deprecated filesystem backend, which sv-bench does not use"
+    scheme = uri.split("://", 1)[0].split("+", 1)[0]
+    if scheme == "file":
+        return "file: stores are MLflow's deprecated filesystem backend, which sv-bench does not use"
+    if scheme in DB_SCHEMES:
+        try:
+            import sqlalchemy
+
+            sqlalchemy.engine.make_url(uri).get_dialect().import_dbapi()
+        except Exception as exc:  # noqa: BLE001 - a malformed URL or a missing driver: one line
+            return f"cannot use it ({type(exc).__name__}: {str(exc).splitlines()[0][:150]})"
+        return None
+    return f"unknown scheme {scheme!r}"
+
+
+def check_uri_scheme(uri: str) -> None:
+    """One-line ``ConfigError`` for a URI sv-bench cannot use (file:, a plain path, an unknown scheme)."""
+    problem = _scheme_problem(uri)
+    if problem is not None:
+        raise ConfigError(f"tracking URI {uri!r} is not supported ({problem}); {ACCEPTED_URIS}")
+
+
+def check_uri(uri: str, create: bool = True) -> None:
+    """Fail fast, in one line, on a store that cannot work: MLflow itself retries for minutes. Creates nothing.
+
+    ``create=True`` (writers: train, run, tune): a local SQLite store's folder must be creatable and
+    writable (SQLite writes its journal beside the database), the database file writable if there.
+    ``create=False`` (readers: tasks, report, analyze): a local SQLite store must already exist and be
+    readable; it may be read-only. A mistyped URI is an error instead of a new, empty store."""
+    from .settings import folder_problem
+
+    check_uri_scheme(uri)
     if uri.startswith(("http://", "https://")):
         import urllib.error
         import urllib.request
@@ -172,17 +218,48 @@ def check_uri(uri: str, create: bool = True) -> None:
             reason = getattr(exc, "reason", exc)
             raise ConfigError(f"tracking server {uri} is unreachable ({reason}); start it or fix --tracking-uri") from None
     elif (db := sqlite_file(uri)) is not None:
-        if not create and not db.is_file():
-            raise ConfigError(f"tracking URI {uri}: no MLflow store at {db}; run the grid first or fix --tracking-uri")
-        folder = db.parent if db.parent != Path("") else Path(".")
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError(f"tracking URI {uri}: cannot create folder {folder} ({exc.strerror})") from None
         if db.is_dir():
             raise ConfigError(f"tracking URI {uri}: {db} is a folder, not a database file")
-        if not os.access(folder, os.W_OK) or (db.exists() and not os.access(db, os.W_OK)):
+        if not create:
+            if not db.is_file():
+                raise MissingStoreError(f"tracking URI {uri}: no MLflow store at {db} (it is only read here, never "
+                                        f"created); run the grid first or fix --tracking-uri")
+            if not os.access(db, os.R_OK):
+                raise ConfigError(f"tracking URI {uri}: {db} is not readable")
+            return
+        folder = db.parent if db.parent != Path("") else Path(".")
+        problem = folder_problem(folder)
+        if problem is not None and problem.startswith("cannot create"):
+            raise ConfigError(f"tracking URI {uri}: {problem}")
+        if problem is not None or (db.exists() and not os.access(db, os.W_OK)):
             raise ConfigError(f"tracking URI {uri}: {db if db.exists() else folder} is not writable")
+
+
+def _local_path(location: str | None) -> Path | None:
+    """The local folder of an artifact location (file: URI or plain path); None for remote ones."""
+    if not location:
+        return None
+    if location.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+
+        return Path(unquote(urlparse(location).path))
+    if "://" in location or location.startswith("mlflow-artifacts:"):
+        return None
+    return Path(location)
+
+
+def check_artifacts(location: str | None, where: str) -> None:
+    """A local artifact folder must be creatable and writable: checked before a run starts, not
+    after it has trained (MLflow writes model.pt and curves.png at the end)."""
+    from .settings import folder_problem
+
+    folder = _local_path(location)
+    if folder is None:
+        return
+    problem = folder_problem(folder)
+    if problem is not None:
+        raise ConfigError(f"{where}: its artifacts (model.pt, curves.png) cannot be written: {problem}; fix "
+                          f"that, or use another --tracking-uri or --experiment")
 
 
 def sqlite_file(url: str) -> Path | None:
@@ -199,6 +276,7 @@ def create_sqlite_atomically(db: Path, init) -> None:
     db = Path(db).expanduser()
     if db.exists():
         return
+    db.parent.mkdir(parents=True, exist_ok=True)  # checked creatable up front (check_uri); made only now
     tmp = db.with_name(f".{db.name}.{os.getpid()}.tmp")
     try:
         init(f"sqlite:///{tmp}")
@@ -223,29 +301,47 @@ class Tracker:
     ``path/mlartifacts/<run id>`` (next to the database, not the current folder).
     """
 
-    def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT, create: bool = True):
+    def __init__(self, uri: str | None = None, experiment: str = DEFAULT_EXPERIMENT, create: bool = True,
+                 need_experiment: bool = True):
+        """``create=False``: a reader; the store (and, with ``need_experiment``, the experiment) must
+        exist (``MissingStoreError`` otherwise) and nothing is written. ``need_experiment=False`` (a
+        reader that only looks runs up by id): ``experiment_id`` is None if the experiment is not there.
+        A writer (``create=True``) checks that the experiment's local artifact folder is writable."""
         self.uri = tracking_uri(uri)
+        if not experiment:
+            raise ConfigError("--experiment must not be empty")
         check_uri(self.uri, create)
+        if create and (db := sqlite_file(self.uri)) is not None and not db.exists():
+            check_artifacts(self._default_artifacts(), f"tracking URI {self.uri}")  # before the store is made
         if create:
             _create_sqlite_store_atomically(self.uri)
         self.client = MlflowClient(tracking_uri=self.uri)
         self.experiment = experiment
         try:
-            self.experiment_id = self._experiment_id(experiment, create)
+            self.experiment_id = self._experiment_id(experiment, create, need_experiment)
         except MlflowException as exc:
             raise ConfigError(f"tracking URI {self.uri}: cannot open experiment {experiment!r} "
                               f"({str(exc).splitlines()[0][:200]})") from None
 
-    def _experiment_id(self, name: str, create: bool = True) -> str:
+    def _default_artifacts(self) -> str | None:
+        """A new experiment's artifact location: beside a local SQLite database (else MLflow's default)."""
+        if (db := sqlite_file(self.uri)) is not None:
+            return (db.resolve().parent / "mlartifacts").as_uri()
+        return None
+
+    def _experiment_id(self, name: str, create: bool = True, need_experiment: bool = True) -> str | None:
         exp = self.client.get_experiment_by_name(name)
         if exp is not None:
+            if create:
+                check_artifacts(exp.artifact_location, f"experiment {name!r} at {self.uri}")
             return exp.experiment_id
         if not create:
-            raise ConfigError(f"tracking URI {self.uri}: no experiment {name!r}; run the grid first, "
-                              f"or fix --tracking-uri/--experiment")
-        location = None
-        if (db := sqlite_file(self.uri)) is not None:
-            location = (db.resolve().parent / "mlartifacts").as_uri()
+            if not need_experiment:
+                return None
+            raise MissingStoreError(f"tracking URI {self.uri}: no experiment {name!r}; run the grid first, "
+                                    f"or fix --tracking-uri/--experiment")
+        location = self._default_artifacts()
+        check_artifacts(location, f"experiment {name!r} at {self.uri}")
         try:
             return self.client.create_experiment(name, artifact_location=location)
         except MlflowException:  # created concurrently by another worker
@@ -253,6 +349,18 @@ class Tracker:
             if exp is None:
                 raise
             return exp.experiment_id
+
+    def write_problem(self) -> str | None:
+        """Why runs cannot be logged here (a read-only database, folder or artifact folder), or None.
+        For a reader that logs a run of its own at the end (``sv-bench analyze``), asked before its work."""
+        try:
+            check_uri(self.uri, create=True)
+            if self.experiment_id is not None:
+                check_artifacts(self.client.get_experiment(self.experiment_id).artifact_location,
+                                f"experiment {self.experiment!r} at {self.uri}")
+        except ConfigError as exc:
+            return str(exc)
+        return None
 
     # ------------------------------------------------------------------ writing
     def start_run(self, params: dict[str, str], tags: dict[str, str | None] | None = None,

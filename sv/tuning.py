@@ -44,6 +44,7 @@ from pathlib import Path
 
 from .errors import ConfigError
 from .runs import load_mt_net
+from .train import eval_acc_key
 
 TUNE_EXPERIMENT_PREFIX = "sv-bench-tune/"
 BATCH_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
@@ -76,15 +77,66 @@ def batch_choices(datasize: int, base: int | None = None) -> list[int]:
     return sorted({min(datasize, max(1, round(base * f))) for f in BATCH_FACTORS})
 
 
-def storage_for(url: str):
-    """RDB storage with a heartbeat (so a killed tuner's RUNNING trials become FAIL)."""
-    optuna = _optuna()
+ACCEPTED_STORAGES = "use sqlite:///path/to/tune.db (or a plain file path), or a SQLAlchemy URL such as " \
+                    "postgresql://user@host/db with its driver installed"
+
+
+def check_storage(url: str | None, *, create: bool = True, what: str = "--storage") -> str:
+    """The Optuna storage URL (a plain path becomes ``sqlite:///<absolute path>``) if it can work,
+    else a one-line ``ConfigError`` naming ``what``. Creates nothing, so call it before any work.
+
+    A local SQLite file: ``create`` (``sv-bench tune``) needs its folder creatable and writable (and
+    the file writable if there); ``create=False`` (``--tune-storage`` of the grid commands) needs the
+    file to exist. Other URLs need a SQLAlchemy dialect and its driver (``foo://x`` is refused here,
+    not by SQLAlchemy's ``NoSuchModuleError``)."""
+    import os
+
+    from .settings import folder_problem
+    from .tracking import sqlite_file
+
+    if not url or not str(url).strip():
+        raise ConfigError(f"{what} must not be empty; {ACCEPTED_STORAGES}")
+    url = str(url)
     if "://" not in url:
+        if url.startswith(("sqlite:", "file:")):
+            raise ConfigError(f"{what} {url}: not a database URL; {ACCEPTED_STORAGES}")
         url = f"sqlite:///{Path(url).expanduser().resolve()}"
+    db = sqlite_file(url)
+    if db is not None:
+        if db.is_dir():
+            raise ConfigError(f"{what} {url}: {db} is a folder, not a database file")
+        if not create:
+            if not db.is_file():
+                raise ConfigError(f"{what} {url}: no such file (the storage `sv-bench tune --storage` wrote)")
+            return url
+        problem = folder_problem(db.parent)
+        if problem is not None:
+            raise ConfigError(f"{what} {url}: {problem}")
+        if db.exists() and not os.access(db, os.W_OK):
+            raise ConfigError(f"{what} {url}: {db} is not writable")
+        return url
+    if url.startswith("sqlite:") and url != "sqlite:///:memory:":
+        raise ConfigError(f"{what} {url}: a SQLite URL is sqlite:/// followed by the file's path")
+    try:
+        import sqlalchemy
+
+        sqlalchemy.engine.make_url(url).get_dialect().import_dbapi()
+    except Exception as exc:  # noqa: BLE001 - unknown scheme, malformed URL, missing driver: one line
+        reason = str(exc).splitlines()[0][:150] if str(exc) else type(exc).__name__
+        raise ConfigError(f"{what} {url}: not a database sv-bench can open ({type(exc).__name__}: {reason}); "
+                          f"{ACCEPTED_STORAGES}") from None
+    return url
+
+
+def storage_for(url: str, create: bool = True, what: str = "--storage"):
+    """RDB storage with a heartbeat (so a killed tuner's RUNNING trials become FAIL); ``url`` is checked
+    first (``check_storage``; ``create=False``: a local file must exist, it is only read)."""
+    optuna = _optuna()
+    url = check_storage(url, create=create, what=what)
     from .tracking import create_sqlite_atomically, sqlite_file
 
     db = sqlite_file(url)
-    if db is not None:  # two tuners creating one new file at once: one builds it, the other opens it
+    if db is not None and create:  # two tuners creating one new file at once: one builds it, the other opens it
 
         def init(tmp_url):
             optuna.storages.RDBStorage(tmp_url).engine.dispose()
@@ -135,10 +187,18 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
     import torch
 
     from .datasets.store import load
-    from .tracking import Tracker
-    from .train import TrainConfig, default_batch_size, label_normaliser, train
+    from .settings import tracking_uri as resolve_uri
+    from .tracking import Tracker, check_uri
+    from .train import (
+        TrainConfig,
+        default_batch_size,
+        label_normaliser,
+        pick_device,
+        train,
+    )
 
     optuna = _optuna()
+    # Everything is checked before anything is written: no storage, store or MLflow run for a bad request.
     if kind not in ("baseline", "transfer"):
         raise ConfigError(f"--kind must be baseline or transfer, got {kind!r}")
     if trials < 1:
@@ -147,17 +207,24 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
         raise ConfigError("a transfer study needs --source RUN_ID (an MT-Net run) and --hl K")
     if kind == "baseline" and (source or hl is not None):
         raise ConfigError("a baseline study takes no --source or --hl")
+    if kind == "baseline" and source_tracking_uri:
+        raise ConfigError("--source-tracking-uri is for --kind transfer (the store holding --source)")
+    if study_name is not None and not study_name.strip():
+        raise ConfigError("--study must not be empty")
     if dataset is None:
         raise ConfigError("--dataset is required (a folder made by `sv-bench data` or a grid's data task)")
+    storage = check_storage(storage)
+    check_uri(resolve_uri(tracking_uri), create=True)
+    pick_device(device)
     ds = load(dataset)
     study_name = study_name or default_study_name(kind, robot, datasize, source, hl)
-    tracker = Tracker(tracking_uri, TUNE_EXPERIMENT_PREFIX + study_name)
     net = None
-    if kind == "transfer":
-        net = load_mt_net(Tracker(source_tracking_uri or tracking_uri), source)
+    if kind == "transfer":  # a reader: a wrong store or run id creates nothing
+        net = load_mt_net(Tracker(source_tracking_uri or tracking_uri, create=False, need_experiment=False), source)
     base = TrainConfig(kind, target=robot, hl=hl, datasize=datasize, epochs=epochs, seed=seed, device=device,
                        batch_size=batch_size)
     base.resolve(ds, net)  # bad robot / size / source fail before the study is touched
+    tracker = Tracker(tracking_uri, TUNE_EXPERIMENT_PREFIX + study_name)
     choices = batch_choices(datasize, batch_size)
     config = {"kind": kind, "robot": robot, "datasize": datasize, "epochs": epochs, "seed": seed,
               "dataset_hash": ds.content_hash, "source": source or "", "hl": hl, "batch_choices": choices}
@@ -192,7 +259,7 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
                 "sv_kind": f"tune-{kind}"}
         with tracker.start_run(params, tags=tags, run_name=f"{study_name}-t{trial.number}") as run:
             trial.set_user_attr("mlflow_run_id", run.run_id)
-            key = f"eval_acc_{robot}"
+            key = eval_acc_key(robot)
 
             def on_epoch(epoch, metrics):
                 run.log_metrics(epoch, metrics)

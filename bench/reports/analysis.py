@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +41,7 @@ from sv.analysis import (
 )
 from sv.errors import ConfigError
 from sv.runs import load_baseline_net
+from sv.settings import check_output_folder
 
 from ..session import GridSession
 from ..tuned import tuned_cli, tuned_tag
@@ -124,6 +126,11 @@ class AnalysisOptions:
         fixed_configuration(np.zeros((1, 2)), self.fixed)
 
 
+def analysis_folder(grid, out=None, tuned=()) -> Path:
+    """``--out``, else reports/<grid>/analysis (reports/<grid>-tuned/analysis with ``--tuned``)."""
+    return Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuned else "")) / "analysis"
+
+
 def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOptions(), *, out=None,
                  log: bool = True) -> Path:
     """Analyse the full-data baselines of the session's grid and write the analysis folder (see the module doc).
@@ -135,16 +142,28 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
     grid, seeds, tracker, data_id, tuning = session.grid, session.seeds, session.tracker, session.data_id, session.tuning
     rdir, tuned, tune_storage = session.robots_dir, session.tuned, session.tune_storage
     increments, fixed, sequence, device = options.increments, options.fixed, options.sequence, options.device
+    folder = analysis_folder(grid, out, tuned)
+    check_output_folder(folder, "--out" if out else "analysis folder")
+    if log and (problem := tracker.write_problem()) is not None:  # a read-only store is fine for a reader
+        print(f"sv-bench: warning: the analysis is written to {folder} but not logged as an MLflow run: {problem}",
+              file=sys.stderr)
+        log = False
     found, missing = find_baselines(tracker, grid, seeds, data_id, tuning)
     if not found:
         raise ConfigError(f"grid {grid.name}: no finished full-data baseline run at {tracker.uri} "
                           f"(run `sv-bench run --grid {grid.name}` first)")
+    if absent := [s for s in range(seeds) if s not in found]:  # missing, not failed: refuse, do not shrink
+        hint = f"run `sv-bench run --grid {grid.name} --seeds {seeds}{tuned_cli(tuned, tune_storage)}` first"
+        if absent == list(range(absent[0], seeds)) and absent[0] >= 1:
+            hint += f", or analyze with --seeds {absent[0]}"
+        raise ConfigError(f"grid {grid.name}: {'seed' if len(absent) == 1 else 'seeds'} {', '.join(map(str, absent))} "
+                          f"of --seeds {seeds} {'has' if len(absent) == 1 else 'have'} no finished full-data "
+                          f"baseline at {tracker.uri}; {hint}")
     info = _dataset_info(tracker, grid, data_id, rdir)
     seeds_used = sorted(found)
     robots = robot_order([r for r in grid.robots if all(r in found[s] for s in seeds_used)])
     if len(robots) < 2:
         raise ConfigError(f"grid {grid.name}: fewer than two robots have a full-data baseline in every seed")
-    folder = Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuning else "")) / "analysis"
     folder.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

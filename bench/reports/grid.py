@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import pandas as pd
 
 from sv import __version__
 from sv.errors import ConfigError
+from sv.settings import check_output_folder
 
 from .. import selection as select_step
 from ..collect import collect_runs
@@ -34,11 +36,13 @@ from ..tables import (
     RAW_FILE,
     SPEC_FILE,
     TABLE_FILES,
+    _match,
     compute_all,
     format_table,
     read_raw,
     to_csv_text,
 )
+from ..tuned import tuned_cli
 from .figures import figure1, figure3, figure4
 from .markdown import number, table
 
@@ -62,7 +66,34 @@ def _cell_md(value, ci="", nd=0) -> str:
     return text
 
 
-def _md_table2(t2: pd.DataFrame, spec: dict) -> str:
+NO_RESULT = ("missing", "running", "interrupted")  # raw statuses with neither a finished nor a failed run
+
+
+def _bad(n_failed: int, n_missing: int) -> str:
+    """' [k failed, j missing]' for a cell: the CSVs' ``n_failed`` counts both; missing is not failed."""
+    parts = [f"{n} {what}" for n, what in ((n_failed, "failed"), (n_missing, "missing")) if n]
+    return f" [{', '.join(parts)}]" if parts else ""
+
+
+def _occ_bad(occ: pd.DataFrame | None, n_unusable: int, **eq) -> str:
+    """The cell's unusable occurrences split: failed (a run failed) or missing (no run yet, or blocked)."""
+    if occ is None or not n_unusable:
+        return _bad(n_unusable, 0)
+    cell = _match(occ, **eq)
+    bad = cell[cell["status"] != "ok"]
+    n_missing = int(sum("failed" not in str(r) for r in bad["reason"]))
+    return _bad(len(bad) - n_missing, n_missing)
+
+
+def _raw_bad(raw: pd.DataFrame | None, n_unusable: int, **eq) -> str:
+    if raw is None or not n_unusable:
+        return _bad(n_unusable, 0)
+    rows = _match(raw, **eq)
+    n_missing = int(rows["status"].isin(NO_RESULT).sum())
+    return _bad(int((rows["status"] == "failed").sum()), n_missing)
+
+
+def _md_table2(t2: pd.DataFrame, spec: dict, occ: pd.DataFrame | None = None) -> str:
     cols = [(hl, n) for hl in range(1, max(spec["sls"]) + 1) for n in spec["n_sources"]]
     header = ["measure", "SL"] + [f"HL{hl}, {n} src" for hl, n in cols]
     rows = []
@@ -75,14 +106,14 @@ def _md_table2(t2: pd.DataFrame, spec: dict) -> str:
                     row.append("–")
                     continue
                 c = c.iloc[0]
-                fail = f" [{int(c['n_failed'])} failed]" if int(c["n_failed"]) else ""
+                fail = _occ_bad(occ, int(c["n_failed"]), datasize=spec["full_size"], n_src=n, sl=sl, hl=hl)
                 row.append(f"{_cell_md(c['value'], c['ci95'])} ({number(c['paper'])}) "
                            f"n={int(c['n_occurrences'])}{fail}")
             rows.append(row)
     return table(header, rows)
 
 
-def _md_table3(t3: pd.DataFrame, spec: dict) -> str:
+def _md_table3(t3: pd.DataFrame, spec: dict, occ: pd.DataFrame | None = None) -> str:
     names = {"speedup_transferability": ("Transferability (%), speedup", 0),
              "accuracy_transferability": ("Transferability (%), accuracy", 0),
              "avg_speedup": ("Average speedup (epochs)", 2), "avg_accuracy_gain": ("Average accuracy gain (pp)", 2)}
@@ -93,7 +124,7 @@ def _md_table3(t3: pd.DataFrame, spec: dict) -> str:
         row = [name]
         for s, n in cols:
             c = t3[(t3["measure"] == measure) & (t3["datasize"] == s) & (t3["n_src"] == n)].iloc[0]
-            fail = f" [{int(c['n_failed'])} failed]" if int(c["n_failed"]) else ""
+            fail = _occ_bad(occ, int(c["n_failed"]), datasize=s, n_src=n, sl=c["sl"], hl=c["hl"])
             row.append(f"{_cell_md(c['value'], c['ci95'], nd)} ({number(c['paper'], max(nd - 1, 0))}){fail}")
         rows.append(row)
     return table(header, rows)
@@ -105,14 +136,14 @@ def _paper_size_text(df, size) -> str:
     return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{int(v):,}"
 
 
-def _md_table4(t4: pd.DataFrame, spec: dict) -> str:
+def _md_table4(t4: pd.DataFrame, spec: dict, raw: pd.DataFrame | None = None) -> str:
     sizes = [*sorted(spec["small_sizes"]), spec["full_size"]]
     header = ["model"] + [f"n={s} (paper {_paper_size_text(t4, s)})" for s in sizes]
     rows = []
     row = ["Baseline (all robots)"]
     for s in sizes:
         c = t4[(t4["model"] == "baseline") & (t4["datasize"] == s)].iloc[0]
-        fail = f" [{int(c['n_failed'])} failed]" if int(c["n_failed"]) else ""
+        fail = _raw_bad(raw, int(c["n_failed"]), kind="baseline", datasize=s)
         row.append(f"{_cell_md(c['value'], c['ci95'], 1)} ({number(c['paper'], 1)}) n={int(c['n_runs'])}{fail}")
     rows.append(row)
     for n in spec["n_sources"]:
@@ -123,7 +154,7 @@ def _md_table4(t4: pd.DataFrame, spec: dict) -> str:
         row = [f"Transfer, {n} src (SL{r0['sl']} HL{r0['hl']}, unseen targets)"]
         for s in sizes:
             c = tr[tr["datasize"] == s].iloc[0]
-            fail = f" [{int(c['n_failed'])} failed]" if int(c["n_failed"]) else ""
+            fail = _raw_bad(raw, int(c["n_failed"]), kind="transfer", datasize=s, n_src=n, sl=c["sl"], hl=c["hl"])
             row.append(f"{_cell_md(c['value'], c['ci95'], 1)} ({number(c['paper'], 1)}) n={int(c['n_runs'])}{fail}")
         rows.append(row)
     return table(header, rows)
@@ -135,8 +166,6 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
     t2, t3, t4, claims, sel = (tables[k] for k in ("table2", "table3", "table4", "claims", "selection"))
     counts = raw["status"].value_counts().to_dict()
     approx = [r for r in (data_row.get("approximate_robots", "") or "").split(",") if r and r != "none"]
-    from ..tuned import tuned_cli
-
     tuned_args = tuned_cli(tuned_options[0], tuned_options[1] if tuned_rows is not None else None)
     lines = [f"# sv-bench report: grid `{grid.name}`" + (" with tuned baselines" if tuned_rows is not None else ""), "",
              f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}{tuned_args}` (sv-bench {__version__}) from the "
@@ -165,7 +194,10 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
                                f"({len(spec['thresholds'])}; paper 80 .. 100 %)"],
     ]), "", "## Runs", "",
         f"{len(raw)} tasks: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + ". "
-        "Failed runs are counted in the tables' `n_failed` and listed at the end; they are never averaged.", ""]
+        "Failed runs and missing ones (no finished or failed run: not run yet, interrupted, or blocked by a "
+        "failed dependency) are listed at the end and never averaged. Missing is not failed: the cells below "
+        "count them apart (`[k failed, j missing]`); the CSVs' `n_failed` column counts every unusable "
+        "occurrence or run, failed or missing.", ""]
     lines += _md_tuned(tuned_rows, tuned_options)
     lines += ["## Selection of the best triplets", "",
               "Rule (`sv_bench.tables.select_triplets`): for each number of source robots, the (SL, HL) cell of Table II with "
@@ -180,15 +212,15 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
               "Cells: ours (paper) and n = occurrences (source set x unseen target x seed). Speedup: positive "
               "(occurrence, threshold) pairs among all; a threshold neither fitted curve reaches counts as not "
               "positive, one only the transfer reaches counts as positive. Accuracy gain: transfer asymptote > "
-              "baseline asymptote. [`table2.csv`](table2.csv)", "", _md_table2(t2, spec), ""]
+              "baseline asymptote. [`table2.csv`](table2.csv)", "", _md_table2(t2, spec, tables["occurrences"]), ""]
     lines += ["## Table III: transfer with reduced data (selected triplets)", "",
               "Cells: ours (paper). Average speedup: mean over (occurrence, threshold) pairs both curves reach "
               "('–': none reached). Average accuracy gain in percentage points. [`table3.csv`](table3.csv)", "",
-              _md_table3(t3, spec) if len(t3) else "No selected triplet.", ""]
+              _md_table3(t3, spec, tables["occurrences"]) if len(t3) else "No selected triplet.", ""]
     lines += ["## Table IV: average final prediction accuracy (%)", "",
               "Cells: ours (paper) and n = runs. Baselines: mean over all robots; transfers: mean over unseen "
               "targets and source sets of the selected triplet. [`table4.csv`](table4.csv)", "",
-              _md_table4(t4, spec), ""]
+              _md_table4(t4, spec, raw), ""]
     lines += ["## Claims", "", "Computed by `sv_bench.tables.compute_claims` ([`claims.csv`](claims.csv)).", "",
               table(["claim", "verdict", "our numbers", "rule", "paper"],
                         [[r["claim"], f"**{r['verdict']}**", r["evidence"], r["rule"], r["paper"]]
@@ -226,6 +258,8 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     ``tuned``/``tune_storage``: the grid was run with ``--tuned`` (its tuned baselines are other
     tasks); the report (default folder reports/<grid>-tuned) lists them in README.md,
     ``tuned_baselines.csv`` and spec.json (``tuned``)."""
+    folder = report_folder(grid, out, tuned)
+    check_output_folder(folder, "--out" if out else "report folder")  # before the store is even opened
     session = GridSession.open(grid, seeds=seeds, tracking_uri=tracking_uri, experiment=experiment,
                                robots_dir=robots_dir, data=data, tuned=tuned, tune_storage=tune_storage, create=False)
     tracker, tuning, spec = session.tracker, session.tuning, session.spec()
@@ -234,9 +268,15 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
         raise ConfigError(f"grid {grid.name}: none of its {len(raw1)} stage-1 tasks has a run at {tracker.uri} "
                           f"(experiment {tracker.experiment!r}); run `sv-bench run --grid {grid.name}` first, "
                           f"or check --tracking-uri, --data and --tuned")
+    check_seeds_ran(grid, seeds, raw1, tracker, tuned_cli(tuned, tune_storage))
     _, stage2 = select_step.stage2(session, raw1)
     raw = pd.concat([raw1, collect_runs(tracker, stage2)], ignore_index=True)
-    folder = Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuning else ""))
+    missing = raw[raw["status"].isin(NO_RESULT)]
+    if len(missing):
+        print(f"sv-bench: warning: grid {grid.name}: {len(missing)} of {len(raw)} tasks have no finished or failed "
+              f"run (missing: not run yet, interrupted or blocked by a failed run); they are not counted as failed "
+              f"in README.md, but the CSVs' n_failed counts them; `sv-bench run --grid {grid.name} --seeds {seeds}"
+              f"{tuned_cli(tuned, tune_storage)}` completes the grid", file=sys.stderr)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / RAW_FILE).write_text(to_csv_text(raw))
     (folder / SPEC_FILE).write_text(json.dumps(spec, indent=2) + "\n")
@@ -259,6 +299,29 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
 
 
 TUNED_FILE = "tuned_baselines.csv"
+
+
+def report_folder(grid, out=None, tuned=()) -> Path:
+    """``--out``, else reports/<grid> (reports/<grid>-tuned with ``--tuned``)."""
+    return Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuned else ""))
+
+
+def _seed_list(seeds: list[int]) -> str:
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
+
+
+def check_seeds_ran(grid, seeds: int, raw1: pd.DataFrame, tracker, tuned_args: str = "", command: str = "report") -> None:
+    """Refuse, in one line, a ``--seeds N`` with a seed none of whose stage-1 tasks has a run: its tasks
+    are missing, not failed, and a report over them would count them as lost occurrences."""
+    train = raw1[raw1["kind"] != "data"]
+    empty = [s for s in range(seeds) if len(rows := train[train["seed"] == str(s)]) and rows["status"].isin(NO_RESULT).all()]
+    if not empty:
+        return
+    hint = f"run `sv-bench run --grid {grid.name} --seeds {seeds}{tuned_args}` first"
+    if empty == list(range(empty[0], seeds)) and empty[0] >= 1:
+        hint += f", or {command} with --seeds {empty[0]}"
+    raise ConfigError(f"grid {grid.name}: {_seed_list(empty)} of --seeds {seeds} {'has' if len(empty) == 1 else 'have'} "
+                      f"no runs at {tracker.uri} (experiment {tracker.experiment!r}); {hint}")
 
 
 def tuned_frame(tuning, raw: pd.DataFrame, grid) -> pd.DataFrame:

@@ -8,9 +8,11 @@ from pathlib import Path
 
 from sv.errors import ConfigError
 from sv.runs import load_mt_net
-from sv.tuning import best_params, default_study_name, summary, tune
 
 # IMPORTS
+from sv.train import eval_acc_key
+from sv.tuning import best_params, default_study_name, summary, tune
+
 from .markdown import frame_table
 from .markdown import table as md_table
 
@@ -57,8 +59,8 @@ def compare(*, grid_tracking_uri: str, dataset: str, robots, datasize: int, epoc
             net = load_mt_net(grid, source)
             bl = [r for r in grid.find_runs({"sv_kind": "baseline"}) if r.params.get("target") == robot
                   and r.params.get("datasize") == str(datasize)]
-            grid_rows.append({"robot": robot, "grid_baseline_seed0": bl[0].metrics.get(f"eval_acc_{robot}") if bl else None,
-                              "grid_transfer_seed0": tr.metrics.get(f"eval_acc_{robot}"),
+            grid_rows.append({"robot": robot, "grid_baseline_seed0": bl[0].metrics.get(eval_acc_key(robot)) if bl else None,
+                              "grid_transfer_seed0": tr.metrics.get(eval_acc_key(robot)),
                               "transfer_seed": tr.params.get("seed"), "mt_net_seed": grid.get_run(source).params.get("seed"),
                               "sl": tr.params.get("sl"), "hl": hl, "mt_sources": grid.get_run(source).params.get("robots")})
             common = dict(storage=storage, dataset=dataset, epochs=epochs, seed=0, batch_size=batch_size,
@@ -186,14 +188,25 @@ compare(grid_tracking_uri="sqlite:///<smoke store>/mlflow.db", dataset="<smoke d
 
 
 # ---------------------------------------------------------------- grids: untuned vs --tuned reports
-def _report_tables(folder: Path):
-    from ..tables import RAW_FILE, SPEC_FILE, compute_all, read_raw
+def _report_spec(folder: Path) -> dict:
+    """A report folder's spec.json (cheap: read first, so a wrong folder or size fails before any table)."""
+    from ..tables import RAW_FILE, SPEC_FILE
 
     folder = Path(folder)
     if not (folder / RAW_FILE).is_file() or not (folder / SPEC_FILE).is_file():
         raise ConfigError(f"{folder}: not a report folder (no {RAW_FILE} / {SPEC_FILE}; write one with `sv-bench report`)")
-    spec = json.loads((folder / SPEC_FILE).read_text())
-    return spec, read_raw(folder / RAW_FILE), compute_all(read_raw(folder / RAW_FILE), spec)
+    try:
+        return json.loads((folder / SPEC_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{folder / SPEC_FILE}: not valid JSON ({exc})") from None
+
+
+def _report_tables(folder: Path, spec: dict | None = None):
+    from ..tables import RAW_FILE, compute_all, read_raw
+
+    spec = _report_spec(folder) if spec is None else spec
+    raw = read_raw(Path(folder) / RAW_FILE)
+    return spec, raw, compute_all(raw, spec)
 
 
 def _verdict(final_gain: float, asym_gain: float) -> str:
@@ -214,10 +227,15 @@ def compare_grid(untuned, tuned, *, out="reports/tuned_vs_untuned/grid", datasiz
     baseline). Writes ``out``/table3.csv, table4.csv, occurrences.csv, baselines.csv and README.md."""
     import pandas as pd
 
+    from sv.settings import check_output_folder
+
     from ..tables import final_accuracy, format_table, to_csv_text
 
-    spec_u, raw_u, tab_u = _report_tables(untuned)
-    spec_t, raw_t, tab_t = _report_tables(tuned)
+    check_output_folder(out, "--out")  # before any table is computed
+    for size in datasizes or ():
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ConfigError(f"--datasize must be >= 1, got {size!r}")
+    spec_u, spec_t = _report_spec(untuned), _report_spec(tuned)
     tuned_rows = spec_t.get("tuned") or []
     if not tuned_rows:
         raise ConfigError(f"{tuned}: its spec.json lists no tuned baselines (write it with `sv-bench report --tuned ...`)")
@@ -229,6 +247,12 @@ def compare_grid(untuned, tuned, *, out="reports/tuned_vs_untuned/grid", datasiz
             raise ConfigError(f"{untuned} and {tuned} are not reports of one grid: {k} is {spec_u.get(k)!r} vs "
                               f"{other.get(k)!r}")
     sizes = sorted({int(s) for s in datasizes} if datasizes else {int(r["datasize"]) for r in tuned_rows})
+    known = sorted({int(spec_u["full_size"]), *map(int, spec_u["small_sizes"])})
+    if unknown := [s for s in sizes if s not in known]:
+        raise ConfigError(f"--datasize {', '.join(map(str, unknown))}: not a data size of the grid "
+                          f"(its sizes: {', '.join(map(str, known))})")
+    _, raw_u, tab_u = _report_tables(untuned, spec_u)
+    _, raw_t, tab_t = _report_tables(tuned, spec_t)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     sel_u, sel_t = tab_u["_selection"], tab_t["_selection"]
