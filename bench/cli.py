@@ -9,7 +9,7 @@ import argparse
 import sys
 
 from sv import __version__
-from sv.errors import SVBenchError
+from sv.errors import ConfigError, SVBenchError
 
 PROG = "sv-bench"
 
@@ -397,13 +397,26 @@ def _add_report(sub) -> None:
     p.add_argument("--out", type=text, default=None,
                    help="report folder (default reports/<grid>; with --tuned reports/<grid>-tuned)")
     _tuned_args(p, "report")
+    p.add_argument("--rebuild", type=text, default=None, metavar="FOLDER",
+                   help="rewrite the tables, figures and README of an existing report folder from its raw_runs.csv "
+                        "and spec.json alone (no store: e.g. after a new table was added); takes no other option")
+    next(a for a in p._actions if a.dest == "grid").required = False  # --rebuild needs none; checked below
     p.set_defaults(func=_cmd_report, interrupted="rerun the same command (a report is rebuilt from the runs)")
 
 
 def _cmd_report(args) -> int:
     from .grids import get
-    from .reports.grid import build_report
+    from .reports.grid import build_report, rebuild_report
 
+    if args.rebuild:
+        given = [o for o, v in (("--grid", args.grid), ("--out", args.out), ("--data", args.data),
+                                ("--tracking-uri", args.tracking_uri), ("--tuned", args.tuned)) if v]
+        if given:
+            raise ConfigError(f"--rebuild takes no {', '.join(given)}: it reads only the folder's raw_runs.csv")
+        print(rebuild_report(args.rebuild) / "README.md")
+        return 0
+    if not args.grid:
+        raise ConfigError("report needs --grid NAME (or --rebuild FOLDER)")
     folder = build_report(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
                           experiment=args.experiment, robots_dir=args.robots_dir, out=args.out, data=args.data,
                           tuned=args.tuned, tune_storage=args.tune_storage)

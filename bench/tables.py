@@ -54,10 +54,11 @@ from sv.gains import transfer_gain
 RAW_COLUMNS = (
     "run_id", "task_key", "kind", "sources", "n_src", "target", "sl", "hl", "datasize", "seed", "epochs", "stage",
     "selection", "status", "failure_reason", "attempts", "source_run_id", "parent_run_id", "dataset_hash",
-    "approximate_robots", "final_accuracy", "epochs_json", "eval_acc_json", "eval_loss_json",
+    "approximate_robots", "final_accuracy", "epochs_json", "eval_acc_json", "eval_loss_json", "estimator",
 )
 TABLE_FILES = {"table2": "table2.csv", "table3": "table3.csv", "table4": "table4.csv",
-               "occurrences": "occurrences.csv", "selection": "selection.csv", "claims": "claims.csv"}
+               "occurrences": "occurrences.csv", "selection": "selection.csv", "claims": "claims.csv",
+               "references": "references.csv", "claims_tested": "claims_tested.csv"}
 RAW_FILE = "raw_runs.csv"
 SPEC_FILE = "spec.json"
 
@@ -108,7 +109,11 @@ def raw_frame(rows) -> pd.DataFrame:
 
 
 def read_raw(path) -> pd.DataFrame:
-    return pd.read_csv(path, dtype=str, keep_default_na=False)[list(RAW_COLUMNS)]
+    df = pd.read_csv(path, dtype=str, keep_default_na=False)
+    for col in RAW_COLUMNS:  # raw files written before a column existed (e.g. ``estimator``) read as ''
+        if col not in df.columns:
+            df[col] = ""
+    return df[list(RAW_COLUMNS)]
 
 
 def write_csv(df: pd.DataFrame, path) -> None:
@@ -348,6 +353,13 @@ def compute_table4(raw: pd.DataFrame, spec: Mapping, selection: Mapping[int, tup
         rows.append(dict(model="baseline", n_src="", datasize=size, sl="", hl="", value=mean, ci95=ci,
                          n_seeds=len(per_seed), n_runs=n_ok, n_failed=n_failed, paper_datasize=ps,
                          paper=PAPER_TABLE4.get(("baseline", 0, ps), math.nan)))
+        best = best_reference(raw, size)
+        if best is not None:  # only where the grid ran references: older reports keep their Table IV
+            per_seed, n_ok, n_failed = _reference_cell(raw, best, size)
+            mean, ci = _mean_ci(list(per_seed.values()))
+            rows.append(dict(model=f"reference:{best}", n_src="", datasize=size, sl="", hl="", value=mean, ci95=ci,
+                             n_seeds=len(per_seed), n_runs=n_ok, n_failed=n_failed, paper_datasize=ps,
+                             paper=math.nan))
         for n in spec["n_sources"]:
             if n not in selection:
                 continue
@@ -440,6 +452,97 @@ def compute_claims(t2: pd.DataFrame, t3: pd.DataFrame, t4: pd.DataFrame, spec: M
             r["evidence"] = "; ".join(f"{n} src: SL{sl} HL{hl}" for n, (sl, hl) in sorted(selection.items()))
     return pd.DataFrame(rows, columns=["id", "claim", "verdict", "evidence", "rule", "paper"])
 
+# ---------------------------------------------------------------- references (sv.references)
+REF_COLUMNS = ("estimator", "datasize", "value", "ci95", "n_seeds", "n_runs", "n_failed", "best", "baseline",
+               "baseline_ci95")
+
+
+def _reference_rows(raw: pd.DataFrame, estimator: str | None = None, size: int | None = None) -> pd.DataFrame:
+    rows = raw[raw["kind"] == "reference"]
+    if estimator is not None:
+        rows = rows[rows["estimator"] == estimator]
+    return rows if size is None else rows[rows["datasize"] == str(size)]
+
+
+def _reference_cell(raw: pd.DataFrame, estimator: str, size: int) -> tuple[dict, int, int]:
+    """Per seed, the mean over robots of one reference's accuracy at one size (as Table IV's baseline cell)."""
+    return _acc_cell(_reference_rows(raw, estimator, size))
+
+
+def best_reference(raw: pd.DataFrame, size: int) -> str | None:
+    """The reference with the highest mean accuracy at ``size`` (over robots and seeds); None without any.
+    Chosen on the eval split the tables report: the strongest opponent a learned model could face."""
+    scores = {}
+    for est in sorted(set(_reference_rows(raw, size=size)["estimator"])):
+        ok = _reference_rows(raw, est, size)
+        ok = ok[ok["status"] == "finished"]
+        if len(ok):
+            scores[est] = float(np.mean([final_accuracy(r) for _, r in ok.iterrows()]))
+    return max(scores, key=lambda e: (scores[e], e)) if scores else None
+
+
+def compute_references(raw: pd.DataFrame, spec: Mapping) -> pd.DataFrame:
+    """Every reference estimator's accuracy per data size (mean over robots per seed, then over seeds)."""
+    rows = []
+    sizes = [*sorted(spec["small_sizes"]), spec["full_size"]]
+    for size in sizes:
+        best = best_reference(raw, size)
+        b_mean, b_ci = _mean_ci(list(_acc_cell(_match(raw, kind="baseline", datasize=size))[0].values()))
+        for est in sorted(set(_reference_rows(raw, size=size)["estimator"])):
+            per_seed, n_ok, n_failed = _reference_cell(raw, est, size)
+            mean, ci = _mean_ci(list(per_seed.values()))
+            rows.append(dict(estimator=est, datasize=size, value=mean, ci95=ci, n_seeds=len(per_seed), n_runs=n_ok,
+                             n_failed=n_failed, best=int(est == best), baseline=b_mean, baseline_ci95=b_ci))
+    return pd.DataFrame(rows, columns=list(REF_COLUMNS))
+
+
+# ---------------------------------------------------------------- claims with a test (sv_bench.significance)
+TESTED_COLUMNS = ("id", "claim", "datasize", "n_src", "opponent", "verdict", "mean_diff", "ci_low", "ci_high",
+                  "p_value", "n_pairs", "test", "pairs")
+
+
+def _by_seed_target(rows: pd.DataFrame) -> dict[tuple[str, str], float]:
+    """{(seed, target): final accuracy} of finished runs; several runs of one pair (transfers from several
+    source sets) are averaged first, so every (seed, target) is one unit of the paired test."""
+    acc: dict[tuple[str, str], list[float]] = {}
+    for _, r in rows[rows["status"] == "finished"].iterrows():
+        acc.setdefault((r["seed"], r["target"]), []).append(final_accuracy(r))
+    return {k: float(np.mean(v)) for k, v in acc.items()}
+
+
+def compute_tested_claims(raw: pd.DataFrame, spec: Mapping, selection: Mapping[int, tuple[int, int]]) -> pd.DataFrame:
+    """Transfer vs baseline, and each of them vs the best reference, at every data size: a verdict from
+    the paired test over (seed, target), with the 95 % CI of the mean difference in accuracy points."""
+    from .significance import paired_verdict
+
+    rows = []
+
+    def add(cid, claim, size, n_src, opponent, ours, theirs):
+        keys = sorted(set(ours) & set(theirs))
+        v = paired_verdict([ours[k] - theirs[k] for k in keys])
+        rows.append(dict(id=cid, claim=claim, datasize=size, n_src=n_src, opponent=opponent, **{
+            k: val for k, val in v.row().items() if k != "n_pairs"}, n_pairs=v.n, pairs="(seed, target)"))
+
+    for size in [*sorted(spec["small_sizes"]), spec["full_size"]]:
+        base = _by_seed_target(_match(raw, kind="baseline", datasize=size))
+        best = best_reference(raw, size)
+        ref = _by_seed_target(_reference_rows(raw, best, size)) if best else {}
+        if best:
+            add("baseline_beats_best_reference", f"The baseline beats the best reference at n = {size}", size, "",
+                f"reference:{best}", base, ref)
+        for n in spec["n_sources"]:
+            if n not in selection:
+                continue
+            sl, hl = selection[n]
+            trf = _by_seed_target(_match(raw, kind="transfer", datasize=size, n_src=n, sl=sl, hl=hl))
+            add("transfer_beats_baseline", f"Transfer ({n} src, SL{sl} HL{hl}) beats the baseline at n = {size}",
+                size, n, "baseline", trf, base)
+            if best:
+                add("transfer_beats_best_reference",
+                    f"Transfer ({n} src, SL{sl} HL{hl}) beats the best reference at n = {size}", size, n,
+                    f"reference:{best}", trf, ref)
+    return pd.DataFrame(rows, columns=list(TESTED_COLUMNS))
+
 
 # ---------------------------------------------------------------- all together
 def compute_all(raw: pd.DataFrame, spec: Mapping) -> dict[str, pd.DataFrame]:
@@ -451,7 +554,8 @@ def compute_all(raw: pd.DataFrame, spec: Mapping) -> dict[str, pd.DataFrame]:
     t4 = compute_table4(raw, spec, selection)
     return {"table2": t2, "table3": t3, "table4": t4, "occurrences": occ,
             "selection": selection_frame(t2, selection), "claims": compute_claims(t2, t3, t4, spec, selection),
-            "_selection": selection}
+            "references": compute_references(raw, spec),
+            "claims_tested": compute_tested_claims(raw, spec, selection), "_selection": selection}
 
 
 def format_table(df: pd.DataFrame) -> pd.DataFrame:

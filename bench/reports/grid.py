@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from sv.settings import check_output_folder
 
 from .. import selection as select_step
 from ..collect import collect_runs
+from ..grids import get
 from ..session import GridSession
 from ..tables import (
     RAW_FILE,
@@ -157,7 +159,69 @@ def _md_table4(t4: pd.DataFrame, spec: dict, raw: pd.DataFrame | None = None) ->
             fail = _raw_bad(raw, int(c["n_failed"]), kind="transfer", datasize=s, n_src=n, sl=c["sl"], hl=c["hl"])
             row.append(f"{_cell_md(c['value'], c['ci95'], 1)} ({number(c['paper'], 1)}) n={int(c['n_runs'])}{fail}")
         rows.append(row)
+    refs = t4[t4["model"].astype(str).str.startswith("reference:")]
+    if len(refs):
+        row = ["Best reference (all robots; `references.csv`)"]
+        for s in sizes:
+            c = refs[refs["datasize"] == s]
+            row.append("–" if not len(c) else f"{_cell_md(c.iloc[0]['value'], c.iloc[0]['ci95'], 1)} "
+                                               f"`{str(c.iloc[0]['model']).split(':', 1)[1]}` n={int(c.iloc[0]['n_runs'])}")
+        rows.append(row)
     return table(header, rows)
+
+
+def _md_references(refs: pd.DataFrame, spec: dict) -> list[str]:
+    head = ["## References: what a learned model has to beat", ""]
+    if not len(refs):
+        return head + ["No reference runs in this report (its grid ran none, or it predates them): "
+                       "`sv-bench run` on a grid with `references` adds them (`sv/references.py`).", ""]
+    sizes = [*sorted(spec["small_sizes"]), spec["full_size"]]
+    ests = list(dict.fromkeys(refs["estimator"]))
+    rows = []
+    for est in ests:
+        row = [f"`{est}`"]
+        for s in sizes:
+            c = refs[(refs["estimator"] == est) & (refs["datasize"] == s)]
+            row.append("–" if not len(c) else _cell_md(c.iloc[0]["value"], c.iloc[0]["ci95"], 1)
+                       + (" **best**" if int(c.iloc[0]["best"]) else ""))
+        rows.append(row)
+    base = ["baseline (the net, this grid's protocol)"]
+    for s in sizes:
+        c = refs[refs["datasize"] == s]
+        base.append("–" if not len(c) else _cell_md(c.iloc[0]["baseline"], c.iloc[0]["baseline_ci95"], 1))
+    rows.append(base)
+    return head + [
+        "Each reference is fitted on the same first n training pairs as the baseline, every robot and seed, and scored "
+        "on the same eval split with the same accuracy (`sv/references.py`: the relative-error-optimal constant; the "
+        "weighted joint-space metric of the paper's ref. [9], weights fitted by NNLS; ridge on log SV; k-NN; "
+        "gradient-boosted trees). Cells: mean over robots, then over seeds, with the 95 % CI over seeds. "
+        "[`references.csv`](references.csv)", "",
+        table(["estimator"] + [f"n={s}" for s in sizes], rows), ""]
+
+
+def _md_tested(tested: pd.DataFrame) -> list[str]:
+    if not len(tested):
+        return []
+    rows = [[r["claim"], f"**{r['verdict']}**", f"{float(r['mean_diff']):+.2f} [{_ci_text(r)}]",
+             _p_text(r["p_value"]), str(r["n_pairs"])] for _, r in tested.iterrows()]
+    test = tested.iloc[0]["test"]
+    return ["## Claims with a statistical test", "",
+            f"Each claim is judged on the paired differences in final accuracy (percentage points) over (seed, target) "
+            f"units ({test}, alpha 0.05; several transfers of one unit are averaged first): **holds** when the mean "
+            "difference is positive and significant, **fails** when negative and significant, else **not "
+            "significant**. The best reference is the one with the highest mean accuracy at that size. "
+            "[`claims_tested.csv`](claims_tested.csv)", "",
+            table(["claim", "verdict", "mean difference [95 % CI]", "p", "pairs"], rows), ""]
+
+
+def _ci_text(r) -> str:
+    lo, hi = float(r["ci_low"]), float(r["ci_high"])
+    return "–" if not (math.isfinite(lo) and math.isfinite(hi)) else f"{lo:+.2f}, {hi:+.2f}"
+
+
+def _p_text(p) -> str:
+    p = float(p)
+    return "–" if not math.isfinite(p) else (f"{p:.3f}" if p >= 0.001 else f"{p:.0e}")
 
 
 def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row, tuned_rows=None,
@@ -221,10 +285,13 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
               "Cells: ours (paper) and n = runs. Baselines: mean over all robots; transfers: mean over unseen "
               "targets and source sets of the selected triplet. [`table4.csv`](table4.csv)", "",
               _md_table4(t4, spec, raw), ""]
-    lines += ["## Claims", "", "Computed by `sv_bench.tables.compute_claims` ([`claims.csv`](claims.csv)).", "",
+    lines += _md_references(tables["references"], spec)
+    lines += ["## Claims", "", "Computed by `sv_bench.tables.compute_claims` ([`claims.csv`](claims.csv)): "
+              "comparisons of means, as the paper makes them; the next section tests them.", "",
               table(["claim", "verdict", "our numbers", "rule", "paper"],
                         [[r["claim"], f"**{r['verdict']}**", r["evidence"], r["rule"], r["paper"]]
                          for _, r in claims.iterrows()]), ""]
+    lines += _md_tested(tables["claims_tested"])
     lines += ["## Figures", "",
               f"![Fig. 1]({FIG1})", "", f"Fig. 1 (eval loss, litre²): {figs['fig1']}.", "",
               f"![Fig. 3]({FIG3})", "", f"Fig. 3 (eval accuracy and fits): {figs['fig3']}.", "",
@@ -245,6 +312,7 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
                                                  "threshold (null: not reached by both), counts per category"],
         ["`table2.csv`, `table3.csv`, `table4.csv`, `selection.csv`, `claims.csv`",
          "the tables above in long form: value, ci95 (seeds > 1), counts, the paper's value"],
+        ["`references.csv`, `claims_tested.csv`", "the reference estimators per size; each claim's paired test"],
     ]), ""]
     return "\n".join(lines)
 
@@ -280,6 +348,17 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     folder.mkdir(parents=True, exist_ok=True)
     (folder / RAW_FILE).write_text(to_csv_text(raw))
     (folder / SPEC_FILE).write_text(json.dumps(spec, indent=2) + "\n")
+    tuned_rows = tuned_frame(tuning, read_raw(folder / RAW_FILE), grid) if tuning else None
+    if tuned_rows is not None:
+        (folder / TUNED_FILE).write_text(to_csv_text(tuned_rows))  # full precision: the values trained with
+    write_tables(folder, grid, seeds, tracker.uri, tracker.experiment, tuned_rows, (tuned, tune_storage))
+    return folder
+
+
+def write_tables(folder: Path, grid, seeds: int, tracker_uri: str, experiment: str, tuned_rows=None,
+                 tuned_options=((), None), rebuilt: bool = False) -> None:
+    """Tables, figures and README.md of a report folder from its raw_runs.csv and spec.json as written."""
+    spec = json.loads((folder / SPEC_FILE).read_text())
     raw = read_raw(folder / RAW_FILE)  # tables from the file as written: recompute() sees the same bytes
     tables = compute_all(raw, spec)
     for name, file in TABLE_FILES.items():
@@ -290,11 +369,35 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
             "fig4": figure4(tables["occurrences"], spec, selection, folder / FIG4)}
     data_rows = raw[raw["kind"] == "data"]
     data_row = data_rows.iloc[0].to_dict() if len(data_rows) else {}
-    tuned_rows = tuned_frame(tuning, raw, grid) if tuning else None
-    if tuned_rows is not None:
-        (folder / TUNED_FILE).write_text(to_csv_text(tuned_rows))  # full precision: the values trained with
-    (folder / "README.md").write_text(_markdown(grid, seeds, tracker.uri, tracker.experiment, raw, tables, figs,
-                                                data_row, tuned_rows, (tuned, tune_storage)) + "\n")
+    text = _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row, tuned_rows, tuned_options)
+    if rebuilt:
+        head, rest = text.split("\n\n", 1)
+        text = (f"{head}\n\n> Rebuilt by `sv-bench report --rebuild {folder}` (sv-bench {__version__}) from this "
+                f"folder's `{RAW_FILE}` and `{SPEC_FILE}` alone; the runs were read from the store named below when "
+                f"the report was first written.\n\n{rest}")
+    (folder / "README.md").write_text(text + "\n")
+
+
+_ORIGIN = re.compile(r"from the MLflow runs at `(?P<uri>[^`]*)` \(experiment `(?P<exp>[^`]*)`\)")
+
+
+def rebuild_report(folder) -> Path:
+    """``sv-bench report --rebuild FOLDER``: the tables, figures and README of a report rewritten from its
+    raw_runs.csv and spec.json alone, by this version's table code (e.g. after tables were added), without
+    the MLflow store. The store it was read from is kept from its README."""
+    folder = Path(folder)
+    for name in (RAW_FILE, SPEC_FILE):
+        if not (folder / name).is_file():
+            raise ConfigError(f"--rebuild {folder}: no {name} (a folder `sv-bench report` wrote)")
+    spec = json.loads((folder / SPEC_FILE).read_text())
+    if spec.get("tuned"):
+        raise ConfigError(f"--rebuild {folder}: a --tuned report; rebuild it from its store with `sv-bench report`")
+    grid = get(spec["grid"])
+    old = (folder / "README.md").read_text() if (folder / "README.md").is_file() else ""
+    m = _ORIGIN.search(old)
+    check_output_folder(folder, "--rebuild")
+    write_tables(folder, grid, int(spec["seeds"]), m["uri"] if m else "(unknown)", m["exp"] if m else "(unknown)",
+                 rebuilt=True)
     return folder
 
 

@@ -241,7 +241,9 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
                "--time-limit": [("type", "x", r"--time-limit must be a number"),
                                 ("range", "0", r"--time-limit must be > 0 and finite"),
                                 ("range", "-5", r"--time-limit must be > 0 and finite")]},
-    ("report",): {**GRID_OPTS, "--out": OUT},
+    ("report",): {**GRID_OPTS, "--out": OUT,
+                  "--rebuild": [("type", "", "--rebuild " + EMPTY),
+                                ("range", "{tmp}", r"--rebuild takes no --grid, --out, --tracking-uri")]},
     ("analyze",): {**GRID_OPTS, "--out": OUT,
                    "--increments": [("type", "x", "--increments " + INT), ("range", "0", "--increments " + POS)],
                    "--fixed": [("type", "top", r"--fixed: invalid choice: 'top'")],
@@ -618,3 +620,21 @@ def test_version_and_help_texts(capsys):
         assert action.help, f"{' '.join(path)} {action.option_strings or action.dest} has no help text"
         if path and path[0] in ("tasks", "report", "analyze"):  # readers: nothing is trained there
             assert not re.search(r"\btrain", action.help), (path, action.option_strings, action.help)
+
+
+def test_report_rebuild_refuses_a_folder_without_raw_runs(tmp_path, capsys):
+    _refused(capsys, ["report", "--rebuild", str(tmp_path)], r"--rebuild .*: no raw_runs\.csv")
+    _refused(capsys, ["report"], r"report needs --grid NAME \(or --rebuild FOLDER\)")
+
+
+def test_report_rebuild_rewrites_a_copy_of_a_committed_report_with_the_same_tables(tmp_path):
+    import shutil
+
+    from sv_bench.tables import recompute
+
+    folder = tmp_path / "smoke"
+    shutil.copytree(ROOT / "reports" / "smoke", folder)
+    (folder / "table2.csv").write_text("stale")
+    assert main(["report", "--rebuild", str(folder)]) == 0
+    assert all((folder / name).read_text() == text for name, text in recompute(folder).items())
+    assert "from the MLflow runs at" in (folder / "README.md").read_text()
