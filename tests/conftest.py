@@ -1,4 +1,10 @@
+import contextlib
+import dataclasses
 import os
+import shutil
+import sqlite3
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -37,6 +43,115 @@ def _isolated(tmp_path, monkeypatch):
     monkeypatch.setenv("SV_BENCH_DATA_DIR", str(tmp_path / "data"))
     monkeypatch.setenv("SV_BENCH_TRACKING_URI", f"sqlite:///{tmp_path}/mlflow.db")
     monkeypatch.setenv("MPLBACKEND", "Agg")
+
+
+# ---------------------------------------------------------------- the tiny grid, run once per session
+@dataclass(frozen=True)
+class TinyStore:
+    """The ``tiny`` grid, run to the end once: an MLflow store (``mlflow.db``, its artifacts in
+    ``mlartifacts/`` next to it, see ``sv.tracking.Tracker``) and the data folder it generated."""
+
+    root: Path  # the folder holding mlflow.db, mlartifacts/ and data/
+    uri: str  # sqlite:///<root>/mlflow.db
+    data_dir: Path  # the run's data_dir (<root>/data)
+    dataset: Path  # the finished dataset folder (the data run's dataset_path tag)
+    grid: object  # sv_bench.grids.get("tiny")
+    result: object  # the GridRun of that one invocation (every task "finished")
+    seconds: float  # wall time of the run_grid call
+
+    @property
+    def db(self) -> Path:
+        return self.root / "mlflow.db"
+
+
+def _store_fingerprint(store: TinyStore) -> tuple:
+    """What a write into the store or its dataset would change: the runs, their tags/params/metrics, the files."""
+    with contextlib.closing(sqlite3.connect(f"file:{store.db}?mode=ro", uri=True)) as con:
+        runs = con.execute("select run_uuid, status, end_time, lifecycle_stage from runs order by run_uuid").fetchall()
+        counts = tuple(con.execute(f"select count(*) from {t}").fetchone()[0]
+                       for t in ("experiments", "tags", "params", "metrics", "latest_metrics"))
+    files = tuple(sorted((str(p), p.stat().st_size, p.stat().st_mtime_ns)
+                         for folder in (store.root / "mlartifacts", store.dataset) for p in folder.rglob("*")
+                         if p.is_file()))
+    return runs, counts, files
+
+
+TINY_RUN = {"workers": 2, "progress": False}  # how tiny_store runs the grid (as the tests it replaced did)
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory, _one_torch_thread) -> TinyStore:
+    """The tiny grid, run once per test session (2 worker processes, its own cache and data folders).
+
+    READ ONLY: a test that adds runs, reruns, kills, marks or edits anything must take
+    ``tiny_store_copy`` (or ``copy_tiny_store``) instead; the session ends with an error if
+    the shared store or its dataset changed.
+    """
+    from sv_bench.grids import get
+    from sv_bench.run import run_grid
+    from sv.tracking import Tracker
+
+    root = tmp_path_factory.mktemp("tiny-store")
+    grid = get("tiny")
+    uri = f"sqlite:///{root}/mlflow.db"
+    # _isolated is per test: for the length of this run the env points at the store's own folders.
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SV_BENCH_CACHE_DIR", str(root / "cache"))
+        mp.setenv("SV_BENCH_DATA_DIR", str(root / "data"))
+        mp.setenv("SV_BENCH_TRACKING_URI", uri)
+        mp.setenv("MPLBACKEND", "Agg")
+        t0 = time.perf_counter()
+        res = run_grid(grid, **TINY_RUN, tracking_uri=uri, data_dir=root / "data")
+        seconds = time.perf_counter() - t0
+        data_run = Tracker(uri).find_run(grid.data_task(grid.data_id()).key)
+    assert res.count("finished") == len(res.outcomes), {k: (o.status, o.reason) for k, o in res.outcomes.items()}
+    store = TinyStore(root, uri, root / "data", Path(data_run.tags["dataset_path"]), grid, res, seconds)
+    before = _store_fingerprint(store)
+    yield store
+    assert _store_fingerprint(store) == before, "a test wrote into the shared tiny_store: give it tiny_store_copy"
+
+
+def copy_tiny_store(store: TinyStore, dest: Path) -> TinyStore:
+    """A private copy of ``store`` in the new folder ``dest``: the database, its artifacts and the dataset.
+
+    MLflow keeps absolute locations in the database (the experiment's artifact_location,
+    every run's artifact_uri) and the data run's ``dataset_path`` tag names the dataset
+    folder: all are rewritten to the copy, so nothing written through it reaches ``store``.
+    """
+    dest = Path(dest)
+    dest.mkdir(parents=True)
+    shutil.copytree(store.root / "mlartifacts", dest / "mlartifacts")
+    shutil.copytree(store.data_dir, dest / "data")
+    olds = {str(store.root), str(store.root.resolve())}
+    olds = sorted({*(Path(p).as_uri() for p in olds), *olds}, key=len, reverse=True)
+    new = dest.resolve()
+    src = sqlite3.connect(f"file:{store.db}?mode=ro", uri=True)
+    dst = sqlite3.connect(dest / "mlflow.db")
+    try:
+        src.backup(dst)
+        columns = [(t, c[1]) for (t,) in dst.execute("select name from sqlite_master where type = 'table'")
+                   for c in dst.execute(f'pragma table_info("{t}")')]
+        with dst:
+            for old in olds:
+                to = new.as_uri() if old.startswith("file:") else str(new)
+                for t, c in columns:
+                    dst.execute(f'update "{t}" set "{c}" = replace("{c}", ?, ?) '
+                                f'where typeof("{c}") = \'text\' and instr("{c}", ?) > 0', (old + "/", to + "/", old + "/"))
+        left = [(t, c) for t, c in columns for old in olds
+                if dst.execute(f'select count(*) from "{t}" where typeof("{c}") = \'text\' and instr("{c}", ?) > 0',
+                               (old,)).fetchone()[0]]
+        assert not left, f"copy_tiny_store: {left} still name {store.root}"
+    finally:
+        src.close()
+        dst.close()
+    return dataclasses.replace(store, root=dest, uri=f"sqlite:///{dest}/mlflow.db", data_dir=dest / "data",
+                               dataset=new / "data" / store.dataset.resolve().relative_to(store.data_dir.resolve()))
+
+
+@pytest.fixture
+def tiny_store_copy(tiny_store, tmp_path) -> TinyStore:
+    """This test's own copy of the session's tiny store: free to add runs, rerun, kill or mark."""
+    return copy_tiny_store(tiny_store, tmp_path / "tiny-store")
 
 
 def write_urdf(path: Path, links: list[dict]) -> Path:

@@ -15,7 +15,7 @@ from sv_bench.tasks import Task
 from sv.tracking import Tracker
 from sv.tuning import best_params, tune
 from sv_bench.reports.tuned import compare_grid
-from tests.conftest import fake_study
+from tests.conftest import copy_tiny_store, fake_study
 
 ROOT = Path(__file__).resolve().parents[2]
 COMMITTED = ROOT / "reports" / "tuned_vs_untuned" / "grid"
@@ -23,12 +23,15 @@ STUDY = "baseline-kuka-n10"  # the default name for the tiny grid's kuka baselin
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """The tiny grid run untuned, and a 3-trial study of its kuka baseline at n=10 (the grid's epochs, dataset)."""
+def store(tmp_path_factory, tiny_store):
+    """The tiny grid run untuned, and a 3-trial study of its kuka baseline at n=10 (the grid's epochs, dataset).
+
+    The untuned run is a copy of the session's tiny store (tests/conftest.py): the tuned run adds runs to it.
+    """
     tmp = tmp_path_factory.mktemp("tuned")
     grid = get("tiny")
-    uri = f"sqlite:///{tmp}/mlflow.db"
-    res = run_grid(grid, workers=2, tracking_uri=uri, data_dir=tmp / "data", progress=False)
+    untuned = copy_tiny_store(tiny_store, tmp / "store")
+    uri, res = untuned.uri, untuned.result
     assert res.count("finished") == len(res.outcomes)
     tracker = Tracker(uri)
     data_run = tracker.find_run(grid.data_task(grid.data_id()).key)

@@ -23,11 +23,16 @@ from sv.tracking import Tracker
 TABLES = ("table2.csv", "table3.csv", "table4.csv")
 
 
+def _report(uri: str, out: Path) -> list[str]:
+    return [sys.executable, "-m", "sv_bench.cli", "report", "--grid", "tiny", "--tracking-uri", uri, "--out", str(out)]
+
+
 def _job(tmp: Path, name: str) -> list[list[str]]:
-    common = ["--grid", "tiny", "--tracking-uri", f"sqlite:///{tmp}/{name}.db"]
+    uri = f"sqlite:///{tmp}/{name}.db"
     return [
-        [sys.executable, "-m", "sv_bench.cli", "run", *common, "--workers", "2", "--quiet", "--data-dir", str(tmp / f"{name}-data")],
-        [sys.executable, "-m", "sv_bench.cli", "report", *common, "--out", str(tmp / f"{name}-report")],
+        [sys.executable, "-m", "sv_bench.cli", "run", "--grid", "tiny", "--tracking-uri", uri, "--workers", "2",
+         "--quiet", "--data-dir", str(tmp / f"{name}-data")],
+        _report(uri, tmp / f"{name}-report"),
     ]
 
 
@@ -39,8 +44,9 @@ def _run_all(cmds, timeout=300):
 
 @pytest.mark.faults
 @pytest.mark.timeout(900)
-def test_random_sigkills_lose_nothing(tmp_path):
-    _run_all(_job(tmp_path, "reference"))  # uninterrupted
+def test_random_sigkills_lose_nothing(tmp_path, tiny_store):
+    # The uninterrupted reference: the session's tiny grid run (tests/conftest.py, 2 workers), read only.
+    _run_all([_report(tiny_store.uri, tmp_path / "reference-report")])
     cmds = _job(tmp_path, "killed")
     rng = random.Random(1234)
     kills, stage, where = 0, 0, Counter()
@@ -67,7 +73,7 @@ def test_random_sigkills_lose_nothing(tmp_path):
     tr = Tracker(f"sqlite:///{tmp_path}/killed.db")
     runs = [r for r in tr.find_runs({}, status=None) if "task_key" in r.tags]
     finished = Counter(r.tags["task_key"] for r in runs if r.status == "FINISHED")
-    ref = Tracker(f"sqlite:///{tmp_path}/reference.db")
+    ref = Tracker(tiny_store.uri)
     ref_keys = {r.tags["task_key"] for r in ref.find_runs({}, status="FINISHED") if "task_key" in r.tags}
     assert set(finished) == ref_keys and all(n == 1 for n in finished.values()), finished
     assert not [r for r in runs if r.status == "RUNNING"]

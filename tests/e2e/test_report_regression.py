@@ -5,7 +5,8 @@
     curve fits) to 1e-4, since a report written on another machine's numpy/scipy differs there
     in the 6th decimal (reports/full, written on the GPU machine).
 (b) The ``tiny`` grid runs end to end on the CPU with fixed seeds (data generation,
-    training, MLflow, report) and its values must match tests/data/expected_tiny.json
+    training, MLflow, report; the run is the session's shared ``tiny_store`` of
+    tests/conftest.py) and its values must match tests/data/expected_tiny.json
     within the tolerances stored there. On the machine that wrote the file they match
     exactly; the tolerances absorb floating-point differences of other CPUs/BLAS builds.
     The test also retrains one transfer in this process and checks that its curve is
@@ -27,7 +28,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from sv_bench.run import run_grid
 from sv_bench.grids import get
 from sv_bench.reports.grid import build_report
 from sv_bench.tables import RAW_FILE, SPEC_FILE, TABLE_FILES, read_raw, recompute
@@ -132,15 +132,16 @@ def _tolerance(section: str, key: str) -> float:
 
 
 @pytest.mark.timeout(180)
-def test_tiny_grid_end_to_end_matches_expected_values(tmp_path):
+def test_tiny_grid_end_to_end_matches_expected_values(tiny_store, tmp_path):
+    # The run is the session's one tiny grid (tests/conftest.py tiny_store: 2 workers); read only here.
     grid = get("tiny")
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    assert tiny_store.grid == grid
+    uri, res = tiny_store.uri, tiny_store.result
     t0 = time.perf_counter()
-    res = run_grid(grid, workers=2, tracking_uri=uri, data_dir=tmp_path / "data", progress=False)
     n_tasks = len(grid.stage1(1, "x")) + len(grid.stage2({2: (1, 1)}, 1, "x"))
     assert res.count("finished") == n_tasks and res.selection == {2: (1, 1)}
     folder = build_report(grid, tracking_uri=uri, out=tmp_path / "report")
-    seconds = time.perf_counter() - t0
+    seconds = tiny_store.seconds + time.perf_counter() - t0
     for name, text in recompute(folder).items():
         assert (folder / name).read_text() == text
     readme = (folder / "README.md").read_text()

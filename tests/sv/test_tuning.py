@@ -113,7 +113,7 @@ def test_tuners_creating_one_new_storage_at_once_all_succeed(tmp_path):
 
     for round_ in range(2):  # without the fix, 6 at once failed in 4 of 5 rounds on a 2-core box
         db = tmp_path / f"tune{round_}.db"
-        code = ("import sys, time; from sv.tune import storage_for, _optuna\n"
+        code = ("import sys, time; from sv.tuning import storage_for, _optuna\n"
                 "t = float(sys.argv[1]); time.sleep(max(0, t - time.time()))\n"
                 f"_optuna().create_study(study_name='s', storage=storage_for({str(db)!r}), load_if_exists=True)\n")
         start = __import__("time").time() + 4  # import optuna first, then start together
