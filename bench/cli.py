@@ -345,6 +345,9 @@ def _add_run(sub) -> None:
                    help="Ray cluster address (auto, host:6379, ray://host:10001); default: start a local Ray instance")
     p.add_argument("--max-batch", type=positive_int, default=None,
                    help="--executor batched: at most this many tasks trained together (default 16; more on a big GPU)")
+    p.add_argument("--kinds", type=text, default=None, metavar="KIND[,KIND]",
+                   help="run only tasks of these kinds (data, baseline, mt, transfer, reference) and the dataset, "
+                        "e.g. --kinds reference on a CPU for a grid trained on a GPU; stage 2 needs transfer")
     p.add_argument("--time-limit", type=positive_float, default=None, metavar="SECONDS",
                    help="start no task after this many seconds (local, batched); the rest is left for the next "
                         "invocation, which resumes (exit status 3)")
@@ -368,7 +371,8 @@ def _cmd_run(args) -> int:
                        tracking_uri=args.tracking_uri, experiment=args.experiment, robots_dir=args.robots_dir,
                        data_dir=args.data_dir, threads=args.threads, max_attempts=args.max_attempts,
                        reclaim=args.reclaim, progress=not args.quiet, executor=executor, data=args.data,
-                       tuned=args.tuned, tune_storage=args.tune_storage)
+                       tuned=args.tuned, tune_storage=args.tune_storage,
+                       kinds=None if args.kinds is None else [k.strip() for k in args.kinds.split(",") if k.strip()])
     finally:
         if executor is not None:
             executor.close()
@@ -397,6 +401,9 @@ def _add_report(sub) -> None:
     p.add_argument("--out", type=text, default=None,
                    help="report folder (default reports/<grid>; with --tuned reports/<grid>-tuned)")
     _tuned_args(p, "report")
+    p.add_argument("--raw-from", type=text, default=None, metavar="FILE",
+                   help="a raw_runs.csv of another store: tasks with no run here take their row from it (by task key), "
+                        "e.g. references run on this CPU beside a grid trained on a GPU machine")
     p.add_argument("--rebuild", type=text, default=None, metavar="FOLDER",
                    help="rewrite the tables, figures and README of an existing report folder from its raw_runs.csv "
                         "and spec.json alone (no store: e.g. after a new table was added); takes no other option")
@@ -410,7 +417,8 @@ def _cmd_report(args) -> int:
 
     if args.rebuild:
         given = [o for o, v in (("--grid", args.grid), ("--out", args.out), ("--data", args.data),
-                                ("--tracking-uri", args.tracking_uri), ("--tuned", args.tuned)) if v]
+                                ("--tracking-uri", args.tracking_uri), ("--tuned", args.tuned),
+                                ("--raw-from", args.raw_from)) if v]
         if given:
             raise ConfigError(f"--rebuild takes no {', '.join(given)}: it reads only the folder's raw_runs.csv")
         print(rebuild_report(args.rebuild) / "README.md")
@@ -419,7 +427,7 @@ def _cmd_report(args) -> int:
         raise ConfigError("report needs --grid NAME (or --rebuild FOLDER)")
     folder = build_report(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
                           experiment=args.experiment, robots_dir=args.robots_dir, out=args.out, data=args.data,
-                          tuned=args.tuned, tune_storage=args.tune_storage)
+                          tuned=args.tuned, tune_storage=args.tune_storage, raw_from=args.raw_from)
     print(folder / "README.md")
     return 0
 

@@ -42,7 +42,7 @@ def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
                "n_src": task.n_src or "", "target": task.target or "", "sl": task.sl or "", "hl": task.hl or "",
                "datasize": task.datasize or "", "seed": task.seed if task.kind != "data" else "",
                "epochs": task.epochs or "", "stage": task.stage, "selection": task.selection or "",
-               "status": status, "attempts": len(st.failed)}
+               "status": status, "attempts": len(st.failed), "estimator": task.estimator or ""}
         if run is not None:
             row.update(run_id=run.run_id, failure_reason=run.tags.get("failure_reason", ""),
                        source_run_id=run.tags.get("source_run_id", ""), parent_run_id=run.parent_run_id or "",

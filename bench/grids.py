@@ -33,9 +33,10 @@ from itertools import combinations
 from sv.datasets.generate import DataConfig
 from sv.errors import ConfigError
 from sv.gains import THRESHOLDS
+from sv.references import REFERENCES
 from sv.robots.catalogue import PAPER_ROBOTS
 
-from .tasks import Task, baseline_task, data_task, mt_task, transfer_task
+from .tasks import Task, baseline_task, data_task, mt_task, reference_task, transfer_task
 
 SELECTION = "best-triplets"
 
@@ -59,6 +60,8 @@ class Grid:
     steps_per_epoch: int | None = None  # None: the paper's rule (batch = datasize // 100, ~100 steps)
     robots_dir: str | None = None  # "builtin" pins the built-in arms; None: --robots-dir / $SV_BENCH_ROBOTS_DIR / toml
     notes: tuple[str, ...] = field(default=())
+    # Reference estimators (sv.references) fitted for every robot, data size and seed: what the nets must beat.
+    references: tuple[str, ...] = ()
 
     def __post_init__(self):
         n_rob = len(self.data.robots)
@@ -127,7 +130,12 @@ class Grid:
             for size in (self.full_size, *sorted(self.small_sizes, reverse=True)):
                 baselines.extend(self._baseline(r, size, seed, data, (tuned or {}).get((r, size)))
                                  for r in sorted(self.robots))
-        return [data, *mts, *baselines, *transfers]
+        return [data, *mts, *baselines, *transfers, *self.reference_tasks(seeds, data)]
+
+    def reference_tasks(self, seeds: int, data: Task) -> list[Task]:
+        """Every reference estimator for every robot, data size and seed (cheap CPU fits: run last)."""
+        return [reference_task(est, r, size, seed=seed, data=data) for seed in range(seeds) for est in self.references
+                for size in (self.full_size, *sorted(self.small_sizes)) for r in sorted(self.robots)]
 
     def _baseline(self, robot: str, size: int, seed: int, data: Task, hp=None) -> Task:
         if hp is None:
@@ -182,6 +190,7 @@ register(Grid(
     description="the paper: 4 arms, 100k/10k pairs at h=0.02, SL 1-3, 2 and 3 sources, reduced sizes 100 and 1000",
     data=DataConfig(robots=PAPER_ROBOTS, n_train=100_000, n_eval=10_000),
     epochs=100,
+    references=tuple(REFERENCES),
 ))
 
 # Smoke: the whole pipeline on a 2-core CPU in a few minutes. Everything is scaled
@@ -201,6 +210,7 @@ register(Grid(
     sls=(1, 2),
     small_sizes=(20, 100),
     thresholds=tuple(float(t) for t in range(50, 71)),
+    references=tuple(REFERENCES),
     notes=("speedup thresholds are 50..70 % (the paper: 80..100 %), the band the smoke grid's short curves reach",
            "batches are n // 25 (25 steps per epoch; the paper: n // 100), to fit a 2-core CPU",
            "a smoke test of the pipeline at 1/250 of the paper's data: the numbers are not a reproduction"),

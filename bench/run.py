@@ -52,7 +52,7 @@ from .outcomes import GRID_STATUSES, Context, Outcome, Status
 from .runners import execute
 from .session import GridSession
 from .state import mark_failed, owner_alive, owner_tags, scan, stale_invocations
-from .tasks import Task
+from .tasks import KINDS, Task
 from .tuned import tuned_tag
 
 DEFAULT_MAX_ATTEMPTS = 2
@@ -203,7 +203,8 @@ def _claim(tracker, parent, grid_name: str, wait_s: float | None = None, poll_s:
 def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = "auto", tracking_uri=None,
              experiment: str | None = None, robots_dir=None, data_dir=None, threads: int = 1,
              max_attempts: int = DEFAULT_MAX_ATTEMPTS, reclaim: bool = False, progress: bool = True,
-             executor: Executor | None = None, data=None, tuned=(), tune_storage: str | None = None) -> GridRun:
+             executor: Executor | None = None, data=None, tuned=(), tune_storage: str | None = None,
+             kinds: Sequence[str] | None = None) -> GridRun:
     """Run both stages of ``grid`` (``grids.Grid``); see the module docstring.
 
     ``tuned``/``tune_storage``: Optuna baseline studies (names, or ``auto``) and their storage
@@ -213,8 +214,14 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
 
     ``data``: a finished dataset folder to train on (``--data``, e.g. data/paper) instead of
     generating; it must have been made with the grid's data config (``sv.datasets.generate.pinned``).
+
+    ``kinds``: run only the tasks of these kinds (and the dataset), e.g. ``("reference",)`` on a CPU for a
+    grid whose nets were trained elsewhere; every task run must have its dependencies among them. Stage 2
+    (the selected transfers) runs only when ``transfer`` is among them.
     """
     check_seeds(seeds)
+    if kinds is not None:
+        only_kinds(grid.stage1(seeds, "check"), kinds)  # a bad --kinds fails before any store is opened
     if max_attempts < 1:
         raise ConfigError(f"--max-attempts must be >= 1, got {max_attempts}")
     check_workers(workers, threads)
@@ -230,7 +237,7 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
                                robots_dir=robots_dir, data_dir=data_dir, data=data, tuned=tuned,
                                tune_storage=tune_storage)
     tracker, robots_dir = session.tracker, session.robots_dir
-    stage1 = session.stage1()
+    stage1 = only_kinds(session.stage1(), kinds)
     result = GridRun(parent_run_id="")
     live = [r for r in tracker.find_runs({"sv_role": "invocation", "sv_grid": grid.name}, status="RUNNING")
             if not reclaim and owner_alive(r.tags) is not False]
@@ -268,6 +275,9 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
             # --time-limit: the selection needs every stage-1 run; stage 2 waits for the next invocation.
             result.outcomes = {t.key: outcomes[t.key] for t in stage1}
             return _end_grid(parent, result, t0, stopped=True)
+        if kinds is not None and "transfer" not in kinds:
+            result.outcomes = {t.key: outcomes[t.key] for t in stage1}
+            return _end_grid(parent, result, t0)
         # Selection: from the stage-1 runs as recorded in MLflow (not from memory).
         result.selection, stage2 = selection.stage2(session, collect_runs(tracker, selection.inputs(stage1)))
         parent.set_tags({"sv_selection": selection.tag(result.selection)})
@@ -283,6 +293,23 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
         if own:
             executor.close()
     return _end_grid(parent, result, t0)
+
+
+def only_kinds(tasks: Sequence[Task], kinds: Sequence[str] | None) -> list[Task]:
+    """The tasks of ``kinds`` (and the dataset); refused in one line when one needs a task left out."""
+    if kinds is None:
+        return list(tasks)
+    unknown = sorted(set(kinds) - set(KINDS))
+    if unknown:
+        raise ConfigError(f"--kinds: unknown task kind(s) {', '.join(unknown)}; known: {', '.join(KINDS)}")
+    keep = [t for t in tasks if t.kind in kinds or t.kind == "data"]
+    kept = {t.key for t in keep}
+    by_key = {t.key: t for t in tasks}
+    for t in keep:
+        lacking = sorted({by_key[k].kind for k in t.needs if k not in kept and k in by_key})
+        if lacking:
+            raise ConfigError(f"--kinds {','.join(kinds)}: {t.kind} tasks need {', '.join(lacking)} tasks; add them")
+    return keep
 
 
 def _end_grid(parent, result: GridRun, t0: float, stopped: bool = False) -> GridRun:

@@ -9,14 +9,17 @@ import time
 from collections.abc import Callable, Mapping
 
 import torch
+from threadpoolctl import threadpool_limits
 
 from sv.datasets import Dataset, load
 from sv.datasets.generate import generate, pinned
 from sv.datasets.store import read_meta
 from sv.errors import failure_reason
+from sv.references import accuracy as reference_accuracy
+from sv.references import fit as fit_reference
 from sv.runs import run_task
 from sv.tracking import Tracker
-from sv.train import TrainResult
+from sv.train import TrainResult, eval_acc_key
 
 from .outcomes import Context, Outcome, Status
 from .tasks import Task
@@ -81,8 +84,27 @@ def _run_training(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outc
     return training_outcome(task, result)
 
 
+def _run_reference(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outcome:
+    """Fit one reference estimator (sv.references) on the first n training pairs; score it on the eval split."""
+    tracker = tracker_for(ctx)
+    ds = dataset_at(deps[task.needs[0]].info["dataset"])
+    params = {"kind": "reference", "estimator": task.estimator, "target": task.target, "datasize": task.datasize,
+              "seed": task.seed, "dataset_hash": ds.content_hash}
+    with tracker.start_run(params, tags={"task_key": task.key, **run_tags(task, ctx)}, parent_run_id=ctx.parent_run_id,
+                           run_name=task.label()) as run:
+        t0 = time.perf_counter()
+        with threadpool_limits(ctx.threads or None):  # as torch: results and speed must not depend on the cores
+            predict = fit_reference(task.estimator, ds.inputs("train", task.datasize),
+                                    ds.labels("train", task.target, task.datasize), task.seed)
+            acc = reference_accuracy(predict(ds.inputs("eval")), ds.labels("eval", task.target))
+        run.log_metrics(0, {eval_acc_key(task.target): acc, "fit_seconds": time.perf_counter() - t0})
+        run_id = run.run_id
+    return Outcome(task.key, Status.FINISHED, run_id)
+
+
 RUNNERS: dict[str, Callable[[Task, Context, Mapping[str, Outcome]], Outcome]] = {
     "data": _run_data, "baseline": _run_training, "mt": _run_training, "transfer": _run_training,
+    "reference": _run_reference,
 }
 
 

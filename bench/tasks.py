@@ -8,6 +8,7 @@ that computes it, e.g.::
     baseline/tgt=kuka/n=1000/ep=100/seed=0/data=3fa2c1d0e9
     mt/src=kuka+wam/sl=2/n=100000/ep=100/seed=0/data=3fa2c1d0e9
     transfer/src=kuka+wam/sl=1/hl=1/tgt=baxter/n=100000/ep=100/seed=0/data=3fa2c1d0e9
+    reference/est=ridge/tgt=kuka/n=100/seed=0/data=3fa2c1d0e9
 
 ``data=`` is the first 10 hex digits of the dataset's generation key (robot files
 and their sha256, sampling ranges, h, sizes, seed: ``sv.datasets.generate.plan``),
@@ -16,6 +17,8 @@ task. Source robots are sorted, so ``kuka+wam`` and ``wam+kuka`` are one task.
 A baseline with tuned hyperparameters (``sv-bench run --tuned``) has them in its key,
 ``baseline/tgt=kuka/n=100/ep=12/bs=8/lr=0.0312/ai=0.0047/seed=0/data=3fa2c1d0e9``
 (``repr`` of the floats), and the tag ``sv_tuned_study``; untuned keys have neither.
+A task trained at another precision than float32 (``sv.train.PRECISIONS``) has it in its key,
+``.../ep=100/prec=tf32/seed=0/...``; float32 (the default) keys have none, so they are unchanged.
 
 Dependencies are explicit keys in ``needs``: every training task needs its dataset
 task; a transfer also needs its MT-Net task (same sources, SL, seed, epochs and
@@ -32,9 +35,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from sv.errors import ConfigError
-from sv.train import TrainConfig
+from sv.references import REFERENCES
+from sv.train import PRECISIONS, TrainConfig
 
-KINDS = ("data", "baseline", "mt", "transfer")
+KINDS = ("data", "baseline", "mt", "transfer", "reference")
 TRAIN_KINDS = ("baseline", "mt", "transfer")
 
 
@@ -67,6 +71,8 @@ class Task:
     lr: float | None = None
     adagrad_init: float | None = None
     tuned_study: str | None = field(default=None, compare=False)  # the Optuna study they came from (a tag)
+    precision: str = "fp32"  # sv.train.TrainConfig.precision; other than fp32 it is part of the key (/prec=..)
+    estimator: str | None = None  # a reference task's estimator (sv.references.REFERENCES)
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -80,6 +86,11 @@ class Task:
             raise ConfigError("a data task needs its DataConfig (data=...)")
         if self.kind in TRAIN_KINDS and (not self.epochs or not self.datasize):
             raise ConfigError(f"a {self.kind} task needs epochs and datasize")
+        if self.kind == "reference" and not (self.estimator in REFERENCES and self.target and self.datasize):
+            raise ConfigError(f"a reference task needs an estimator ({', '.join(REFERENCES)}), a target and a "
+                              f"datasize; got {self.estimator!r}, {self.target!r}, {self.datasize!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     # ------------------------------------------------------------ identity
     @property
@@ -88,8 +99,12 @@ class Task:
             d = self.data
             return (f"data/robots={_join(sorted(d.robots))}/train={d.n_train}/eval={d.n_eval}"
                     f"/h={d.h:g}/seed={d.seed}/id={self.data_id}")
+        if self.kind == "reference":
+            return (f"reference/est={self.estimator}/tgt={self.target}/n={self.datasize}/seed={self.seed}"
+                    f"/data={self.data_id}")
         bs = f"/bs={self.batch_size}" if self.batch_size else ""
         bs += "".join(f"/{k}={float(v)!r}" for k, v in (("lr", self.lr), ("ai", self.adagrad_init)) if v is not None)
+        bs += f"/prec={self.precision}" if self.precision != "fp32" else ""
         tail = f"n={self.datasize}/ep={self.epochs}{bs}/seed={self.seed}/data={self.data_id}"
         if self.kind == "baseline":
             return f"baseline/tgt={self.target}/{tail}"
@@ -110,6 +125,8 @@ class Task:
         """Short run name, e.g. transfer-baxter-hl1-from-kuka+wam-sl1-n100-s0."""
         if self.kind == "data":
             return f"data-{self.data_id}"
+        if self.kind == "reference":
+            return f"reference-{self.estimator}-{self.target}-n{self.datasize}-s{self.seed}"
         parts = {"baseline": [self.target], "mt": [_join(self.sources), f"sl{self.sl}"],
                  "transfer": [self.target, f"hl{self.hl}", "from", _join(self.sources), f"sl{self.sl}"]}
         return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}",
@@ -120,6 +137,8 @@ class Task:
         if self.kind == "data":
             d = self.data
             return 0.05 * len(d.robots) * (d.n_train + d.n_eval) * (0.05 / d.h) ** 2
+        if self.kind == "reference":
+            return 0.5 + self.datasize / 20_000  # seconds-scale fits; k-NN and trees grow with n
         bs = self.batch_size or max(1, self.datasize // 100)
         steps = -(-self.datasize // bs) * self.epochs
         heads = 1.0 + 0.6 * len(self.sources) if self.kind == "mt" else 1.0
@@ -130,14 +149,15 @@ class Task:
         if self.kind == "baseline":
             hp = {k: v for k, v in (("lr", self.lr), ("adagrad_init", self.adagrad_init)) if v is not None}
             return TrainConfig("baseline", target=self.target, datasize=self.datasize, epochs=self.epochs,
-                               batch_size=self.batch_size, seed=self.seed, device=device, **hp)
+                               batch_size=self.batch_size, seed=self.seed, device=device, precision=self.precision,
+                               **hp)
         if self.kind == "mt":
             return TrainConfig("mt", robots=self.sources, sl=self.sl, datasize=self.datasize, epochs=self.epochs,
-                               batch_size=self.batch_size, seed=self.seed, device=device)
+                               batch_size=self.batch_size, seed=self.seed, device=device, precision=self.precision)
         if self.kind == "transfer":
             return TrainConfig("transfer", robots=self.sources, sl=self.sl, hl=self.hl, target=self.target,
                                datasize=self.datasize, epochs=self.epochs, batch_size=self.batch_size,
-                               seed=self.seed, device=device)
+                               seed=self.seed, device=device, precision=self.precision)
         raise ConfigError(f"a {self.kind} task is not a training task")
 
     def tags(self) -> dict[str, str]:
@@ -154,22 +174,28 @@ def data_task(cfg, data_id: str) -> Task:
     return Task("data", sources=tuple(cfg.robots), datasize=cfg.n_train, data_id=data_id, data=cfg)
 
 
+def reference_task(estimator: str, target: str, datasize: int, *, seed: int, data: Task) -> Task:
+    return Task("reference", target=target, datasize=datasize, seed=seed, data_id=data.data_id, needs=(data.key,),
+                estimator=estimator)
+
+
 def baseline_task(target: str, datasize: int, *, epochs: int, seed: int, data: Task, batch_size: int | None = None,
                   stage: int = 1, selection: str | None = None, lr: float | None = None,
-                  adagrad_init: float | None = None, tuned_study: str | None = None) -> Task:
+                  adagrad_init: float | None = None, tuned_study: str | None = None, precision: str = "fp32") -> Task:
     return Task("baseline", target=target, datasize=datasize, epochs=epochs, batch_size=batch_size, seed=seed,
                 data_id=data.data_id, needs=(data.key,), stage=stage, selection=selection, lr=lr,
-                adagrad_init=adagrad_init, tuned_study=tuned_study)
+                adagrad_init=adagrad_init, tuned_study=tuned_study, precision=precision)
 
 
 def mt_task(sources: Sequence[str], sl: int, datasize: int, *, epochs: int, seed: int, data: Task,
-            batch_size: int | None = None) -> Task:
+            batch_size: int | None = None, precision: str = "fp32") -> Task:
     return Task("mt", sources=tuple(sources), sl=sl, datasize=datasize, epochs=epochs, batch_size=batch_size,
-                seed=seed, data_id=data.data_id, needs=(data.key,))
+                seed=seed, data_id=data.data_id, needs=(data.key,), precision=precision)
 
 
 def transfer_task(mt: Task, hl: int, target: str, datasize: int, *, data: Task, batch_size: int | None = None,
-                  stage: int = 1, selection: str | None = None) -> Task:
+                  stage: int = 1, selection: str | None = None, precision: str | None = None) -> Task:
+    """A transfer of ``mt``'s layer ``hl``; trained at ``precision`` (None: the MT-Net's)."""
     if mt.kind != "mt":
         raise ConfigError(f"a transfer's source must be an MT-Net task, got {mt.key}")
     if not 1 <= hl <= mt.sl:
@@ -178,7 +204,7 @@ def transfer_task(mt: Task, hl: int, target: str, datasize: int, *, data: Task, 
         raise ConfigError(f"target {target} is a source robot of {mt.key}; transfer targets must be unseen")
     return Task("transfer", sources=mt.sources, sl=mt.sl, hl=hl, target=target, datasize=datasize,
                 epochs=mt.epochs, batch_size=batch_size, seed=mt.seed, data_id=data.data_id, needs=(data.key, mt.key), stage=stage,
-                selection=selection)
+                selection=selection, precision=mt.precision if precision is None else precision)
 
 
 def check_graph(tasks: Sequence[Task], external: Sequence[str] = ()) -> None:

@@ -22,6 +22,9 @@ Definitions used everywhere in sv-bench:
   steps (paper: batch 1, 10, 1000 for 100, 1000, 100k samples).
 * **Divergence**: a non-finite loss or weight stops the run with status
   ``failed`` and a reason; failed runs carry no curve fit and must not be averaged.
+* **Precision** (``TrainConfig.precision``): ``fp32`` (the default) is IEEE float32 throughout;
+  ``tf32`` lets CUDA matmuls use TF32 tensor cores (inputs rounded to a 10-bit mantissa, float32
+  accumulation; ``precision_mode``). On the CPU both are float32.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from .gradnorm import GradNorm
 from .models import N_HIDDEN, MTNet, SVNet, transfer_init
 
 KINDS = ("baseline", "mt", "transfer")
+PRECISIONS = ("fp32", "tf32")
 STEPS_PER_EPOCH = 100
 NORMALISER_ROBOT = "kuka"
 
@@ -87,6 +91,7 @@ class TrainConfig:
     # +-lr on every weight (0.1 here: it erases a transferred layer). Keras/TensorFlow,
     # the likely framework of the paper, start at 0.1; so do we.
     adagrad_init: float = 0.1
+    precision: str = "fp32"  # one of PRECISIONS: "tf32" = TF32 matmuls on CUDA (precision_mode)
 
     def __post_init__(self):
         object.__setattr__(self, "robots", tuple(self.robots))
@@ -125,6 +130,8 @@ class TrainConfig:
             object.__setattr__(self, name, int(value))  # numpy ints from a grid become plain ints
             if name in ("epochs", "datasize", "batch_size") and value < 1:
                 raise ConfigError(f"{name} must be an integer >= 1, got {name}={value!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got precision={self.precision!r}")
         if not self.adagrad_init >= 0:
             raise ConfigError(f"adagrad_init must be >= 0, got adagrad_init={self.adagrad_init!r}")
         for name in ("lr", "gradnorm_lr"):
@@ -167,7 +174,7 @@ class TrainConfig:
     def params(self) -> dict[str, str]:
         """MLflow params (strings; 'none' for unset). Call on a resolved config."""
         keys = ("kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "adagrad_init", "batch_size", "epochs",
-                "device")
+                "device", "precision")
         out = {k: getattr(self, k) for k in keys}
         out["robots"] = ",".join(self.robots)
         if self.kind == "mt":
@@ -276,6 +283,21 @@ def _deterministic(seed: int):
         torch.use_deterministic_algorithms(was)
 
 
+@contextlib.contextmanager
+def precision_mode(precision: str):
+    """Matmul precision for a block: "tf32" switches TF32 on for CUDA matmuls (and cuDNN), "fp32" off;
+    the global flags are restored after. CPU kernels ignore both flags."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    on = precision == "tf32"
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = on
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
+
+
 def divergence(train_loss: float, eval_loss: list[float], weights_finite: bool) -> str | None:
     """Why a run diverged after an epoch (the text after "diverged at epoch N: "), or None.
 
@@ -302,7 +324,7 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
     curves: dict[str, list[float]] = {}
     epochs: list[int] = []
     status, reason = "finished", None
-    with _deterministic(cfg.seed):
+    with _deterministic(cfg.seed), precision_mode(cfg.precision):
         model = build_model(cfg, source).to(cfg.device)
         opt = torch.optim.Adagrad(model.parameters(), lr=cfg.lr, initial_accumulator_value=cfg.adagrad_init)
         gn = GradNorm(len(robots), model.last_shared().weight, lr=cfg.gradnorm_lr) if cfg.kind == "mt" else None

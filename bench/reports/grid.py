@@ -18,6 +18,7 @@ from disk), so ``sv_bench.tables.recompute(folder)`` reproduces every table CSV 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -319,26 +320,41 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
 
 # ---------------------------------------------------------------- entry point
 def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | None = None, robots_dir=None,
-                 out=None, data=None, tuned=(), tune_storage: str | None = None) -> Path:
+                 out=None, data=None, tuned=(), tune_storage: str | None = None, raw_from=None) -> Path:
     """Read the grid's runs from MLflow and write the report folder; returns it.
 
     ``data``: the dataset folder the grid was run with ``--data`` (its key names the tasks).
     ``tuned``/``tune_storage``: the grid was run with ``--tuned`` (its tuned baselines are other
     tasks); the report (default folder reports/<grid>-tuned) lists them in README.md,
-    ``tuned_baselines.csv`` and spec.json (``tuned``)."""
+    ``tuned_baselines.csv`` and spec.json (``tuned``).
+    ``raw_from``: a raw_runs.csv of another store (e.g. a grid trained on a GPU machine whose store stayed
+    there): tasks with no run in this store take their row from it, matched by task key; README says how many."""
     folder = report_folder(grid, out, tuned)
     check_output_folder(folder, "--out" if out else "report folder")  # before the store is even opened
+    if raw_from is not None and not Path(raw_from).is_file():
+        raise ConfigError(f"--raw-from {raw_from}: no such file (a raw_runs.csv that `sv-bench report` wrote)")
     session = GridSession.open(grid, seeds=seeds, tracking_uri=tracking_uri, experiment=experiment,
                                robots_dir=robots_dir, data=data, tuned=tuned, tune_storage=tune_storage, create=False)
     tracker, tuning, spec = session.tracker, session.tuning, session.spec()
-    raw1 = collect_runs(tracker, session.stage1())
+    other = None if raw_from is None else read_raw(raw_from)
+    raw1, n_taken = _fill_from(collect_runs(tracker, session.stage1()), other)
     if (raw1["status"] == "missing").all():  # a wrong URI, --data or --seeds, not a report of nothing
         raise ConfigError(f"grid {grid.name}: none of its {len(raw1)} stage-1 tasks has a run at {tracker.uri} "
                           f"(experiment {tracker.experiment!r}); run `sv-bench run --grid {grid.name}` first, "
                           f"or check --tracking-uri, --data and --tuned")
     check_seeds_ran(grid, seeds, raw1, tracker, tuned_cli(tuned, tune_storage))
     _, stage2 = select_step.stage2(session, raw1)
-    raw = pd.concat([raw1, collect_runs(tracker, stage2)], ignore_index=True)
+    raw2, n_taken2 = _fill_from(collect_runs(tracker, stage2), other)
+    raw = pd.concat([raw1, raw2], ignore_index=True)
+    n_taken += n_taken2
+    preface = None
+    if raw_from is not None:
+        if not n_taken:
+            raise ConfigError(f"--raw-from {raw_from}: none of its rows is a task of this report that lacks a run")
+        digest = hashlib.sha256(Path(raw_from).read_bytes()).hexdigest()[:16]
+        preface = (f"> {n_taken} of the {len(raw)} tasks below have no run in this store: their rows come from "
+                   f"`{raw_from}` (sha256 `{digest}`; `sv-bench report --raw-from`), matched by task key, as that "
+                   "store's runs were exported; the other rows were read from this store.")
     missing = raw[raw["status"].isin(NO_RESULT)]
     if len(missing):
         print(f"sv-bench: warning: grid {grid.name}: {len(missing)} of {len(raw)} tasks have no finished or failed "
@@ -351,12 +367,30 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     tuned_rows = tuned_frame(tuning, read_raw(folder / RAW_FILE), grid) if tuning else None
     if tuned_rows is not None:
         (folder / TUNED_FILE).write_text(to_csv_text(tuned_rows))  # full precision: the values trained with
-    write_tables(folder, grid, seeds, tracker.uri, tracker.experiment, tuned_rows, (tuned, tune_storage))
+    write_tables(folder, grid, seeds, tracker.uri, tracker.experiment, tuned_rows, (tuned, tune_storage),
+                 preface=preface)
     return folder
 
 
+def _fill_from(raw: pd.DataFrame, other: pd.DataFrame | None) -> tuple[pd.DataFrame, int]:
+    """``raw`` with its missing rows replaced by the rows of the same task key in ``other`` (a raw frame)."""
+    if other is None:
+        return raw, 0
+    other = other.set_index("task_key")
+    rows, taken = [], 0
+    for _, r in raw.iterrows():
+        if r["status"] in NO_RESULT and r["task_key"] in other.index:
+            o = other.loc[r["task_key"]]
+            if isinstance(o, pd.DataFrame):
+                raise ConfigError(f"--raw-from: task {r['task_key']} has several rows")
+            r = pd.Series({**o.to_dict(), "task_key": r["task_key"]})[list(raw.columns)]
+            taken += 1
+        rows.append(r)
+    return pd.DataFrame(rows, columns=raw.columns).reset_index(drop=True), taken
+
+
 def write_tables(folder: Path, grid, seeds: int, tracker_uri: str, experiment: str, tuned_rows=None,
-                 tuned_options=((), None), rebuilt: bool = False) -> None:
+                 tuned_options=((), None), rebuilt: bool = False, preface: str | None = None) -> None:
     """Tables, figures and README.md of a report folder from its raw_runs.csv and spec.json as written."""
     spec = json.loads((folder / SPEC_FILE).read_text())
     raw = read_raw(folder / RAW_FILE)  # tables from the file as written: recompute() sees the same bytes
@@ -371,10 +405,13 @@ def write_tables(folder: Path, grid, seeds: int, tracker_uri: str, experiment: s
     data_row = data_rows.iloc[0].to_dict() if len(data_rows) else {}
     text = _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row, tuned_rows, tuned_options)
     if rebuilt:
+        preface = ((preface + "\n\n") if preface else "") + (
+            f"> Rebuilt by `sv-bench report --rebuild {folder}` (sv-bench {__version__}) from this folder's "
+            f"`{RAW_FILE}` and `{SPEC_FILE}` alone; the runs were read from the store named below when the report "
+            "was first written.")
+    if preface:
         head, rest = text.split("\n\n", 1)
-        text = (f"{head}\n\n> Rebuilt by `sv-bench report --rebuild {folder}` (sv-bench {__version__}) from this "
-                f"folder's `{RAW_FILE}` and `{SPEC_FILE}` alone; the runs were read from the store named below when "
-                f"the report was first written.\n\n{rest}")
+        text = f"{head}\n\n{preface}\n\n{rest}"
     (folder / "README.md").write_text(text + "\n")
 
 
