@@ -403,7 +403,7 @@ def _add_report(sub) -> None:
     _tuned_args(p, "report")
     p.add_argument("--raw-from", type=text, default=None, metavar="FILE",
                    help="a raw_runs.csv of another store: tasks with no run here take their row from it (by task key), "
-                        "e.g. references run on this CPU beside a grid trained on a GPU machine")
+                        "e.g. references run on this CPU beside a grid whose nets ran on a GPU machine")
     p.add_argument("--rebuild", type=text, default=None, metavar="FOLDER",
                    help="rewrite the tables, figures and README of an existing report folder from its raw_runs.csv "
                         "and spec.json alone (no store: e.g. after a new table was added); takes no other option")

@@ -20,10 +20,23 @@ trained in lock step:
   (same data order), labels use ``label_normaliser``, accuracy/MSE are
   ``sv.train.evaluate``'s formulas, fits are ``sv.gains.fit_curve``. Only the matmul
   kernels differ (bmm instead of addmm), so curves agree to float tolerance, not bitwise.
-* **Grouping.** Tasks of one batch share the shape, the batch size and the number of
-  steps per epoch (and, for MT-Nets, ``gradnorm_lr``); their data sizes, targets /
-  robots, seeds, lr and epochs may differ (a task with fewer epochs retires early; a
-  ragged last batch is masked). ``group_configs`` sorts a list of configs into such groups.
+* **Grouping.** Tasks of one batch share the shape, the number of steps per epoch, the
+  device and the precision (and, for MT-Nets, ``gradnorm_lr``); their data sizes, batch
+  sizes, targets / robots, seeds, lr and epochs may differ. Each step gathers a (T, B, 14)
+  batch, B the group's largest batch size; task t's rows are ``step * bs_t + (0..bs_t-1)``
+  of its own permutation and a row mask drops its padding and its ragged last batch, so its
+  loss is the mean over its own rows (exactly sv.train's). A task with fewer epochs retires
+  early. ``group_configs`` sorts a list of configs into such groups (``mix_batch_sizes=False``:
+  one batch size per group, the grouping before mixed batches).
+* **CUDA graphs** (``cuda_graphs``, default on for CUDA, never on the CPU). One optimisation
+  step (``_step``: batch gather driven by a device-side step counter, forward, masked loss,
+  backward / GradNorm, Adagrad, loss sum) reads and writes only static tensors (``_Batch``,
+  the stacks, the optimiser state). After ``GRAPH_WARMUP_STEPS`` real steps run eagerly on a
+  side stream, one step is captured (``_capture``) and replayed for the rest of every epoch;
+  per epoch, outside the graph, the next permutation is copied into the static buffer, then
+  evaluation and one host sync. Retiring tasks rebuilds the stacks, so the graph is captured
+  again. The eager path runs the same ``_step`` (gradients set to None instead of zeroed in
+  place; GradNorm's Adam non-capturable): same numbers.
 * **Failures.** After every epoch each task is checked by ``sv.train.divergence``
   (non-finite train loss, eval loss or weights). A failed task gets status ``failed``
   with the same reason text, keeps its curves up to that epoch and its (diverged)
@@ -37,6 +50,9 @@ exactly like ``sv.train.run_task``.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -61,10 +77,26 @@ from .train import (
     gradnorm_key,
     label_normaliser,
     pick_device,
+    precision_mode,
 )
 
 ADAGRAD_EPS = 1e-10  # torch.optim.Adagrad's default
 EVAL_CHUNK_ELEMS = 1 << 25  # bound on T * rows * width of one eval forward chunk (128 MiB of float32)
+GRAPH_WARMUP_STEPS = 3  # eager steps on a side stream before a CUDA-graph capture (PyTorch's recipe)
+
+# train_batched's cuda_graphs default for calls that cannot pass it (sv.runs.run_tasks_batched): batched_options.
+_CUDA_GRAPHS: contextvars.ContextVar[bool | None] = contextvars.ContextVar("sv_cuda_graphs", default=None)
+
+
+@contextlib.contextmanager
+def batched_options(*, cuda_graphs: bool | None = None):
+    """Defaults for every ``train_batched`` call in the block that does not pass them (e.g. through
+    ``sv.runs.run_tasks_batched``). ``cuda_graphs`` None: on for CUDA."""
+    token = _CUDA_GRAPHS.set(cuda_graphs)
+    try:
+        yield
+    finally:
+        _CUDA_GRAPHS.reset(token)
 
 
 def steps_per_epoch(cfg: TrainConfig) -> int:
@@ -76,11 +108,13 @@ def shape_key(cfg: TrainConfig) -> tuple:
     return ("mt", len(cfg.robots), cfg.sl) if cfg.kind == "mt" else ("svnet",)
 
 
-def group_key(cfg: TrainConfig) -> tuple:
+def group_key(cfg: TrainConfig, mix_batch_sizes: bool = True) -> tuple:
     """Configs with equal keys can be trained in one batch. Resolved or not (the batch size and device
-    are taken as ``TrainConfig.resolve`` fills them), so a scheduler can group tasks before loading data."""
+    are taken as ``TrainConfig.resolve`` fills them), so a scheduler can group tasks before loading data.
+    ``mix_batch_sizes=False`` adds the batch size (one batch size per group)."""
     bs = cfg.batch_size or default_batch_size(cfg.datasize)
-    key = (*shape_key(cfg), bs, -(-cfg.datasize // bs), pick_device(cfg.device))
+    key = (*shape_key(cfg), *(() if mix_batch_sizes else (bs,)), -(-cfg.datasize // bs), pick_device(cfg.device),
+           cfg.precision)
     return (*key, cfg.gradnorm_lr) if cfg.kind == "mt" else key
 
 
@@ -92,12 +126,12 @@ def _resolve_all(cfgs, dataset, sources):
 
 
 def group_configs(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequence | None = None,
-                  max_batch: int | None = None) -> list[list[int]]:
+                  max_batch: int | None = None, mix_batch_sizes: bool = True) -> list[list[int]]:
     """Indices of ``cfgs`` grouped into trainable batches (first-seen order, at most ``max_batch`` each)."""
     resolved, _ = _resolve_all(cfgs, dataset, sources)
     groups: dict[tuple, list[list[int]]] = {}
     for i, cfg in enumerate(resolved):
-        chunks = groups.setdefault(group_key(cfg), [[]])
+        chunks = groups.setdefault(group_key(cfg, mix_batch_sizes), [[]])
         if max_batch and len(chunks[-1]) >= max_batch:
             chunks.append([])
         chunks[-1].append(i)
@@ -173,6 +207,12 @@ class _Stack:
         r = self.per_task[j]
         return (tasks[:, None] * r + torch.arange(r, device=tasks.device)).reshape(-1)
 
+    def keep(self, tasks: torch.Tensor) -> None:
+        """Keep only the stacked tasks ``tasks`` (indices, in their new order): new leaf tensors."""
+        with torch.no_grad():
+            for j, p in enumerate(self.params):
+                self.params[j] = p.detach()[self.rows(tasks, j)].clone().requires_grad_(True)
+
     def write_into(self, t: int, model: nn.Module) -> None:
         """Copy task ``t``'s weights into ``model`` (an SVNet/MTNet of the same shape)."""
         trunk, heads = _layer_lists(model)
@@ -208,21 +248,31 @@ def _per_task(values: Sequence[float], stack: _Stack, j: int, device) -> torch.T
     return v.repeat_interleave(stack.per_task[j])[:, None, None]
 
 
+def _use_graphs(cuda_graphs: bool | None, device: str) -> bool:
+    """CUDA graphs: asked for (None: the batched_options default, else on) and on a CUDA device."""
+    if cuda_graphs is None:
+        cuda_graphs = _CUDA_GRAPHS.get()
+    return torch.device(device).type == "cuda" and cuda_graphs is not False
+
+
 def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequence[MTNet | None] | None = None,
-                  on_epoch: Callable[[int, int, dict[str, float]], None] | None = None) -> list[TrainResult]:
+                  on_epoch: Callable[[int, int, dict[str, float]], None] | None = None,
+                  cuda_graphs: bool | None = None) -> list[TrainResult]:
     """Train ``cfgs`` (one group: see ``group_key``) together; one TrainResult per config, in order.
 
     ``sources[i]`` is the MT-Net of transfer config i (None otherwise). ``on_epoch(i,
     epoch, metrics)`` is called after every epoch of task i, with sv.train's metrics.
+    ``cuda_graphs``: replay each step from a CUDA graph (None: ``batched_options``' default, on for
+    CUDA; never on the CPU).
     """
     if not cfgs:
         return []
     cfgs, sources = _resolve_all(cfgs, dataset, sources)
     keys = {group_key(c) for c in cfgs}
     if len(keys) != 1:
-        raise ConfigError("configs of one batch must share shape, batch size, steps per epoch and device; "
-                          f"got {sorted(keys)}")
-    device, bs, steps = cfgs[0].device, cfgs[0].batch_size, steps_per_epoch(cfgs[0])
+        raise ConfigError("configs of one batch must share shape, steps per epoch, device and precision "
+                          f"(and gradnorm_lr for MT-Nets); got {sorted(keys, key=str)}")
+    device, steps = cfgs[0].device, steps_per_epoch(cfgs[0])
     norm_robot, scale = label_normaliser(dataset)
     robots = sorted({r for c in cfgs for r in c.train_robots})
     n_max = max(c.datasize for c in cfgs)
@@ -240,8 +290,12 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
         tasks.append(_Task(i, cfg, model, [robots.index(r) for r in cfg.train_robots],
                            torch.Generator().manual_seed(cfg.seed), {}, []))
     is_mt = cfgs[0].kind == "mt"
-    with _deterministic(cfgs[0].seed):  # deterministic kernels, as sv.train.train
-        _loop(tasks, x, y, x_eval, y_eval, scale, bs, steps, is_mt, device, on_epoch)
+    graphs = _use_graphs(cuda_graphs, device)
+    # deterministic kernels, as sv.train.train; the group's precision (part of the group key); graphs replay
+    # on the current device's stream
+    with _deterministic(cfgs[0].seed), precision_mode(cfgs[0].precision), \
+            torch.cuda.device(device) if torch.device(device).type == "cuda" else contextlib.nullcontext():
+        _loop(tasks, x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs)
 
     results = []
     for t in tasks:
@@ -254,8 +308,8 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
 
 
 @torch.no_grad()
-def _evaluate(stack: _Stack, x_eval, y_eval, cols, scale) -> tuple[list[list[float]], list[list[float]]]:
-    """Per task and robot: eval MSE (litres^2) and accuracy (sv.train.evaluate's formulas)."""
+def _evaluate(stack: _Stack, x_eval, y_eval, cols, scale) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T, R) eval MSE (litres^2) and accuracy per task and robot (sv.train.evaluate's formulas), on the device."""
     T, n = stack.n_tasks, len(x_eval)
     width = max(p.shape[-1] for p in stack.params)
     chunk = max(1, EVAL_CHUNK_ELEMS // max(1, T * width * stack.n_robots))
@@ -267,72 +321,198 @@ def _evaluate(stack: _Stack, x_eval, y_eval, cols, scale) -> tuple[list[list[flo
         pred = stack.forward(xb) * scale
         sq += ((pred - truth) ** 2).sum(dim=1)
         rel += ((pred - truth).abs() / truth).sum(dim=1)
-    mse = sq / n
-    acc = 100.0 * (1.0 - rel / n)
-    return mse.tolist(), acc.tolist()
+    return sq / n, 100.0 * (1.0 - rel / n)
 
 
-def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, device, on_epoch):
-    stack = _Stack([t.model for t in tasks])
-    R = stack.n_robots
+class _Batch:
+    """The static tensors one step reads and writes besides the weights (a CUDA graph replays on these).
+
+    ``perm`` (T, width): each task's permutation of its rows for this epoch (zero-padded), refilled in
+    place every epoch; ``step``: the step counter, on the device; ``loss_sum`` (T,): the epoch's sum of
+    each step's loss (mean over robots) times its rows, as sv.train sums it.
+    """
+
+    def __init__(self, live: list[_Task], device):
+        bs = [t.cfg.batch_size for t in live]
+        self.bs = torch.tensor(bs, device=device)
+        self.n = torch.tensor([t.cfg.datasize for t in live], device=device)
+        self.cols = torch.tensor([t.cols for t in live], device=device)  # (T, R) label columns
+        self.ar = torch.arange(max(bs), device=device)
+        self.width = max(t.cfg.datasize for t in live)
+        self.perm = torch.zeros(len(live), self.width, dtype=torch.long, device=device)
+        self.step = torch.zeros((), dtype=torch.long, device=device)
+        self.loss_sum = torch.zeros(len(live), device=device)
+        # Rows to mask: padding up to the largest batch size, or a ragged last batch.
+        self.ragged = any(t.cfg.batch_size != max(bs) or t.cfg.datasize % t.cfg.batch_size for t in live)
+
+    def start_epoch(self, perm: torch.Tensor) -> None:
+        self.perm.copy_(perm, non_blocking=True)
+        self.step.zero_()
+        self.loss_sum.zero_()
+
+
+def _draw_perms(live: list[_Task], width: int, pin: bool) -> torch.Tensor:
+    """Next epoch's data order of every task from its own generator (sv.train's), (T, width), zero-padded."""
+    out = torch.empty(len(live), width, dtype=torch.long, pin_memory=pin)
+    for i, t in enumerate(live):
+        out[i, :t.cfg.datasize] = torch.randperm(t.cfg.datasize, generator=t.order)
+        out[i, t.cfg.datasize:] = 0
+    return out
+
+
+def _capturable(gn: GradNorm) -> None:
+    """Let GradNorm's Adam step run inside a CUDA graph: torch's capturable Adam (step count on the device)."""
+    opt = gn.optimizer
+    opt.param_groups[0]["capturable"] = True
+    opt._warned_capturable_if_run_uncaptured = True  # the warm-up steps before a capture run uncaptured on purpose
+    state = opt.state.get(gn.weights)
+    if state and state["step"].device != gn.weights.device:
+        state["step"] = state["step"].to(gn.weights.device)
+
+
+class _Optimiser:
+    """Adagrad by hand (lr and the starting accumulator may differ per task) and, for MT-Nets, GradNorm.
+
+    ``in_place``: gradients stay the same tensors from step to step, zeroed in place (a CUDA graph
+    needs them static); otherwise set to None before each backward, as sv.train's ``zero_grad``.
+    """
+
+    def __init__(self, stack: _Stack, live: list[_Task], is_mt: bool, in_place: bool):
+        self.stack, self.in_place = stack, in_place
+        self.grads = self.std = None  # the last step's gradients and Adagrad denominators (see step)
+        device = stack.params[0].device
+
+        def per_task(values, j):
+            return _per_task(values, stack, j, device)
+
+        self.accum = [torch.empty_like(p).copy_(per_task([t.cfg.adagrad_init for t in live], j).expand_as(p))
+                      for j, p in enumerate(stack.params)]
+        # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA.
+        self.neg_lr = [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
+                       for j, p in enumerate(stack.params)]
+        # gradnorm_lr is part of the group key: one for all tasks.
+        self.gn = GradNorm(stack.n_robots, stack.last_shared_weight(), lr=live[0].cfg.gradnorm_lr,
+                           n_models=len(live)) if is_mt else None
+        if self.gn is not None and in_place and device.type == "cuda":
+            _capturable(self.gn)
+
+    def step(self, losses: torch.Tensor) -> None:
+        """Backward of the (T, R) losses (their sum, or GradNorm's), then one Adagrad (and GradNorm) step."""
+        params = self.stack.params
+        if self.in_place:
+            grads = [p.grad for p in params if p.grad is not None]
+            if grads:
+                torch._foreach_zero_(grads)
+        else:
+            for p in params:
+                p.grad = None
+        if self.gn is None:
+            losses.sum().backward()
+        else:
+            self.gn.backward(losses)
+        with torch.no_grad():  # Adagrad (torch's update, with a per-task lr)
+            # Kept until the next step's are made, as in the loop this came from: on the CPU, freeing them
+            # earlier lets malloc hand the pages back to the OS and fault them in again every step (~25 %).
+            self.grads = grads = [p.grad for p in params]
+            torch._foreach_addcmul_(self.accum, grads, grads, value=1)
+            self.std = std = torch._foreach_sqrt(self.accum)
+            torch._foreach_add_(std, ADAGRAD_EPS)
+            torch._foreach_mul_(grads, self.neg_lr)
+            torch._foreach_addcdiv_(params, grads, std)
+            if self.gn is not None:
+                self.gn.step()
+
+    def keep(self, tasks: torch.Tensor) -> None:
+        """Keep the optimiser state of ``tasks`` only (after ``_Stack.keep``)."""
+        stack = self.stack
+        self.grads = self.std = None
+        for j in range(len(stack.params)):
+            r = stack.rows(tasks, j)
+            self.accum[j] = self.accum[j][r].clone()
+            self.neg_lr[j] = self.neg_lr[j][r].clone()
+        if self.gn is not None:
+            self.gn.keep_models(tasks, stack.last_shared_weight())
+            if self.in_place and tasks.device.type == "cuda":
+                _capturable(self.gn)
+
+
+def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _Optimiser) -> None:
+    """One optimisation step of every stacked task; only device tensors, no host sync (CUDA-graph safe)."""
+    T, R, B = stack.n_tasks, stack.n_robots, len(batch.ar)
+    start = batch.step * batch.bs  # (T,) first position of this step in each task's permutation
+    cnt = torch.minimum((batch.n - start).clamp_min(0), batch.bs)  # (T,) rows of this batch per task
+    pos = (start[:, None] + batch.ar).clamp_max(batch.width - 1)  # positions past a task's rows are masked
+    idx = torch.gather(batch.perm, 1, pos)
+    pred = stack.forward(x[idx])  # (T, B, R)
+    truth = torch.gather(y[idx], 2, batch.cols[:, None, :].expand(T, B, R))
+    sq = (pred - truth) ** 2
+    if batch.ragged:
+        mask = (batch.ar < cnt[:, None]).to(sq.dtype)[:, :, None]
+        losses = (sq * mask).sum(dim=1) / cnt[:, None].clamp_min(1)  # (T, R)
+    else:
+        losses = sq.mean(dim=1)
+    opt.step(losses)
+    with torch.no_grad():
+        batch.loss_sum += losses.detach().mean(dim=1) * cnt
+        batch.step += 1
+
+
+@functools.cache
+def _side_stream(device: torch.device) -> torch.cuda.Stream:
+    """One side stream per device for warm-ups and captures (each stream gets its own cuBLAS workspace)."""
+    return torch.cuda.Stream(device)
+
+
+def _capture(step: Callable[[], None], warmup: int, device):
+    """Run ``warmup`` real steps eagerly on a side stream, then capture one more (not run) into a CUDA graph."""
+    side = _side_stream(torch.device(device))
+    side.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(side):
+        for _ in range(warmup):
+            step()
+    torch.cuda.current_stream(device).wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, stream=side):  # the warm-up's stream: its cuBLAS workspace is already there
+        step()
+    return graph
+
+
+def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs: bool):
     live = list(tasks)  # tasks still training, in stack order
-
-    def per_task(values, j):
-        return _per_task(values, stack, j, device)
-
-    # Adagrad by hand: lr and the starting accumulator may differ per task.
-    accum = [torch.empty_like(p).copy_(per_task([t.cfg.adagrad_init for t in live], j).expand_as(p))
-             for j, p in enumerate(stack.params)]
-    # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA.
-    neg_lr = [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous() for j, p in enumerate(stack.params)]
-    # gradnorm_lr is part of the group key: one for all tasks.
-    gn = GradNorm(R, stack.last_shared_weight(), lr=live[0].cfg.gradnorm_lr, n_models=len(live)) if is_mt else None
-    ar = torch.arange(bs, device=device)
+    stack = _Stack([t.model for t in live])
+    R = stack.n_robots
+    opt = _Optimiser(stack, live, is_mt, in_place=graphs)
+    batch = _Batch(live, device)
+    pin = torch.device(device).type == "cuda"
+    perm = _draw_perms(live, batch.width, pin)
+    graph = None
     epoch = 0
     while live:
         epoch += 1
         T = len(live)
-        n = torch.tensor([t.cfg.datasize for t in live], device=device)
-        cols = torch.tensor([t.cols for t in live], device=device)  # (T, R)
-        perm = torch.nn.utils.rnn.pad_sequence(
-            [torch.randperm(t.cfg.datasize, generator=t.order) for t in live], batch_first=True).to(device)
-        loss_sum = torch.zeros(T, device=device)
-        ragged = any(t.cfg.datasize != live[0].cfg.datasize or t.cfg.datasize % bs for t in live)
-        for s in range(steps):
-            start = s * bs
-            cnt = (n - start).clamp(0, bs)  # (T,) rows of this batch per task
-            idx = perm[:, start:start + bs]
-            if idx.shape[1] < bs:
-                idx = torch.cat([idx, idx.new_zeros(T, bs - idx.shape[1])], dim=1)
-            pred = stack.forward(x[idx])  # (T, bs, R)
-            truth = torch.gather(y[idx], 2, cols[:, None, :].expand(T, bs, R))
-            sq = (pred - truth) ** 2
-            if ragged:
-                mask = (ar[None, :] < cnt[:, None]).to(sq.dtype)[:, :, None]
-                losses = (sq * mask).sum(dim=1) / cnt[:, None].clamp_min(1)  # (T, R)
+        batch.start_epoch(perm)
+        done = 0
+        if graphs and graph is None and steps > GRAPH_WARMUP_STEPS:
+            graph = _capture(functools.partial(_step, stack, batch, x, y, opt), GRAPH_WARMUP_STEPS, device)
+            done = GRAPH_WARMUP_STEPS
+        for _ in range(done, steps):
+            if graph is not None:
+                graph.replay()
             else:
-                losses = sq.mean(dim=1)
-            for p in stack.params:
-                p.grad = None
-            if gn is None:
-                losses.sum().backward()
-            else:
-                gn.backward(losses)
-            with torch.no_grad():  # Adagrad (torch's update, with a per-task lr)
-                grads = [p.grad for p in stack.params]
-                torch._foreach_addcmul_(accum, grads, grads, value=1)
-                std = torch._foreach_sqrt(accum)
-                torch._foreach_add_(std, ADAGRAD_EPS)
-                torch._foreach_mul_(grads, neg_lr)
-                torch._foreach_addcdiv_(stack.params, grads, std)
-                if gn is not None:
-                    gn.step()
-                loss_sum += losses.detach().mean(dim=1) * cnt
+                _step(stack, batch, x, y, opt)
+        eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, batch.cols, scale)
+        parts = [batch.loss_sum, eval_loss.flatten(), eval_acc.flatten(), stack.finite().float()]
+        if opt.gn is not None:
+            parts.append(opt.gn.weights.detach().flatten())
+        packed = torch.cat(parts)
+        perm = _draw_perms(live, batch.width, pin)  # next epoch's order, on the host while the device works
+        values = packed.tolist()  # the epoch's one host sync
         # As sv.train: the float32 sum, then Python floats / n * scale**2.
-        train_loss = [v / t.cfg.datasize * scale**2 for v, t in zip(loss_sum.tolist(), live)]
-        eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, cols, scale)
-        finite = stack.finite().tolist()
-        weights = gn.weights.detach().tolist() if gn is not None else None
+        train_loss = [v / t.cfg.datasize * scale**2 for v, t in zip(values[:T], live)]
+        eval_loss = [values[T + i * R:T + (i + 1) * R] for i in range(T)]
+        eval_acc = [values[T + T * R + i * R:T + T * R + (i + 1) * R] for i in range(T)]
+        finite = [v != 0.0 for v in values[T + 2 * T * R:2 * T + 2 * T * R]]
+        weights = values[2 * T + 2 * T * R:] if opt.gn is not None else None
         keep = []
         for i, t in enumerate(live):
             metrics = {"train_loss": train_loss[i]}
@@ -340,7 +520,7 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, dev
                 metrics[eval_loss_key(robot)] = eval_loss[i][j]
                 metrics[eval_acc_key(robot)] = eval_acc[i][j]
                 if weights is not None:
-                    metrics[gradnorm_key(robot)] = weights[i][j]
+                    metrics[gradnorm_key(robot)] = weights[i * R + j]
             t.epochs.append(epoch)
             for key, value in metrics.items():
                 t.curves.setdefault(key, []).append(value)
@@ -357,28 +537,28 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, bs, steps, is_mt, dev
                 keep.append(i)
         if len(keep) == len(live):
             continue
-        # Drop finished and failed tasks from every stacked tensor (and their optimiser state).
-        kt = torch.tensor(keep, dtype=torch.long, device=device)
-        with torch.no_grad():
-            for j, p in enumerate(stack.params):
-                r = stack.rows(kt, j)
-                stack.params[j] = p.detach()[r].clone().requires_grad_(True)
-                accum[j] = accum[j][r].clone()
-                neg_lr[j] = neg_lr[j][r].clone()
+        # Drop finished and failed tasks from every stacked tensor (and their optimiser state); a new graph.
         live = [live[i] for i in keep]
-        if gn is not None and live:
-            gn.keep_models(kt, stack.last_shared_weight())
+        graph = None
+        if live:
+            kt = torch.tensor(keep, dtype=torch.long, device=device)
+            stack.keep(kt)
+            opt.keep(kt)
+            batch = _Batch(live, device)
+            perm = perm[keep, :batch.width]
 
 
 # ---------------------------------------------------------------- several groups, MLflow
 def train_many(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequence | None = None,
                max_batch: int | None = 16,
-               on_epoch: Callable[[int, int, dict[str, float]], None] | None = None) -> list[TrainResult]:
+               on_epoch: Callable[[int, int, dict[str, float]], None] | None = None,
+               mix_batch_sizes: bool = True, cuda_graphs: bool | None = None) -> list[TrainResult]:
     """Group ``cfgs`` (``group_configs``) and train each group batched; results in ``cfgs`` order."""
     sources = list(sources) if sources is not None else [None] * len(cfgs)
     out: list[TrainResult | None] = [None] * len(cfgs)
-    for group in group_configs(cfgs, dataset, sources, max_batch):
+    for group in group_configs(cfgs, dataset, sources, max_batch, mix_batch_sizes):
         cb = None if on_epoch is None else (lambda i, e, m, g=group: on_epoch(g[i], e, m))
-        for i, res in zip(group, train_batched([cfgs[i] for i in group], dataset, [sources[i] for i in group], cb)):
+        for i, res in zip(group, train_batched([cfgs[i] for i in group], dataset, [sources[i] for i in group], cb,
+                                               cuda_graphs=cuda_graphs)):
             out[i] = res
     return out

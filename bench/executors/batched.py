@@ -7,7 +7,7 @@ import time
 
 from sv.errors import failure_reason
 from sv.runs import run_tasks_batched
-from sv.train_batched import group_key
+from sv.train_batched import batched_options, group_key
 
 from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
@@ -16,17 +16,24 @@ from .base import Ledger, torch_threads
 from .procs import SpawnPool
 
 
-def _task_group_key(task, device: str) -> tuple:
+def _task_group_key(task, device: str, mix_batch_sizes: bool = True) -> tuple:
     """``sv.train_batched.group_key`` of a task's config, plus its dataset (the tasks of a group share one)."""
-    return (*group_key(task.train_config(device)), task.needs[0])
+    return (*group_key(task.train_config(device), mix_batch_sizes), task.needs[0])
+
+
+def _with_options(train_group, options: dict, *args):
+    """``train_group(*args)`` with ``sv.train_batched.batched_options(**options)`` (here or in a worker)."""
+    with batched_options(**options):
+        return train_group(*args)
 
 
 class BatchedExecutor:
     """An ``Executor`` (``executors.base``) that trains ready tasks of one group together, in this process.
 
     Data tasks (and anything ``fn`` is not a ``run`` partial for) run one at a
-    time through ``fn``. Ready training tasks are grouped (shape, batch size, steps per
-    epoch, device, dataset) and each group of at most ``max_batch`` goes through
+    time through ``fn``. Ready training tasks are grouped (shape, steps per epoch, device,
+    precision, dataset; ``mix_batch_sizes=False``: also the batch size, the grouping before
+    mixed batches) and each group of at most ``max_batch`` (None: no cap) goes through
     ``run_tasks_batched``: one MLflow run per task, tagged like ``runners._run_training``'s.
     Largest groups first; MT-Nets become ready before their transfers as usual. An
     exception in a group fails that group's tasks (their runs end FAILED) and the grid
@@ -37,13 +44,19 @@ class BatchedExecutor:
     waiting on Python between kernel launches, which another process's group fills.
     Which tasks share a group then depends on which groups end first; a task's numbers
     depend on its group only within float tolerance (see tests/sv/test_train_batched.py).
+
+    ``cuda_graphs``: each group's training step replayed from a CUDA graph (``sv.train_batched``;
+    None: on for a CUDA device; never on the CPU).
     """
 
-    def __init__(self, max_batch: int = 16, threads: int = 1, deadline: float | None = None, workers: int = 1):
+    def __init__(self, max_batch: int | None = 16, threads: int = 1, deadline: float | None = None, workers: int = 1,
+                 cuda_graphs: bool | None = None, mix_batch_sizes: bool = True):
         self.max_batch = max_batch
         self.threads = threads
         self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
         self.workers = workers
+        self.cuda_graphs = cuda_graphs
+        self.mix_batch_sizes = mix_batch_sizes
         self._procs = SpawnPool(workers, threads)  # for workers > 1
 
     def close(self, wait: bool = True) -> None:
@@ -59,7 +72,7 @@ class BatchedExecutor:
         """The largest group of same-key ready tasks (at most max_batch of them)."""
         groups: dict[tuple, list] = {}
         for t in ready:
-            groups.setdefault(_task_group_key(t, device), []).append(t)
+            groups.setdefault(_task_group_key(t, device, self.mix_batch_sizes), []).append(t)
         return max(groups.values(), key=len)[: self.max_batch]
 
     def run(self, tasks, fn, done=None, on_done=None):
@@ -71,6 +84,7 @@ class BatchedExecutor:
                 book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
 
         running: dict[cf.Future, tuple[list, float]] = {}
+        options = {"cuda_graphs": self.cuda_graphs}
         try:
             with torch_threads(self.threads):
                 while book.pending or running:
@@ -89,11 +103,11 @@ class BatchedExecutor:
                             ready.remove(t)
                         if self.workers <= 1:
                             t0 = time.perf_counter()
-                            finish(group, self._train_group(group, book.outcomes, ctx), t0)
+                            finish(group, _with_options(self._train_group, options, group, book.outcomes, ctx), t0)
                             break  # what became ready is grouped afresh
                         deps = {k: book.outcomes[k] for t in group for k in t.needs}
-                        running[self._procs.get().submit(self._train_group, group, deps, ctx)] = \
-                            (group, time.perf_counter())
+                        fut = self._procs.get().submit(_with_options, self._train_group, options, group, deps, ctx)
+                        running[fut] = (group, time.perf_counter())
                     if not running:
                         continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
                     finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
