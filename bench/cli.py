@@ -10,6 +10,8 @@ import sys
 
 from sv import __version__
 from sv.errors import ConfigError, SVBenchError
+from sv.protocols import PROTOCOLS
+from sv.train import PRECISIONS
 
 PROG = "sv-bench"
 
@@ -260,6 +262,15 @@ def _grid_common(p, command: str) -> None:
                    help="MLflow URI: sqlite:///path/mlflow.db or http(s)://host:port (default: $SV_BENCH_TRACKING_URI "
                         f"or sqlite:///mlflow.db){writer}")
     p.add_argument("--experiment", type=text, default=None, help="MLflow experiment (default sv-bench)")
+    p.add_argument("--protocol", choices=list(PROTOCOLS), default=None,
+                   help="training protocol (sv/protocols.py; default: the grid's): modern = the <grid>-modern grid")
+    p.add_argument("--precision", choices=list(PRECISIONS), default=None,
+                   help="matmul precision of the training tasks (default: the grid's, fp32); tf32: TF32 on CUDA")
+
+
+def _grid(args):
+    """The grid a grid command names, under its --protocol and --precision."""
+    return get(args.grid).variant(protocol=args.protocol, precision=args.precision)
 
 
 def _tuned_args(p, command: str) -> None:
@@ -308,7 +319,7 @@ def _cmd_tasks(args) -> int:
     from .grids import get
     from .listing import task_table
 
-    rows, selection, note = task_table(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
+    rows, selection, note = task_table(_grid(args), seeds=args.seeds, tracking_uri=args.tracking_uri,
                                        experiment=args.experiment, robots_dir=args.robots_dir,
                                        max_attempts=args.max_attempts, data=args.data, tuned=args.tuned,
                                        tune_storage=args.tune_storage)
@@ -361,7 +372,7 @@ def _cmd_run(args) -> int:
     from .outcomes import GRID_STATUSES
     from .run import run_grid
 
-    grid = get(args.grid)
+    grid = _grid(args)
     executor = None
     if args.executor != "local" or args.address or args.time_limit is not None or args.max_batch is not None:
         executor = make_executor(args.executor, workers=args.workers, threads=args.threads, device=args.device,
@@ -425,7 +436,7 @@ def _cmd_report(args) -> int:
         return 0
     if not args.grid:
         raise ConfigError("report needs --grid NAME (or --rebuild FOLDER)")
-    folder = build_report(get(args.grid), seeds=args.seeds, tracking_uri=args.tracking_uri,
+    folder = build_report(_grid(args), seeds=args.seeds, tracking_uri=args.tracking_uri,
                           experiment=args.experiment, robots_dir=args.robots_dir, out=args.out, data=args.data,
                           tuned=args.tuned, tune_storage=args.tune_storage, raw_from=args.raw_from)
     print(folder / "README.md")
@@ -514,7 +525,7 @@ def _cmd_analyze(args) -> int:
 
     options = AnalysisOptions(increments=args.increments, fixed=args.fixed, sequence=args.sequence,
                               device=None if args.device == "auto" else args.device)
-    grid = get(args.grid)
+    grid = _grid(args)
     _check_out(analysis_folder(grid, args.out, args.tuned), "--out" if args.out else "analysis folder")
     if args.device != "cpu":  # an engine device that is not there fails before the runs are read
         from sv.sweep import resolve_device

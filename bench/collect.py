@@ -8,11 +8,11 @@ from collections.abc import Sequence
 import pandas as pd
 
 # IMPORTS
-from sv.train import eval_acc_key, eval_loss_key
+from sv.train import eval_acc_key, eval_loss_key, final_acc_key
 
 from .state import scan
 from .tables import raw_frame
-from .tasks import Task
+from .tasks import TRAIN_KINDS, Task
 
 
 def _train_robots(task: Task) -> tuple[str, ...]:
@@ -42,7 +42,9 @@ def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
                "n_src": task.n_src or "", "target": task.target or "", "sl": task.sl or "", "hl": task.hl or "",
                "datasize": task.datasize or "", "seed": task.seed if task.kind != "data" else "",
                "epochs": task.epochs or "", "stage": task.stage, "selection": task.selection or "",
-               "status": status, "attempts": len(st.failed), "estimator": task.estimator or ""}
+               "status": status, "attempts": len(st.failed), "estimator": task.estimator or "",
+               "protocol": task.protocol if task.kind in TRAIN_KINDS else "",
+               "precision": task.precision if task.kind in TRAIN_KINDS else ""}
         if run is not None:
             row.update(run_id=run.run_id, failure_reason=run.tags.get("failure_reason", ""),
                        source_run_id=run.tags.get("source_run_id", ""), parent_run_id=run.parent_run_id or "",
@@ -59,6 +61,9 @@ def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
                 row.update(epochs_json=json.dumps(epochs), eval_acc_json=json.dumps(acc),
                            eval_loss_json=json.dumps(loss))
                 if task.kind != "mt" and status == "finished" and acc.get(task.target):
-                    row["final_accuracy"] = repr(float(acc[task.target][-1]))
+                    final = acc[task.target][-1]
+                    if task.protocol != "paper":  # early stopping logs the accuracy of its best epoch
+                        final = (tracker.metric_history(run.run_id, final_acc_key(task.target))[1] or [final])[-1]
+                    row["final_accuracy"] = repr(float(final))
         rows.append(row)
     return raw_frame(rows)

@@ -20,6 +20,11 @@ reduced data sizes and speedup thresholds. It expands into tasks in two stages:
   transfer from every MT-Net with that (sources size, SL) to every unseen target at
   every reduced data size. These tasks carry ``selection="best-triplets"``.
 
+**Protocols** (``sv.protocols``): a grid trains under one protocol, the paper's by default; the
+``-modern`` grids (``full-modern``, ``smoke-modern``) are the same grids under the strong-learner
+protocol (their full data size is the training file less its validation rows; their keys carry
+``/proto=modern``). ``Grid.variant`` makes either from the other, and sets the precision.
+
 ``--seeds N`` repeats every training task with seeds 0..N-1 (the dataset is shared);
 a transfer uses the MT-Net of its own seed and is compared with the baseline of
 its own seed. The selection pools all N seeds.
@@ -27,12 +32,15 @@ its own seed. The selection pools all N seeds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from itertools import combinations
 
 from sv.datasets.generate import DataConfig
+from sv.datasets.store import validation_size
 from sv.errors import ConfigError
 from sv.gains import THRESHOLDS
+from sv.protocols import get as get_protocol
+from sv.train import PRECISIONS
 from sv.references import REFERENCES
 from sv.robots.catalogue import PAPER_ROBOTS
 
@@ -62,20 +70,41 @@ class Grid:
     notes: tuple[str, ...] = field(default=())
     # Reference estimators (sv.references) fitted for every robot, data size and seed: what the nets must beat.
     references: tuple[str, ...] = ()
+    protocol: str = "paper"  # sv.protocols, for every training task
+    precision: str = "fp32"  # sv.train.PRECISIONS, for every training task
 
     def __post_init__(self):
+        get_protocol(self.protocol)
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"grid {self.name}: precision must be one of {', '.join(PRECISIONS)}, "
+                              f"got {self.precision!r}")
         n_rob = len(self.data.robots)
         for k in self.n_sources:
             if not 2 <= k < n_rob:
                 raise ConfigError(f"grid {self.name}: {k} source robots needs at least {k + 1} robots (has {n_rob})")
-        if any(s >= self.data.n_train for s in self.small_sizes):
-            raise ConfigError(f"grid {self.name}: reduced sizes {self.small_sizes} must be below n_train={self.data.n_train}")
+        if any(s >= self.full_size for s in self.small_sizes):
+            raise ConfigError(f"grid {self.name}: reduced sizes {self.small_sizes} must be below the full size "
+                              f"{self.full_size}")
         if self.epochs < 4:
             raise ConfigError(f"grid {self.name}: epochs={self.epochs}; the accuracy fit needs at least 4 epochs")
 
     def batch_size(self, datasize: int) -> int | None:
-        """Batch size for ``datasize`` rows: None (sv.train's default) unless the grid sets steps_per_epoch."""
-        return None if self.steps_per_epoch is None else max(1, datasize // self.steps_per_epoch)
+        """Batch size for ``datasize`` rows: None (the protocol's rule) unless the grid sets steps_per_epoch
+        (then the protocol's rule for that many steps: the paper's max(1, n // steps))."""
+        if self.steps_per_epoch is None:
+            return None
+        return get_protocol(self.protocol).batch_size(datasize, self.steps_per_epoch)
+
+    def variant(self, protocol: str | None = None, precision: str | None = None) -> Grid:
+        """This grid under another protocol (named ``<paper grid>-<protocol>``) or precision (same name)."""
+        out = self
+        if protocol is not None and protocol != self.protocol:
+            base = self.name.removesuffix(f"-{self.protocol}")
+            name = base if protocol == "paper" else f"{base}-{protocol}"
+            out = GRIDS[name] if name in GRIDS else replace(self, name=name, protocol=protocol)
+        if precision is not None and precision != out.precision:
+            out = replace(out, precision=precision)
+        return out
 
     @property
     def robots(self) -> tuple[str, ...]:
@@ -83,6 +112,9 @@ class Grid:
 
     @property
     def full_size(self) -> int:
+        """Full data: the training file, or (early stopping) the training file less its validation rows."""
+        if get_protocol(self.protocol).early_stopping:
+            return self.data.n_train - validation_size(self.data.n_train)
         return self.data.n_train
 
     def robots_source(self, explicit=None):
@@ -108,7 +140,7 @@ class Grid:
 
     def mt_tasks(self, seed: int, data: Task) -> list[Task]:
         return [mt_task(src, sl, self.full_size, epochs=self.epochs, seed=seed, data=data,
-                        batch_size=self.batch_size(self.full_size))
+                        batch_size=self.batch_size(self.full_size), precision=self.precision, protocol=self.protocol)
                 for n in sorted(self.n_sources, reverse=True) for src in self.source_sets(n) for sl in self.sls]
 
     def stage1(self, seeds: int, data_id: str, tuned=None) -> list[Task]:
@@ -138,10 +170,11 @@ class Grid:
                 for size in (self.full_size, *sorted(self.small_sizes)) for r in sorted(self.robots)]
 
     def _baseline(self, robot: str, size: int, seed: int, data: Task, hp=None) -> Task:
+        opts = dict(epochs=self.epochs, seed=seed, data=data, precision=self.precision, protocol=self.protocol)
         if hp is None:
-            return baseline_task(robot, size, epochs=self.epochs, seed=seed, data=data, batch_size=self.batch_size(size))
-        return baseline_task(robot, size, epochs=self.epochs, seed=seed, data=data, batch_size=int(hp.batch_size),
-                             lr=float(hp.lr), adagrad_init=float(hp.adagrad_init), tuned_study=hp.study)
+            return baseline_task(robot, size, batch_size=self.batch_size(size), **opts)
+        return baseline_task(robot, size, batch_size=int(hp.batch_size), lr=float(hp.lr),
+                             adagrad_init=float(hp.adagrad_init), tuned_study=hp.study, **opts)
 
     def stage2(self, selection: dict[int, tuple[int, int]], seeds: int, data_id: str) -> list[Task]:
         """Reduced-data transfers of the selected triplets ({n_src: (sl, hl)}) to every unseen target."""
@@ -163,7 +196,7 @@ class Grid:
         return {"grid": self.name, "robots": sorted(self.robots), "full_size": self.full_size,
                 "small_sizes": sorted(self.small_sizes), "sls": list(self.sls), "n_sources": list(self.n_sources),
                 "thresholds": list(self.thresholds), "epochs": self.epochs, "seeds": seeds,
-                "steps_per_epoch": self.steps_per_epoch,
+                "steps_per_epoch": self.steps_per_epoch, "protocol": self.protocol, "precision": self.precision,
                 "data": {"n_train": self.data.n_train, "n_eval": self.data.n_eval, "h": self.data.h,
                          "seed": self.data.seed}}
 
@@ -230,3 +263,9 @@ register(Grid(
     thresholds=tuple(float(t) for t in range(30, 51)),
     notes=("speedup thresholds are 30..50 % (the paper: 80..100 %); batches are n // 10; a test grid, not a result",),
 ))
+
+# The strong-learner protocol (sv.protocols) on the same grids: "does transfer help?" asked of a net a
+# practitioner would train today. Smoke-modern gets 30 epochs: early stopping needs room to stop.
+register(get("full").variant(protocol="modern"))
+register(replace(get("smoke").variant(protocol="modern"), epochs=30,
+                 description="the smoke grid under the modern protocol (sv.protocols), 30 epochs"))

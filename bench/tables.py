@@ -55,6 +55,7 @@ RAW_COLUMNS = (
     "run_id", "task_key", "kind", "sources", "n_src", "target", "sl", "hl", "datasize", "seed", "epochs", "stage",
     "selection", "status", "failure_reason", "attempts", "source_run_id", "parent_run_id", "dataset_hash",
     "approximate_robots", "final_accuracy", "epochs_json", "eval_acc_json", "eval_loss_json", "estimator",
+    "protocol", "precision",
 )
 TABLE_FILES = {"table2": "table2.csv", "table3": "table3.csv", "table4": "table4.csv",
                "occurrences": "occurrences.csv", "selection": "selection.csv", "claims": "claims.csv",
@@ -135,6 +136,12 @@ def _curve(row, robot: str, what: str = "eval_acc_json") -> tuple[list[int], lis
 
 
 def final_accuracy(row) -> float:
+    """The run's result: ``final_accuracy`` when collected (early stopping: its best epoch's), else the last epoch's."""
+    value = row.get("final_accuracy", "")
+    if isinstance(value, str) and value.strip():
+        return float(value)
+    if isinstance(value, float) and math.isfinite(value):
+        return value
     _, acc = _curve(row, row["target"])
     return float(acc[-1]) if acc else math.nan
 

@@ -19,6 +19,7 @@ A baseline with tuned hyperparameters (``sv-bench run --tuned``) has them in its
 (``repr`` of the floats), and the tag ``sv_tuned_study``; untuned keys have neither.
 A task trained at another precision than float32 (``sv.train.PRECISIONS``) has it in its key,
 ``.../ep=100/prec=tf32/seed=0/...``; float32 (the default) keys have none, so they are unchanged.
+Likewise a task of another training protocol than the paper's (``sv.protocols``): ``.../ep=100/proto=modern/seed=0/...``.
 
 Dependencies are explicit keys in ``needs``: every training task needs its dataset
 task; a transfer also needs its MT-Net task (same sources, SL, seed, epochs and
@@ -35,8 +36,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from sv.errors import ConfigError
+from sv.protocols import PROTOCOLS
 from sv.references import REFERENCES
-from sv.train import PRECISIONS, TrainConfig
+from sv.train import PRECISIONS, TrainConfig, default_batch_size
 
 KINDS = ("data", "baseline", "mt", "transfer", "reference")
 TRAIN_KINDS = ("baseline", "mt", "transfer")
@@ -73,6 +75,7 @@ class Task:
     tuned_study: str | None = field(default=None, compare=False)  # the Optuna study they came from (a tag)
     precision: str = "fp32"  # sv.train.TrainConfig.precision; other than fp32 it is part of the key (/prec=..)
     estimator: str | None = None  # a reference task's estimator (sv.references.REFERENCES)
+    protocol: str = "paper"  # sv.protocols; other than the paper's it is part of the key (/proto=..)
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -91,6 +94,8 @@ class Task:
                               f"datasize; got {self.estimator!r}, {self.target!r}, {self.datasize!r}")
         if self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.protocol not in PROTOCOLS:
+            raise ConfigError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
 
     # ------------------------------------------------------------ identity
     @property
@@ -105,6 +110,7 @@ class Task:
         bs = f"/bs={self.batch_size}" if self.batch_size else ""
         bs += "".join(f"/{k}={float(v)!r}" for k, v in (("lr", self.lr), ("ai", self.adagrad_init)) if v is not None)
         bs += f"/prec={self.precision}" if self.precision != "fp32" else ""
+        bs += f"/proto={self.protocol}" if self.protocol != "paper" else ""
         tail = f"n={self.datasize}/ep={self.epochs}{bs}/seed={self.seed}/data={self.data_id}"
         if self.kind == "baseline":
             return f"baseline/tgt={self.target}/{tail}"
@@ -130,7 +136,8 @@ class Task:
         parts = {"baseline": [self.target], "mt": [_join(self.sources), f"sl{self.sl}"],
                  "transfer": [self.target, f"hl{self.hl}", "from", _join(self.sources), f"sl{self.sl}"]}
         return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}",
-                         *(["tuned"] if self.lr is not None or self.adagrad_init is not None else [])])
+                         *(["tuned"] if self.lr is not None or self.adagrad_init is not None else []),
+                         *([self.protocol] if self.protocol != "paper" else [])])
 
     def cost(self) -> float:
         """Rough relative run time (for the progress bar's ETA): optimiser steps x heads."""
@@ -139,7 +146,7 @@ class Task:
             return 0.05 * len(d.robots) * (d.n_train + d.n_eval) * (0.05 / d.h) ** 2
         if self.kind == "reference":
             return 0.5 + self.datasize / 20_000  # seconds-scale fits; k-NN and trees grow with n
-        bs = self.batch_size or max(1, self.datasize // 100)
+        bs = self.batch_size or default_batch_size(self.datasize, self.protocol)
         steps = -(-self.datasize // bs) * self.epochs
         heads = 1.0 + 0.6 * len(self.sources) if self.kind == "mt" else 1.0
         return steps * heads * (1.0 + bs / 200.0) / 100.0
@@ -150,14 +157,15 @@ class Task:
             hp = {k: v for k, v in (("lr", self.lr), ("adagrad_init", self.adagrad_init)) if v is not None}
             return TrainConfig("baseline", target=self.target, datasize=self.datasize, epochs=self.epochs,
                                batch_size=self.batch_size, seed=self.seed, device=device, precision=self.precision,
-                               **hp)
+                               protocol=self.protocol, **hp)
         if self.kind == "mt":
             return TrainConfig("mt", robots=self.sources, sl=self.sl, datasize=self.datasize, epochs=self.epochs,
-                               batch_size=self.batch_size, seed=self.seed, device=device, precision=self.precision)
+                               batch_size=self.batch_size, seed=self.seed, device=device, precision=self.precision,
+                               protocol=self.protocol)
         if self.kind == "transfer":
             return TrainConfig("transfer", robots=self.sources, sl=self.sl, hl=self.hl, target=self.target,
                                datasize=self.datasize, epochs=self.epochs, batch_size=self.batch_size,
-                               seed=self.seed, device=device, precision=self.precision)
+                               seed=self.seed, device=device, precision=self.precision, protocol=self.protocol)
         raise ConfigError(f"a {self.kind} task is not a training task")
 
     def tags(self) -> dict[str, str]:
@@ -167,6 +175,8 @@ class Task:
             out["sv_tuned_study"] = self.tuned_study
         if self.selection:
             out["sv_selection"] = self.selection
+        if self.kind in TRAIN_KINDS:
+            out["sv_protocol"] = self.protocol
         return out
 
 
@@ -181,16 +191,17 @@ def reference_task(estimator: str, target: str, datasize: int, *, seed: int, dat
 
 def baseline_task(target: str, datasize: int, *, epochs: int, seed: int, data: Task, batch_size: int | None = None,
                   stage: int = 1, selection: str | None = None, lr: float | None = None,
-                  adagrad_init: float | None = None, tuned_study: str | None = None, precision: str = "fp32") -> Task:
+                  adagrad_init: float | None = None, tuned_study: str | None = None, precision: str = "fp32",
+                  protocol: str = "paper") -> Task:
     return Task("baseline", target=target, datasize=datasize, epochs=epochs, batch_size=batch_size, seed=seed,
                 data_id=data.data_id, needs=(data.key,), stage=stage, selection=selection, lr=lr,
-                adagrad_init=adagrad_init, tuned_study=tuned_study, precision=precision)
+                adagrad_init=adagrad_init, tuned_study=tuned_study, precision=precision, protocol=protocol)
 
 
 def mt_task(sources: Sequence[str], sl: int, datasize: int, *, epochs: int, seed: int, data: Task,
-            batch_size: int | None = None, precision: str = "fp32") -> Task:
+            batch_size: int | None = None, precision: str = "fp32", protocol: str = "paper") -> Task:
     return Task("mt", sources=tuple(sources), sl=sl, datasize=datasize, epochs=epochs, batch_size=batch_size,
-                seed=seed, data_id=data.data_id, needs=(data.key,), precision=precision)
+                seed=seed, data_id=data.data_id, needs=(data.key,), precision=precision, protocol=protocol)
 
 
 def transfer_task(mt: Task, hl: int, target: str, datasize: int, *, data: Task, batch_size: int | None = None,
@@ -204,7 +215,7 @@ def transfer_task(mt: Task, hl: int, target: str, datasize: int, *, data: Task, 
         raise ConfigError(f"target {target} is a source robot of {mt.key}; transfer targets must be unseen")
     return Task("transfer", sources=mt.sources, sl=mt.sl, hl=hl, target=target, datasize=datasize,
                 epochs=mt.epochs, batch_size=batch_size, seed=mt.seed, data_id=data.data_id, needs=(data.key, mt.key), stage=stage,
-                selection=selection, precision=mt.precision if precision is None else precision)
+                selection=selection, precision=mt.precision if precision is None else precision, protocol=mt.protocol)
 
 
 def check_graph(tasks: Sequence[Task], external: Sequence[str] = ()) -> None:

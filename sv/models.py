@@ -20,16 +20,52 @@ HIDDEN = (1024, 512, 256)  # bottom-heavy, as in the paper
 N_HIDDEN = len(HIDDEN)
 
 
+class InputMap(nn.Module):
+    """The strong-learner protocol's input layer without weights (``sv.protocols``): the pair (c1, c2) ->
+    standardised (c1, c2, |c2 - c1|), 21 features for 7 joints. |c2 - c1| is how far each joint moves,
+    which the SV grows with; ``mean`` / ``std`` are buffers (saved with the net), fitted by ``fit``."""
+
+    def __init__(self, n_joints: int = N_INPUT // 2):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(3 * n_joints))
+        self.register_buffer("std", torch.ones(3 * n_joints))
+
+    @property
+    def n_out(self) -> int:
+        return len(self.mean)
+
+    @staticmethod
+    def raw(x: torch.Tensor) -> torch.Tensor:
+        d = x.shape[-1] // 2
+        return torch.cat([x, (x[..., d:] - x[..., :d]).abs()], dim=-1)
+
+    @classmethod
+    def fit(cls, x: torch.Tensor) -> InputMap:
+        """Standardisation fitted on the rows ``x`` (n, 14); constant columns keep a scale of 1."""
+        f = cls.raw(x.double())
+        out = cls(x.shape[-1] // 2)
+        std = f.std(dim=0)
+        out.mean.copy_(f.mean(dim=0))
+        out.std.copy_(torch.where(std > 1e-12, std, torch.ones_like(std)))
+        return out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (self.raw(x) - self.mean) / self.std
+
+
 def _linears(widths: Sequence[int]) -> nn.ModuleList:
     return nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
 
 
 class SVNet(nn.Module):
-    """Baseline and transfer net: 14 -> 1024 -> 512 -> 256 -> 1, ReLU hidden, identity output."""
+    """Baseline and transfer net: 14 -> 1024 -> 512 -> 256 -> 1, ReLU hidden, identity output.
 
-    def __init__(self, hidden: Sequence[int] = HIDDEN, n_input: int = N_INPUT):
+    ``input_map``: an ``InputMap`` in front of HL1 (the strong-learner protocol), else the raw pair."""
+
+    def __init__(self, hidden: Sequence[int] = HIDDEN, n_input: int = N_INPUT, input_map: InputMap | None = None):
         super().__init__()
-        self.hidden = _linears([n_input, *hidden])  # hidden[k - 1] is HL k
+        self.input_map = input_map
+        self.hidden = _linears([input_map.n_out if input_map is not None else n_input, *hidden])
         self.out = nn.Linear(hidden[-1], 1)
 
     def layers(self) -> list[nn.Linear]:
@@ -38,6 +74,8 @@ class SVNet(nn.Module):
 
     def activations(self, x: torch.Tensor) -> list[torch.Tensor]:
         acts = []
+        if self.input_map is not None:
+            x = self.input_map(x)
         for layer in self.hidden:
             x = torch.relu(layer(x))
             acts.append(x)
@@ -69,7 +107,8 @@ class MTNet(nn.Module):
     characters a ModuleDict key cannot), so ``heads[j]`` belongs to ``robots[j]``.
     """
 
-    def __init__(self, robots: Sequence[str], sl: int, hidden: Sequence[int] = HIDDEN, n_input: int = N_INPUT):
+    def __init__(self, robots: Sequence[str], sl: int, hidden: Sequence[int] = HIDDEN, n_input: int = N_INPUT,
+                 input_map: InputMap | None = None):
         super().__init__()
         robots = tuple(robots)
         if len(robots) < 2 or len(set(robots)) != len(robots):
@@ -78,7 +117,8 @@ class MTNet(nn.Module):
             raise ConfigError(f"sl must be in 1..{len(hidden)}, got sl={sl}")
         self.robots = robots
         self.sl = sl
-        widths = [n_input, *hidden]
+        self.input_map = input_map
+        widths = [input_map.n_out if input_map is not None else n_input, *hidden]
         self.shared = _linears(widths[: sl + 1])  # shared[k - 1] is HL k, k <= sl
         self.heads = nn.ModuleList(_Head(widths[sl:]) for _ in robots)
 
@@ -92,6 +132,8 @@ class MTNet(nn.Module):
         return [*self.shared, *head.hidden, head.out]
 
     def trunk(self, x: torch.Tensor) -> torch.Tensor:
+        if self.input_map is not None:
+            x = self.input_map(x)
         for layer in self.shared:
             x = torch.relu(layer(x))
         return x

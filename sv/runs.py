@@ -12,9 +12,10 @@ from matplotlib.figure import Figure
 
 from .datasets.store import Dataset
 from .errors import ConfigError
-from .models import MTNet, SVNet
+from .models import InputMap, MTNet, SVNet
 from .tracking import Tracker
-from .train import TrainConfig, TrainResult, label_normaliser, train
+from .protocols import get as get_protocol
+from .train import TrainConfig, TrainResult, final_acc_key, label_normaliser, train
 from .train_batched import _resolve_all, group_configs, train_batched
 
 CURVES_ARTIFACT = "curves.png"
@@ -66,6 +67,9 @@ def log_result(run, result: TrainResult) -> None:
     single = result.config.kind != "mt"
     for robot, fit in result.fits.items():
         run.log_fit(fit, suffix="" if single else f"_{robot}")
+    if result.ok and result.best_epoch is not None:  # early stopping: the result is the best epoch's, not the last
+        run.log_metrics(result.epochs[-1], {"best_epoch": result.best_epoch,
+                                            **{final_acc_key(r): a for r, a in result.final_accuracy.items()}})
     if result.ok:
         run.log_state_dict(result.model.state_dict())
     run.log_figure(curves_figure(result.epochs, result.curves), CURVES_ARTIFACT)
@@ -126,7 +130,7 @@ def load_baseline_net(tracker: Tracker, run_id: str) -> SVNet:
         raise ConfigError(f"run {run_id} is not a baseline run (kind={run.params.get('kind')})")
     if run.status != "FINISHED":
         raise ConfigError(f"baseline run {run_id} did not finish (status {run.status})")
-    net = SVNet()
+    net = SVNet(input_map=_input_map(run))
     net.load_state_dict(tracker.load_state_dict(run_id))
     net.eval()
     return net
@@ -141,9 +145,14 @@ def load_mt_net(tracker: Tracker, run_id: str) -> MTNet:
     if run.status != "FINISHED":
         reason = run.tags.get("failure_reason", "")
         raise ConfigError(f"source run {run_id} did not finish (status {run.status}{': ' + reason if reason else ''})")
-    net = MTNet(run.params["robots"].split(","), int(run.params["sl"]))
+    net = MTNet(run.params["robots"].split(","), int(run.params["sl"]), input_map=_input_map(run))
     net.load_state_dict(tracker.load_state_dict(run_id))
     return net
+
+
+def _input_map(run) -> InputMap | None:
+    """An empty InputMap for a run of a protocol that has one (its state dict fills it), else None."""
+    return InputMap() if get_protocol(run.params.get("protocol", "paper")).input_map else None
 
 
 def curves_figure(epochs: list[int], curves: dict[str, list[float]]) -> Figure:

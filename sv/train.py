@@ -22,6 +22,11 @@ Definitions used everywhere in sv-bench:
   steps (paper: batch 1, 10, 1000 for 100, 1000, 100k samples).
 * **Divergence**: a non-finite loss or weight stops the run with status
   ``failed`` and a reason; failed runs carry no curve fit and must not be averaged.
+* **Protocol** (``TrainConfig.protocol``): ``paper`` (the default; everything above) or ``modern``
+  (``sv.protocols``: standardised input features, AdamW with warm-up and cosine, relative-error loss,
+  early stopping on the validation split). Under ``modern``, ``train_loss`` is the mean relative error
+  (no unit), the full data size is the training file less its validation rows, and the final accuracy
+  is the eval accuracy of the epoch with the best validation accuracy (``TrainResult.best_epoch``).
 * **Precision** (``TrainConfig.precision``): ``fp32`` (the default) is IEEE float32 throughout;
   ``tf32`` lets CUDA matmuls use TF32 tensor cores (inputs rounded to a 10-bit mantissa, float32
   accumulation; ``precision_mode``). On the CPU both are float32.
@@ -30,6 +35,7 @@ Definitions used everywhere in sv-bench:
 from __future__ import annotations
 
 import contextlib
+import copy
 import numbers
 import os
 import random
@@ -44,7 +50,9 @@ from .datasets.store import Dataset
 from .errors import ConfigError, DatasetError
 from .gains import CurveFit, fit_curve
 from .gradnorm import GradNorm
-from .models import N_HIDDEN, MTNet, SVNet, transfer_init
+from .models import N_HIDDEN, InputMap, MTNet, SVNet, transfer_init
+from .protocols import ADAMW_BETAS, ADAMW_EPS, PROTOCOLS, lr_factor
+from .protocols import get as get_protocol
 
 KINDS = ("baseline", "mt", "transfer")
 PRECISIONS = ("fp32", "tf32")
@@ -52,8 +60,9 @@ STEPS_PER_EPOCH = 100
 NORMALISER_ROBOT = "kuka"
 
 
-def default_batch_size(datasize: int) -> int:
-    return max(1, datasize // STEPS_PER_EPOCH)
+def default_batch_size(datasize: int, protocol: str = "paper") -> int:
+    """The batch rule of a protocol (paper: max(1, n // 100))."""
+    return get_protocol(protocol).batch_size(datasize, STEPS_PER_EPOCH)
 
 
 def pick_device(name: str = "auto") -> str:
@@ -82,7 +91,7 @@ class TrainConfig:
     hl: int | None = None
     datasize: int | None = None
     epochs: int = 100
-    lr: float = 0.1
+    lr: float | None = None  # None: the protocol's (paper 0.1, modern 1e-3)
     batch_size: int | None = None
     seed: int = 0
     device: str = "auto"
@@ -92,9 +101,13 @@ class TrainConfig:
     # the likely framework of the paper, start at 0.1; so do we.
     adagrad_init: float = 0.1
     precision: str = "fp32"  # one of PRECISIONS: "tf32" = TF32 matmuls on CUDA (precision_mode)
+    protocol: str = "paper"  # sv.protocols.PROTOCOLS
 
     def __post_init__(self):
         object.__setattr__(self, "robots", tuple(self.robots))
+        if self.lr is None:
+            object.__setattr__(self, "lr", get_protocol(self.protocol).lr)
+        get_protocol(self.protocol)
         if self.kind not in KINDS:
             raise ConfigError(f"kind must be one of {', '.join(KINDS)}, got kind={self.kind!r}")
         for name in (*self.robots, *([self.target] if self.target else [])):
@@ -157,10 +170,17 @@ class TrainConfig:
             if robot not in dataset.robots:
                 raise ConfigError(f"robot {robot!r} is not in dataset {dataset.path} (has {', '.join(dataset.robots)})")
         n_train = dataset.size("train")
-        datasize = cfg.datasize or n_train
+        if PROTOCOLS[cfg.protocol].early_stopping:  # the validation rows are not trained on
+            datasize = cfg.datasize or dataset.n_fit
+            if datasize > dataset.n_fit:
+                raise DatasetError(f"datasize={datasize} overlaps the validation split of {dataset.path} (its last "
+                                   f"{dataset.n_val} of {n_train} training rows); protocol {cfg.protocol} needs "
+                                   f"datasize <= {dataset.n_fit}")
+        else:
+            datasize = cfg.datasize or n_train
         if datasize > n_train:
             raise DatasetError(f"datasize={datasize} is larger than the training split of {dataset.path} ({n_train} rows)")
-        batch_size = cfg.batch_size or default_batch_size(datasize)
+        batch_size = cfg.batch_size or default_batch_size(datasize, cfg.protocol)
         if batch_size > datasize:
             raise ConfigError(f"batch_size={batch_size} is larger than datasize={datasize}")
         return replace(cfg, datasize=datasize, batch_size=batch_size, device=pick_device(cfg.device))
@@ -169,13 +189,18 @@ class TrainConfig:
         """Short human name, e.g. transfer-baxter-hl1-from-kuka,wam-sl1-n100-s0 (MLflow run name)."""
         parts = {"baseline": [self.target], "mt": [",".join(self.robots), f"sl{self.sl}"],
                  "transfer": [self.target, f"hl{self.hl}", "from", ",".join(self.robots), f"sl{self.sl}"]}
-        return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}"])
+        tail = [] if self.protocol == "paper" else [self.protocol]
+        return "-".join([self.kind, *parts[self.kind], f"n{self.datasize}", f"s{self.seed}", *tail])
 
     def params(self) -> dict[str, str]:
         """MLflow params (strings; 'none' for unset). Call on a resolved config."""
         keys = ("kind", "robots", "target", "sl", "hl", "datasize", "seed", "lr", "adagrad_init", "batch_size", "epochs",
-                "device", "precision")
+                "device", "precision", "protocol")
         out = {k: getattr(self, k) for k in keys}
+        proto = PROTOCOLS[self.protocol]
+        if proto.optimiser != "adagrad":
+            del out["adagrad_init"]
+            out.update(optimiser=proto.optimiser, weight_decay=proto.weight_decay, loss=proto.loss)
         out["robots"] = ",".join(self.robots)
         if self.kind == "mt":
             out["gradnorm_lr"] = self.gradnorm_lr
@@ -190,6 +215,17 @@ def eval_acc_key(robot: str) -> str:
 def eval_loss_key(robot: str) -> str:
     """Metric/curve name of a robot's eval MSE (litres^2)."""
     return f"eval_loss_{robot}"
+
+
+def val_acc_key(robot: str) -> str:
+    """Metric/curve name of a robot's validation accuracy (runs that validate: ``sv.protocols``, tuning)."""
+    return f"val_acc_{robot}"
+
+
+def final_acc_key(robot: str) -> str:
+    """Metric name of the accuracy a run reports as its result when it differs from the last epoch's
+    (early stopping: the eval accuracy of the best validation epoch)."""
+    return f"final_acc_{robot}"
 
 
 def gradnorm_key(robot: str) -> str:
@@ -214,6 +250,7 @@ class TrainResult:
     normaliser_litres: float
     model: nn.Module
     run_id: str | None = None
+    best_epoch: int | None = None  # early stopping: the epoch whose net is kept (its eval accuracy is final)
 
     @property
     def ok(self) -> bool:
@@ -232,10 +269,26 @@ def label_normaliser(dataset: Dataset) -> tuple[str, float]:
     return robot, float(dataset.labels("train", robot).max())
 
 
+def input_map(cfg: TrainConfig, dataset: Dataset) -> InputMap | None:
+    """The protocol's input standardisation: fitted on the inputs of every training row outside the validation
+    split (inputs only, the same pairs for every robot), so it is the same for every data size and robot and
+    a transferred HL1 sees the inputs it was trained on."""
+    if not PROTOCOLS[cfg.protocol].input_map:
+        return None
+    return InputMap.fit(torch.tensor(dataset.inputs("train", dataset.n_fit)))
+
+
+def losses_of(pred: torch.Tensor, y: torch.Tensor, protocol: str, dim: int = 0) -> torch.Tensor:
+    """Per-robot training loss of normalised predictions over ``dim`` (the rows): MSE or mean relative error."""
+    if PROTOCOLS[protocol].loss == "relative":
+        return ((pred - y).abs() / y).mean(dim=dim)
+    return ((pred - y) ** 2).mean(dim=dim)
+
+
 MT_INIT_STREAM = 0x4D54  # "MT": MT-Nets draw their initial weights from their own stream
 
 
-def build_model(cfg: TrainConfig, source: MTNet | None = None) -> nn.Module:
+def build_model(cfg: TrainConfig, source: MTNet | None = None, inputs: InputMap | None = None) -> nn.Module:
     """Fresh weights from the torch seed; an MT-Net's from a stream of its own.
 
     A baseline and a transfer of the same seed start from the same weights, so a transfer differs
@@ -247,8 +300,8 @@ def build_model(cfg: TrainConfig, source: MTNet | None = None) -> nn.Module:
         mt_seed = int(np.random.SeedSequence([cfg.seed, MT_INIT_STREAM]).generate_state(1)[0])
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(mt_seed)
-            return MTNet(cfg.robots, cfg.sl)
-    net = SVNet()
+            return MTNet(cfg.robots, cfg.sl, input_map=copy.deepcopy(inputs))
+    net = SVNet(input_map=copy.deepcopy(inputs))
     return transfer_init(net, source, cfg.hl) if cfg.kind == "transfer" else net
 
 
@@ -312,45 +365,78 @@ def divergence(train_loss: float, eval_loss: list[float], weights_finite: bool) 
     return None
 
 
+def _optimiser(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
+    proto = PROTOCOLS[cfg.protocol]
+    if proto.optimiser == "adamw":
+        return torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=ADAMW_BETAS, eps=ADAMW_EPS,
+                                 weight_decay=proto.weight_decay)
+    return torch.optim.Adagrad(model.parameters(), lr=cfg.lr, initial_accumulator_value=cfg.adagrad_init)
+
+
+@dataclass
+class _Best:
+    """Early stopping's record: the best mean validation accuracy, its epoch, weights and eval accuracies."""
+
+    score: float
+    epoch: int
+    state: dict
+    eval_acc: list[float]
+
+
 def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
-          on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
-    """Train one network; ``on_epoch(epoch, metrics)`` is called after every epoch."""
+          on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+          validate: bool | None = None) -> TrainResult:
+    """Train one network; ``on_epoch(epoch, metrics)`` is called after every epoch.
+
+    ``validate``: also compute the validation accuracy every epoch (``val_acc_<robot>``; None: when the
+    protocol early-stops). Tuning validates paper-protocol runs this way."""
     cfg = cfg.resolve(dataset, source)
+    proto = PROTOCOLS[cfg.protocol]
+    validate = proto.early_stopping if validate is None else validate
     robots, n, bs = cfg.train_robots, cfg.datasize, cfg.batch_size
     norm_robot, scale = label_normaliser(dataset)
     x, y = _tensors(dataset, "train", robots, n, cfg.device)
     y = y / scale
     x_eval, y_eval = _tensors(dataset, "eval", robots, None, cfg.device)
+    x_val, y_val = _tensors(dataset, "val", robots, None, cfg.device) if validate else (None, None)
+    inputs = input_map(cfg, dataset)
     curves: dict[str, list[float]] = {}
     epochs: list[int] = []
-    status, reason = "finished", None
+    status, reason, best = "finished", None, None
+    steps = -(-n // bs)
     with _deterministic(cfg.seed), precision_mode(cfg.precision):
-        model = build_model(cfg, source).to(cfg.device)
-        opt = torch.optim.Adagrad(model.parameters(), lr=cfg.lr, initial_accumulator_value=cfg.adagrad_init)
+        model = build_model(cfg, source, inputs).to(cfg.device)
+        opt = _optimiser(cfg, model)
         gn = GradNorm(len(robots), model.last_shared().weight, lr=cfg.gradnorm_lr) if cfg.kind == "mt" else None
         order = torch.Generator().manual_seed(cfg.seed)  # data order, independent of init
         for epoch in range(1, cfg.epochs + 1):
             model.train()
             perm = torch.randperm(n, generator=order).to(cfg.device)
             loss_sum = torch.zeros((), device=cfg.device)  # summed on device: no sync per step
-            for start in range(0, n, bs):
+            for k, start in enumerate(range(0, n, bs)):
                 idx = perm[start:start + bs]
-                losses = ((model(x[idx]).reshape(len(idx), -1) - y[idx]) ** 2).mean(dim=0)  # MSE per robot
+                losses = losses_of(model(x[idx]).reshape(len(idx), -1), y[idx], cfg.protocol)  # per robot
                 opt.zero_grad(set_to_none=True)
                 if gn is None:
                     losses.sum().backward()
                 else:
                     gn.backward(losses)
+                if proto.warmup:
+                    opt.param_groups[0]["lr"] = cfg.lr * lr_factor((epoch - 1) * steps + k, cfg.epochs * steps,
+                                                                   proto.warmup)
                 opt.step()
                 if gn is not None:
                     gn.step()
                 loss_sum += losses.detach().mean() * len(idx)
-            train_loss = loss_sum.item() / n * scale**2
+            train_loss = loss_sum.item() / n * (scale**2 if proto.loss == "mse" else 1.0)
             eval_loss, eval_acc = evaluate(model, x_eval, y_eval, scale)
             metrics = {"train_loss": train_loss}
+            val_acc = evaluate(model, x_val, y_val, scale)[1] if validate else []
             for j, robot in enumerate(robots):
                 metrics[eval_loss_key(robot)] = eval_loss[j]
                 metrics[eval_acc_key(robot)] = eval_acc[j]
+                if validate:
+                    metrics[val_acc_key(robot)] = val_acc[j]
                 if gn is not None:
                     metrics[gradnorm_key(robot)] = float(gn.weights[j].detach())
             epochs.append(epoch)
@@ -362,6 +448,16 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
             if why := divergence(train_loss, eval_loss, weights_finite):
                 status, reason = "failed", f"diverged at epoch {epoch}: {why}"
                 break
+            if proto.early_stopping:
+                score = float(np.mean(val_acc))
+                if best is None or score > best.score:
+                    best = _Best(score, epoch, copy.deepcopy(model.state_dict()), list(eval_acc))
+                elif epoch - best.epoch >= proto.patience(cfg.epochs):
+                    break
     final = {r: curves[eval_acc_key(r)][-1] for r in robots}
+    if best is not None and status == "finished":
+        model.load_state_dict(best.state)
+        final = dict(zip(robots, best.eval_acc))
     fits = {r: fit_curve(epochs, curves[eval_acc_key(r)]) for r in robots} if status == "finished" else {}
-    return TrainResult(cfg, status, reason, epochs, curves, final, fits, norm_robot, scale, model)
+    return TrainResult(cfg, status, reason, epochs, curves, final, fits, norm_robot, scale, model,
+                       best_epoch=best.epoch if best is not None and status == "finished" else None)

@@ -37,6 +37,12 @@ trained in lock step:
   evaluation and one host sync. Retiring tasks rebuilds the stacks, so the graph is captured
   again. The eager path runs the same ``_step`` (gradients set to None instead of zeroed in
   place; GradNorm's Adam non-capturable): same numbers.
+* **Protocols** (``sv.protocols``): a group shares its protocol. Under ``modern`` the inputs go
+  through the group's ``sv.train.input_map`` once, on the host side of the loop (the stacks start at
+  HL1), the loss is the relative error, AdamW is done by hand like Adagrad (per-task lr, torch's
+  update order, the warm-up/cosine factor computed on the device from a step counter, so it is
+  graph-safe), and every epoch the validation accuracy picks each task's best weights (kept as
+  stacked copies) and retires a task after ``patience`` epochs without a better one.
 * **Failures.** After every epoch each task is checked by ``sv.train.divergence``
   (non-finite train loss, eval loss or weights). A failed task gets status ``failed``
   with the same reason text, keeps its curves up to that epoch and its (diverged)
@@ -65,6 +71,7 @@ from .errors import ConfigError
 from .gains import fit_curve
 from .gradnorm import GradNorm
 from .models import MTNet, SVNet
+from .protocols import ADAMW_BETAS, ADAMW_EPS, PROTOCOLS
 from .train import (
     TrainConfig,
     TrainResult,
@@ -75,9 +82,12 @@ from .train import (
     eval_acc_key,
     eval_loss_key,
     gradnorm_key,
+    input_map,
     label_normaliser,
+    losses_of,
     pick_device,
     precision_mode,
+    val_acc_key,
 )
 
 ADAGRAD_EPS = 1e-10  # torch.optim.Adagrad's default
@@ -112,9 +122,9 @@ def group_key(cfg: TrainConfig, mix_batch_sizes: bool = True) -> tuple:
     """Configs with equal keys can be trained in one batch. Resolved or not (the batch size and device
     are taken as ``TrainConfig.resolve`` fills them), so a scheduler can group tasks before loading data.
     ``mix_batch_sizes=False`` adds the batch size (one batch size per group)."""
-    bs = cfg.batch_size or default_batch_size(cfg.datasize)
+    bs = cfg.batch_size or default_batch_size(cfg.datasize, cfg.protocol)
     key = (*shape_key(cfg), *(() if mix_batch_sizes else (bs,)), -(-cfg.datasize // bs), pick_device(cfg.device),
-           cfg.precision)
+           cfg.precision, cfg.protocol)
     return (*key, cfg.gradnorm_lr) if cfg.kind == "mt" else key
 
 
@@ -213,19 +223,21 @@ class _Stack:
             for j, p in enumerate(self.params):
                 self.params[j] = p.detach()[self.rows(tasks, j)].clone().requires_grad_(True)
 
-    def write_into(self, t: int, model: nn.Module) -> None:
-        """Copy task ``t``'s weights into ``model`` (an SVNet/MTNet of the same shape)."""
+    def write_into(self, t: int, model: nn.Module, params: Sequence[torch.Tensor] | None = None) -> None:
+        """Copy task ``t``'s weights (of ``params``, stacked like ``self.params``; None: the live ones) into
+        ``model`` (an SVNet/MTNet of the same shape)."""
         trunk, heads = _layer_lists(model)
         R = self.n_robots
+        params = self.params if params is None else params
         with torch.no_grad():
             for k, layer in enumerate(trunk):
-                layer.weight.copy_(self.params[2 * k][t].T)
-                layer.bias.copy_(self.params[2 * k + 1][t, 0])
+                layer.weight.copy_(params[2 * k][t].T)
+                layer.bias.copy_(params[2 * k + 1][t, 0])
             off = 2 * self.n_trunk
             for j, head in enumerate(heads):
                 for k, layer in enumerate(head):
-                    layer.weight.copy_(self.params[off + 2 * k][t * R + j].T)
-                    layer.bias.copy_(self.params[off + 2 * k + 1][t * R + j, 0])
+                    layer.weight.copy_(params[off + 2 * k][t * R + j].T)
+                    layer.bias.copy_(params[off + 2 * k + 1][t * R + j, 0])
 
 
 # ---------------------------------------------------------------- the loop
@@ -240,6 +252,8 @@ class _Task:
     epochs: list
     status: str = "running"
     reason: str | None = None
+    best_epoch: int | None = None  # early stopping
+    best_eval: list[float] | None = None
 
 
 def _per_task(values: Sequence[float], stack: _Stack, j: int, device) -> torch.Tensor:
@@ -282,11 +296,22 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
     x_eval = torch.tensor(dataset.inputs("eval", None), device=device)
     y_eval = torch.tensor(np.stack([dataset.labels("eval", r, None) for r in robots], axis=1),
                           dtype=torch.float32, device=device)
+    val = None
+    if PROTOCOLS[cfgs[0].protocol].early_stopping:
+        val = (torch.tensor(dataset.inputs("val", None), device=device),
+               torch.tensor(np.stack([dataset.labels("val", r, None) for r in robots], axis=1), dtype=torch.float32,
+                            device=device))
+    inputs = input_map(cfgs[0], dataset)  # the group's protocol; the same map for every task (sv.train.input_map)
+    if inputs is not None:  # mapped once here; the stacks start at HL1
+        with torch.no_grad():
+            imap = inputs.to(device)
+            x, x_eval = imap(x), imap(x_eval)
+            val = (imap(val[0]), val[1]) if val is not None else None
 
     tasks = []
     for i, (cfg, src) in enumerate(zip(cfgs, sources)):
         with _deterministic(cfg.seed):  # the same init as sv.train.train
-            model = build_model(cfg, src).to(device)
+            model = build_model(cfg, src, inputs).to(device)
         tasks.append(_Task(i, cfg, model, [robots.index(r) for r in cfg.train_robots],
                            torch.Generator().manual_seed(cfg.seed), {}, []))
     is_mt = cfgs[0].kind == "mt"
@@ -295,15 +320,18 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
     # on the current device's stream
     with _deterministic(cfgs[0].seed), precision_mode(cfgs[0].precision), \
             torch.cuda.device(device) if torch.device(device).type == "cuda" else contextlib.nullcontext():
-        _loop(tasks, x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs)
+        _loop(tasks, x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs, val)
 
     results = []
     for t in tasks:
         names = t.cfg.train_robots
         final = {r: t.curves[eval_acc_key(r)][-1] for r in names}
-        fits = {r: fit_curve(t.epochs, t.curves[eval_acc_key(r)]) for r in names} if t.status == "finished" else {}
+        ok = t.status == "finished"
+        if ok and t.best_eval is not None:
+            final = dict(zip(names, t.best_eval))
+        fits = {r: fit_curve(t.epochs, t.curves[eval_acc_key(r)]) for r in names} if ok else {}
         results.append(TrainResult(t.cfg, t.status, t.reason, t.epochs, t.curves, final, fits, norm_robot, scale,
-                                   t.model))
+                                   t.model, best_epoch=t.best_epoch if ok else None))
     return results
 
 
@@ -335,6 +363,7 @@ class _Batch:
     def __init__(self, live: list[_Task], device):
         bs = [t.cfg.batch_size for t in live]
         self.bs = torch.tensor(bs, device=device)
+        self.protocol = live[0].cfg.protocol
         self.n = torch.tensor([t.cfg.datasize for t in live], device=device)
         self.cols = torch.tensor([t.cols for t in live], device=device)  # (T, R) label columns
         self.ar = torch.arange(max(bs), device=device)
@@ -370,8 +399,17 @@ def _capturable(gn: GradNorm) -> None:
         state["step"] = state["step"].to(gn.weights.device)
 
 
+def lr_factor_tensor(step: torch.Tensor, total: torch.Tensor, warmup: float) -> torch.Tensor:
+    """``sv.protocols.lr_factor`` of a device step counter (0-based) for per-task step totals (T,)."""
+    warm = torch.round(warmup * total).clamp_min(1)
+    lin = (step + 1) / warm
+    cos = 0.5 * (1.0 + torch.cos(torch.pi * ((step - warm) / (total - warm).clamp_min(1)).clamp(max=1.0)))
+    return torch.where(step < warm, lin, cos)
+
+
 class _Optimiser:
-    """Adagrad by hand (lr and the starting accumulator may differ per task) and, for MT-Nets, GradNorm.
+    """Adagrad or AdamW by hand (lr, and Adagrad's starting accumulator, may differ per task) and, for
+    MT-Nets, GradNorm.
 
     ``in_place``: gradients stay the same tensors from step to step, zeroed in place (a CUDA graph
     needs them static); otherwise set to None before each backward, as sv.train's ``zero_grad``.
@@ -385,8 +423,17 @@ class _Optimiser:
         def per_task(values, j):
             return _per_task(values, stack, j, device)
 
-        self.accum = [torch.empty_like(p).copy_(per_task([t.cfg.adagrad_init for t in live], j).expand_as(p))
-                      for j, p in enumerate(stack.params)]
+        proto = PROTOCOLS[live[0].cfg.protocol]  # part of the group key
+        self.adamw, self.wd, self.warmup = proto.optimiser == "adamw", proto.weight_decay, proto.warmup
+        if self.adamw:
+            self.m = [torch.zeros_like(p) for p in stack.params]
+            self.v = [torch.zeros_like(p) for p in stack.params]
+            self.t = torch.zeros((), device=device)  # optimiser steps taken (the same for every task of a group)
+            self.total = torch.tensor([float(t.cfg.epochs * steps_per_epoch(t.cfg)) for t in live], device=device)
+            self.accum = []
+        else:
+            self.accum = [torch.empty_like(p).copy_(per_task([t.cfg.adagrad_init for t in live], j).expand_as(p))
+                          for j, p in enumerate(stack.params)]
         # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA.
         self.neg_lr = [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
                        for j, p in enumerate(stack.params)]
@@ -414,13 +461,34 @@ class _Optimiser:
             # Kept until the next step's are made, as in the loop this came from: on the CPU, freeing them
             # earlier lets malloc hand the pages back to the OS and fault them in again every step (~25 %).
             self.grads = grads = [p.grad for p in params]
-            torch._foreach_addcmul_(self.accum, grads, grads, value=1)
-            self.std = std = torch._foreach_sqrt(self.accum)
-            torch._foreach_add_(std, ADAGRAD_EPS)
-            torch._foreach_mul_(grads, self.neg_lr)
-            torch._foreach_addcdiv_(params, grads, std)
+            if self.adamw:
+                self._adamw(params, grads)
+            else:
+                torch._foreach_addcmul_(self.accum, grads, grads, value=1)
+                self.std = std = torch._foreach_sqrt(self.accum)
+                torch._foreach_add_(std, ADAGRAD_EPS)
+                torch._foreach_mul_(grads, self.neg_lr)
+                torch._foreach_addcdiv_(params, grads, std)
             if self.gn is not None:
                 self.gn.step()
+
+    def _adamw(self, params, grads) -> None:
+        """torch.optim.AdamW's update in its order, with per-task lr times the warm-up/cosine factor."""
+        stack, (b1, b2) = self.stack, ADAMW_BETAS
+        factor = lr_factor_tensor(self.t, self.total, self.warmup)  # (T,)
+        neg_lr = [nl * factor.repeat_interleave(stack.per_task[j])[:, None, None] for j, nl in enumerate(self.neg_lr)]
+        torch._foreach_add_(params, torch._foreach_mul(params, neg_lr), alpha=self.wd)  # p *= 1 - lr * wd
+        self.t += 1
+        torch._foreach_lerp_(self.m, grads, 1 - b1)
+        torch._foreach_mul_(self.v, b2)
+        torch._foreach_addcmul_(self.v, grads, grads, value=1 - b2)
+        bc1 = 1 - torch.pow(b1, self.t)
+        bc2_sqrt = torch.sqrt(1 - torch.pow(b2, self.t))
+        self.std = denom = torch._foreach_div(torch._foreach_sqrt(self.v), bc2_sqrt)
+        torch._foreach_add_(denom, ADAMW_EPS)
+        step = torch._foreach_div(self.m, denom)
+        torch._foreach_mul_(step, torch._foreach_div(neg_lr, bc1))
+        torch._foreach_add_(params, step)
 
     def keep(self, tasks: torch.Tensor) -> None:
         """Keep the optimiser state of ``tasks`` only (after ``_Stack.keep``)."""
@@ -428,8 +496,13 @@ class _Optimiser:
         self.grads = self.std = None
         for j in range(len(stack.params)):
             r = stack.rows(tasks, j)
-            self.accum[j] = self.accum[j][r].clone()
+            if self.adamw:
+                self.m[j], self.v[j] = self.m[j][r].clone(), self.v[j][r].clone()
+            else:
+                self.accum[j] = self.accum[j][r].clone()
             self.neg_lr[j] = self.neg_lr[j][r].clone()
+        if self.adamw:
+            self.total = self.total[tasks].clone()
         if self.gn is not None:
             self.gn.keep_models(tasks, stack.last_shared_weight())
             if self.in_place and tasks.device.type == "cuda":
@@ -445,12 +518,12 @@ def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _
     idx = torch.gather(batch.perm, 1, pos)
     pred = stack.forward(x[idx])  # (T, B, R)
     truth = torch.gather(y[idx], 2, batch.cols[:, None, :].expand(T, B, R))
-    sq = (pred - truth) ** 2
-    if batch.ragged:
-        mask = (batch.ar < cnt[:, None]).to(sq.dtype)[:, :, None]
-        losses = (sq * mask).sum(dim=1) / cnt[:, None].clamp_min(1)  # (T, R)
+    if batch.ragged:  # elementwise losses (losses_of over one row), masked, averaged over each task's rows
+        err = losses_of(pred[..., None], truth[..., None], batch.protocol, dim=-1)
+        mask = (batch.ar < cnt[:, None]).to(err.dtype)[:, :, None]
+        losses = (err * mask).sum(dim=1) / cnt[:, None].clamp_min(1)  # (T, R)
     else:
-        losses = sq.mean(dim=1)
+        losses = losses_of(pred, truth, batch.protocol, dim=1)
     opt.step(losses)
     with torch.no_grad():
         batch.loss_sum += losses.detach().mean(dim=1) * cnt
@@ -477,9 +550,36 @@ def _capture(step: Callable[[], None], warmup: int, device):
     return graph
 
 
-def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs: bool):
+class _Best:
+    """Early stopping on the device: each task's best mean validation accuracy and a stacked copy of its
+    weights at that epoch (updated in place where a task improved)."""
+
+    def __init__(self, stack: _Stack):
+        self.stack = stack
+        self.score = torch.full((stack.n_tasks,), -torch.inf, device=stack.params[0].device)
+        self.params = [p.detach().clone() for p in stack.params]
+
+    @torch.no_grad()
+    def update(self, val_acc: torch.Tensor) -> torch.Tensor:
+        """(T, R) validation accuracies -> (T,) improved flags (float); the improved tasks' weights are copied."""
+        score = val_acc.mean(dim=1)
+        better = score > self.score
+        self.score = torch.where(better, score, self.score)
+        for j, p in enumerate(self.stack.params):
+            rows = better.repeat_interleave(self.stack.per_task[j])[:, None, None]
+            self.params[j] = torch.where(rows, p.detach(), self.params[j])
+        return better.float()
+
+    def keep(self, tasks: torch.Tensor) -> None:
+        self.score = self.score[tasks]
+        self.params = [b[self.stack.rows(tasks, j)] for j, b in enumerate(self.params)]
+
+
+def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs: bool, val=None):
     live = list(tasks)  # tasks still training, in stack order
     stack = _Stack([t.model for t in live])
+    best = _Best(stack) if val is not None else None  # val: (x, y) of the validation split, for early stopping
+    proto = PROTOCOLS[live[0].cfg.protocol]
     R = stack.n_robots
     opt = _Optimiser(stack, live, is_mt, in_place=graphs)
     batch = _Batch(live, device)
@@ -501,24 +601,36 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
             else:
                 _step(stack, batch, x, y, opt)
         eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, batch.cols, scale)
+        # One packed tensor, one sync: [loss sums T | eval loss T*R | eval acc T*R | finite T | GradNorm T*R |
+        # val acc T*R, improved T]
         parts = [batch.loss_sum, eval_loss.flatten(), eval_acc.flatten(), stack.finite().float()]
         if opt.gn is not None:
             parts.append(opt.gn.weights.detach().flatten())
+        if best is not None:
+            val_acc = _evaluate(stack, val[0], val[1], batch.cols, scale)[1]
+            parts += [val_acc.flatten(), best.update(val_acc)]
         packed = torch.cat(parts)
         perm = _draw_perms(live, batch.width, pin)  # next epoch's order, on the host while the device works
         values = packed.tolist()  # the epoch's one host sync
-        # As sv.train: the float32 sum, then Python floats / n * scale**2.
-        train_loss = [v / t.cfg.datasize * scale**2 for v, t in zip(values[:T], live)]
+        # As sv.train: the float32 sum, then Python floats / n (* scale**2 for an MSE).
+        unit = scale**2 if proto.loss == "mse" else 1.0
+        train_loss = [v / t.cfg.datasize * unit for v, t in zip(values[:T], live)]
         eval_loss = [values[T + i * R:T + (i + 1) * R] for i in range(T)]
         eval_acc = [values[T + T * R + i * R:T + T * R + (i + 1) * R] for i in range(T)]
         finite = [v != 0.0 for v in values[T + 2 * T * R:2 * T + 2 * T * R]]
-        weights = values[2 * T + 2 * T * R:] if opt.gn is not None else None
+        at = 2 * T + 2 * T * R
+        weights = values[at:at + T * R] if opt.gn is not None else None
+        at += T * R if opt.gn is not None else 0
+        val_acc = [values[at + i * R:at + (i + 1) * R] for i in range(T)] if best is not None else None
+        improved = values[at + T * R:at + T * R + T] if best is not None else None
         keep = []
         for i, t in enumerate(live):
             metrics = {"train_loss": train_loss[i]}
             for j, robot in enumerate(t.cfg.train_robots):
                 metrics[eval_loss_key(robot)] = eval_loss[i][j]
                 metrics[eval_acc_key(robot)] = eval_acc[i][j]
+                if val_acc is not None:
+                    metrics[val_acc_key(robot)] = val_acc[i][j]
                 if weights is not None:
                     metrics[gradnorm_key(robot)] = weights[i * R + j]
             t.epochs.append(epoch)
@@ -527,11 +639,17 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
             if on_epoch is not None:
                 on_epoch(t.index, epoch, metrics)
             why = divergence(train_loss[i], eval_loss[i], finite[i])
+            if improved is not None and improved[i]:
+                t.best_epoch, t.best_eval = epoch, list(eval_acc[i])
             if why:
                 t.status, t.reason = "failed", f"diverged at epoch {epoch}: {why}"
             elif epoch >= t.cfg.epochs:
                 t.status = "finished"
-            if t.status != "running":
+            elif best is not None and epoch - t.best_epoch >= proto.patience(t.cfg.epochs):
+                t.status = "finished"  # early stopping: no better validation accuracy for `patience` epochs
+            if t.status == "finished" and best is not None:
+                stack.write_into(i, t.model, best.params)  # the best epoch's weights
+            elif t.status != "running":
                 stack.write_into(i, t.model)
             else:
                 keep.append(i)
@@ -544,6 +662,8 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
             kt = torch.tensor(keep, dtype=torch.long, device=device)
             stack.keep(kt)
             opt.keep(kt)
+            if best is not None:
+                best.keep(kt)
             batch = _Batch(live, device)
             perm = perm[keep, :batch.width]
 

@@ -29,7 +29,12 @@ import pyarrow.parquet as pq
 from ..errors import DatasetError
 
 FORMAT_VERSION = 1
-SPLITS = ("train", "eval")
+SPLITS = ("train", "eval")  # the files
+VIEWS = ("train", "val", "eval")  # what code may read: "val" is the tail of the training file
+# The validation split: the LAST n_val rows of the training file, n_val = clip(n_train // 10, 10, 2000) (2,000 of
+# data/paper's 100,000). The first rows are what a data size n trains on, so for every n <= n_train - n_val the
+# validation pairs are the same pairs, disjoint from the training rows, for every robot and every data size.
+VAL_FRACTION, VAL_MIN, VAL_MAX = 10, 10, 2000
 N_JOINTS = 7
 C1_COLS = tuple(f"c1_{j}" for j in range(N_JOINTS))
 C2_COLS = tuple(f"c2_{j}" for j in range(N_JOINTS))
@@ -175,9 +180,21 @@ class Dataset:
     def content_hash(self) -> str:
         return self.meta["content_hash"]
 
+    @property
+    def n_val(self) -> int:
+        """Rows of the validation split (module docstring: the tail of the training file)."""
+        return validation_size(len(self.train))
+
+    @property
+    def n_fit(self) -> int:
+        """The most training rows that never overlap the validation split."""
+        return len(self.train) - self.n_val
+
     def split(self, name: str) -> pd.DataFrame:
-        if name not in SPLITS:
-            raise DatasetError(f"unknown split {name!r}; expected one of {', '.join(SPLITS)}")
+        if name not in VIEWS:
+            raise DatasetError(f"unknown split {name!r}; expected one of {', '.join(VIEWS)}")
+        if name == "val":
+            return self.train.iloc[self.n_fit:]
         return self.train if name == "train" else self.eval
 
     def size(self, split: str) -> int:
@@ -201,6 +218,11 @@ class Dataset:
         if n <= 0 or n > len(df):
             raise DatasetError(f"{self.path}: requested {n} {split} samples but the dataset has {len(df)}")
         return df.iloc[:n]
+
+
+def validation_size(n_train: int) -> int:
+    """n_val for a training file of ``n_train`` rows (at most half of it, for tiny test sets)."""
+    return min(max(n_train // VAL_FRACTION, VAL_MIN), VAL_MAX, n_train // 2)
 
 
 def load(folder: str | os.PathLike) -> Dataset:

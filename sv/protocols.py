@@ -1,0 +1,85 @@
+"""Training protocols: the paper's (the default, unchanged) and a strong learner's.
+
+Both train the same nets (``sv.models``: 1024-512-256, ReLU; MT-Nets with GradNorm; a transfer
+copies one hidden layer) on the same first n training rows; they differ in how:
+
+================  ==================================  ===============================================
+                  ``paper`` (Sec. V)                  ``modern``
+================  ==================================  ===============================================
+inputs            the raw pair (c1, c2), radians      ``sv.models.InputMap``: (c1, c2, |c2 - c1|),
+                                                      standardised on the training rows (module
+                                                      ``sv.train``: ``input_map``), saved in the net
+loss              MSE of normalised labels            mean relative error |pred - SV| / SV: the loss
+                                                      the accuracy measures
+optimiser         Adagrad, lr 0.1, accumulator 0.1    AdamW, lr 1e-3, weight decay 1e-2, betas (0.9,
+                                                      0.999); lr warms up linearly over the first 5 %
+                                                      of the steps, then follows a cosine to 0
+batch size        max(1, n // 100)                    clip(n // 100, 10, 1000): ~100 steps an epoch
+                                                      for n >= 1,000, 10 rows a step below
+epochs            the grid's (100)                    the grid's, as a budget: early stopping
+early stopping    none: the last epoch is the result  on the validation split (``sv.datasets.store``:
+                                                      the last rows of the training file): the net
+                                                      of the epoch with the best mean validation
+                                                      accuracy is kept; training stops after
+                                                      ``patience`` epochs without a better one
+full data size    the whole training file             the training file without the validation rows
+================  ==================================  ===============================================
+
+The constants were chosen on the validation split of ``data/paper`` at n = 100 (21 features beat
+the 49 of ``sv.references.features``; relative-error loss beat MSE); the eval split was not used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    optimiser: str  # "adagrad" | "adamw"
+    lr: float  # the default learning rate (a config may set its own)
+    loss: str  # "mse" | "relative"
+    input_map: bool  # standardised (c1, c2, |c2 - c1|) in front of the net
+    early_stopping: bool  # select the epoch on the validation split
+    min_batch: int = 1
+    max_batch: int | None = None
+    weight_decay: float = 0.0
+    warmup: float = 0.0  # fraction of the steps with a linear warm-up (then cosine); 0 with "adagrad"
+
+    def batch_size(self, datasize: int, steps_per_epoch: int = 100) -> int:
+        bs = max(self.min_batch, datasize // steps_per_epoch)
+        bs = min(bs, self.max_batch) if self.max_batch else bs
+        return max(1, min(bs, datasize))
+
+    def patience(self, epochs: int) -> int:
+        """Epochs without a better validation accuracy before a run stops."""
+        return max(5, epochs // 5)
+
+
+PAPER = Protocol("paper", optimiser="adagrad", lr=0.1, loss="mse", input_map=False, early_stopping=False)
+MODERN = Protocol("modern", optimiser="adamw", lr=1e-3, loss="relative", input_map=True, early_stopping=True,
+                  min_batch=10, max_batch=1000, weight_decay=1e-2, warmup=0.05)
+PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PAPER, MODERN)}
+ADAMW_BETAS = (0.9, 0.999)
+ADAMW_EPS = 1e-8  # torch.optim.AdamW's default
+
+
+def get(name: str) -> Protocol:
+    try:
+        return PROTOCOLS[name]
+    except KeyError:
+        raise ConfigError(f"protocol must be one of {', '.join(PROTOCOLS)}, got protocol={name!r}") from None
+
+
+def lr_factor(step: int, total: int, warmup: float) -> float:
+    """Learning-rate multiplier of optimiser step ``step`` (0-based) of ``total``: linear warm-up, then cosine.
+
+    ``sv.train_batched`` computes the same on device tensors (``lr_factor_tensor``)."""
+    warm = max(1, round(warmup * total))
+    if step < warm:
+        return (step + 1) / warm
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warm) / max(1, total - warm))))
