@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from sv import __version__
 from sv.errors import ConfigError, SVBenchError
@@ -263,13 +264,15 @@ def _grid_common(p, command: str) -> None:
                         f"or sqlite:///mlflow.db){writer}")
     p.add_argument("--experiment", type=text, default=None, help="MLflow experiment (default sv-bench)")
     p.add_argument("--protocol", choices=list(PROTOCOLS), default=None,
-                   help="training protocol (sv/protocols.py; default: the grid's): modern = the <grid>-modern grid")
+                   help="protocol of the grid's nets (sv/protocols.py; default: the grid's): modern = the <grid>-modern grid")
     p.add_argument("--precision", choices=list(PRECISIONS), default=None,
-                   help="matmul precision of the training tasks (default: the grid's, fp32); tf32: TF32 on CUDA")
+                   help="matmul precision of the grid's nets (default: the grid's, fp32); tf32: TF32 on CUDA")
 
 
 def _grid(args):
     """The grid a grid command names, under its --protocol and --precision."""
+    from .grids import get
+
     return get(args.grid).variant(protocol=args.protocol, precision=args.precision)
 
 
@@ -316,7 +319,6 @@ def _add_tasks(sub) -> None:
 def _cmd_tasks(args) -> int:
     from collections import Counter
 
-    from .grids import get
     from .listing import task_table
 
     rows, selection, note = task_table(_grid(args), seeds=args.seeds, tracking_uri=args.tracking_uri,
@@ -368,7 +370,6 @@ def _add_run(sub) -> None:
 
 def _cmd_run(args) -> int:
     from .executors.base import make_executor
-    from .grids import get
     from .outcomes import GRID_STATUSES
     from .run import run_grid
 
@@ -423,7 +424,6 @@ def _add_report(sub) -> None:
 
 
 def _cmd_report(args) -> int:
-    from .grids import get
     from .reports.grid import build_report, rebuild_report
 
     if args.rebuild:
@@ -449,7 +449,9 @@ def _add_tune(sub) -> None:
     p.add_argument("--kind", choices=["baseline", "transfer"], required=True,
                    help="tune a baseline, or a transfer from an MT-Net run (--source, --hl)")
     p.add_argument("--robot", type=text, required=True, help="the robot learnt (a transfer's unseen target)")
-    p.add_argument("--datasize", type=positive_int, required=True, help="training rows (the first N of the train split)")
+    p.add_argument("--datasize", type=positive_int, required=True,
+                   help="training rows (the first N of the train split), at most the rows before its validation split "
+                        "(the last n_val rows, which the study selects on)")
     p.add_argument("--trials", type=positive_int, required=True, help="run until this many trials are complete or pruned")
     p.add_argument("--storage", type=text, required=True,
                    help="Optuna RDB storage, e.g. sqlite:///tune.db (a plain path is a SQLite file)")
@@ -502,6 +504,25 @@ def _cmd_compare_tuned(args) -> int:
     return 0
 
 
+def _add_compare_protocols(sub) -> None:
+    p = sub.add_parser("compare-protocols",
+                       help="Table IV rows and tested claims of a paper- and a modern-protocol report of one grid, "
+                            "side by side")
+    p.add_argument("paper_dir", metavar="PAPER_DIR", type=text,
+                   help="report folder of the grid under the paper protocol (e.g. reports/full)")
+    p.add_argument("modern_dir", metavar="MODERN_DIR", type=text,
+                   help="report folder of the same grid under the modern protocol (e.g. reports/full-modern)")
+    p.add_argument("--out", type=text, default="reports/protocols", help="output folder (default %(default)s)")
+    p.set_defaults(func=_cmd_compare_protocols)
+
+
+def _cmd_compare_protocols(args) -> int:
+    from .reports.protocols import compare
+
+    print(compare(args.paper_dir, args.modern_dir, args.out) / "README.md")
+    return 0
+
+
 def _add_analyze(sub) -> None:
     p = sub.add_parser("analyze", help="network analysis of the full-data baselines (paper Sec. V-D: Table V, Figs. 5, 6)")
     _grid_common(p, "analyze")
@@ -514,18 +535,30 @@ def _add_analyze(sub) -> None:
                    help="SV sequence: SV(q_n, q_n+1) of each motion step (default) or SV(q_0, q_n)")
     p.add_argument("--device", type=torch_device, default="cpu",
                    help="engine device for the true SVs: cpu (default), auto, cuda or cuda:N")
+    p.add_argument("--true-sv", type=text, default=None, metavar="FILE",
+                   help="a .npz of the sweeps' true SVs: read if it exists (no robots or engine needed), else written")
+    p.add_argument("--engine-only", action="store_true",
+                   help="only compute the true SVs into --true-sv FILE (no runs needed), then stop")
     _tuned_args(p, "analyze")
     p.set_defaults(func=_cmd_analyze, interrupted="rerun the same command (the analysis is rebuilt from the runs)")
 
 
 def _cmd_analyze(args) -> int:
-    from .grids import get
-    from .reports.analysis import AnalysisOptions, analysis_folder, run_analysis
+    from .reports.analysis import AnalysisOptions, analysis_folder, run_analysis, save_true_svs
     from .session import GridSession
 
     options = AnalysisOptions(increments=args.increments, fixed=args.fixed, sequence=args.sequence,
-                              device=None if args.device == "auto" else args.device)
+                              device=None if args.device == "auto" else args.device, true_sv=args.true_sv)
     grid = _grid(args)
+    if args.true_sv and Path(args.true_sv).is_file():  # a file that is there must be one: checked before the store
+        from .reports.analysis import check_true_sv_file
+
+        check_true_sv_file(args.true_sv)
+    if args.engine_only:
+        session = GridSession.open(grid, seeds=args.seeds, tracking_uri=args.tracking_uri, experiment=args.experiment,
+                                   robots_dir=args.robots_dir, data=args.data, create=False)
+        print(save_true_svs(session, options))
+        return 0
     _check_out(analysis_folder(grid, args.out, args.tuned), "--out" if args.out else "analysis folder")
     if args.device != "cpu":  # an engine device that is not there fails before the runs are read
         from sv.sweep import resolve_device
@@ -548,7 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze,
-          _add_compare_tuned]
+          _add_compare_tuned, _add_compare_protocols]
 
 
 def main(argv: list[str] | None = None) -> int:

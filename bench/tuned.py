@@ -13,6 +13,7 @@ from sv.tuning import (
     default_study_name,
     load_study,
     storage_for,
+    selects_on,
     summary,
 )
 
@@ -29,10 +30,11 @@ class TunedBaseline:
     lr: float
     batch_size: int
     adagrad_init: float
-    best_value: float | None = None  # the study's best final eval accuracy (on its tuning seed)
+    best_value: float | None = None  # the study's best final accuracy on select_on's split (on its tuning seed)
     best_trial: int | None = None
     n_trials: int = 0  # complete + pruned
     tuning_seed: int | None = None
+    select_on: str = "val"  # the split the study selected on: "val", or "eval" (made before; sv.tuning.selects_on)
 
     def row(self) -> dict:
         return asdict(self)
@@ -155,7 +157,8 @@ def tuned_baselines(grid, studies, storage: str | None, *, dataset_hash: str | N
         s = summary(study)
         out[robot, size] = TunedBaseline(name, robot, int(size), hp["lr"], hp["batch_size"], hp["adagrad_init"],
                                          s.get("best_value"), s.get("best_trial"),
-                                         sum(s["trials"].get(k, 0) for k in ("COMPLETE", "PRUNED")), cfg.get("seed"))
+                                         sum(s["trials"].get(k, 0) for k in ("COMPLETE", "PRUNED")), cfg.get("seed"),
+                                         selects_on(study))
     return out
 
 

@@ -13,18 +13,25 @@ exposes for one baseline or transfer configuration:
 The optimiser itself (Adagrad) is not tuned: TrainConfig has no optimiser field.
 Epochs are fixed (``--epochs``): they are the budget the speedup is measured in.
 
-Objective: the final eval accuracy (maximised). After every epoch a trial reports
-its eval accuracy (``trial.report(acc, epoch)``) and a ``MedianPruner`` stops it
-when it is below the median of earlier trials at that epoch (``optuna.TrialPruned``);
-a diverged run is pruned too. The sampler is ``TPESampler`` seeded by ``seed`` (and, on
-resume, the number of trials so far).
+Objective: the final epoch's **validation** accuracy (maximised), ``val_acc_<robot>`` of
+``sv.train.train(..., validate=True)``. The validation split is the last ``n_val`` rows of the training
+file (``sv.datasets.store``: n_val = clip(n_train // 10, 10, 2000)); the data size is at most
+``dataset.n_fit`` = n_train - n_val (a larger one is refused before any trial runs), so a trial never
+trains on it and every trial, robot and data size of one dataset is judged on the same pairs. The eval
+split is never used to select: trials still log their eval metrics to MLflow (``eval_acc_<robot>``),
+and the tables are computed on it. After every epoch a trial reports its validation accuracy
+(``trial.report(acc, epoch)``) and a ``MedianPruner`` stops it when it is below the median of earlier
+trials at that epoch (``optuna.TrialPruned``); a diverged run is pruned too. The sampler is
+``TPESampler`` seeded by ``seed`` (and, on resume, the number of trials so far).
 
 The study lives in RDB storage (``--storage sqlite:///tune.db``), so it is
 resumable: rerunning the same command continues the same study until ``trials``
 trials are COMPLETE or PRUNED. Trials of a killed tuner (RUNNING without a heartbeat)
 are failed by Optuna's heartbeat and not counted; their MLflow runs are marked
-FAILED. The study records its configuration (``user_attrs``) and refuses a rerun
-with another one.
+FAILED. The study records its configuration (``user_attrs["sv_config"]``, with
+``select_on: "val"``, the split it selects on) and refuses a rerun with another one; a study made before
+tuning selected on the validation split records no ``select_on`` (it selected on the eval split:
+``selects_on``) and is not continued.
 
 Every trial is one MLflow run in experiment ``sv-bench-tune/<study>`` (tags
 ``optuna_study``, ``optuna_trial``, ``optuna_state``; the usual params and per-epoch
@@ -44,7 +51,7 @@ from pathlib import Path
 
 from .errors import ConfigError
 from .runs import load_mt_net
-from .train import eval_acc_key
+from .train import val_acc_key
 
 TUNE_EXPERIMENT_PREFIX = "sv-bench-tune/"
 BATCH_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
@@ -52,6 +59,8 @@ LR_RANGE = (1e-3, 1.0)
 ADAGRAD_INIT_RANGE = (1e-3, 1.0)
 HEARTBEAT_S = 10
 GRACE_S = 30
+SELECT_ON = "val"  # the split the studies select on (sv_config["select_on"])
+LEGACY_SELECT_ON = "eval"  # what a study without select_on selected on (made before the validation split)
 
 
 def _optuna():
@@ -173,6 +182,22 @@ def best_params(study, storage=None) -> dict:
             "adagrad_init": float(params["adagrad_init"])}
 
 
+def selects_on(study) -> str:
+    """The split ``study`` selected its trials on: ``"val"`` (recorded in its sv_config), or ``"eval"`` for a
+    study made before tuning selected on the validation split (it records no ``select_on``)."""
+    cfg = study.user_attrs.get("sv_config")
+    return cfg.get("select_on", LEGACY_SELECT_ON) if isinstance(cfg, dict) else LEGACY_SELECT_ON
+
+
+def check_datasize(datasize: int, dataset) -> None:
+    """Refuse (one-line ConfigError) a tuning data size whose training rows overlap the validation split."""
+    if datasize > dataset.n_fit:
+        raise ConfigError(f"--datasize {datasize} overlaps the validation split tuning selects on: it is the last "
+                          f"{dataset.n_val} of the {len(dataset.train)} training rows of {dataset.path} "
+                          f"(n_val = clip(n_train // 10, 10, 2000), at most half), so a study trains on at most "
+                          f"n_fit = {dataset.n_fit} rows; pass --datasize <= {dataset.n_fit}")
+
+
 def _counted(study) -> int:
     optuna = _optuna()
     states = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
@@ -217,17 +242,19 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
     check_uri(resolve_uri(tracking_uri), create=True)
     pick_device(device)
     ds = load(dataset)
+    base = TrainConfig(kind, target=robot, hl=hl, datasize=datasize, epochs=epochs, seed=seed, device=device,
+                       batch_size=batch_size)
+    check_datasize(base.datasize, ds)  # before any trial, study or run: the validation rows are never trained on
     study_name = study_name or default_study_name(kind, robot, datasize, source, hl)
     net = None
     if kind == "transfer":  # a reader: a wrong store or run id creates nothing
         net = load_mt_net(Tracker(source_tracking_uri or tracking_uri, create=False, need_experiment=False), source)
-    base = TrainConfig(kind, target=robot, hl=hl, datasize=datasize, epochs=epochs, seed=seed, device=device,
-                       batch_size=batch_size)
     base.resolve(ds, net)  # bad robot / size / source fail before the study is touched
     tracker = Tracker(tracking_uri, TUNE_EXPERIMENT_PREFIX + study_name)
     choices = batch_choices(datasize, batch_size)
     config = {"kind": kind, "robot": robot, "datasize": datasize, "epochs": epochs, "seed": seed,
-              "dataset_hash": ds.content_hash, "source": source or "", "hl": hl, "batch_choices": choices}
+              "dataset_hash": ds.content_hash, "source": source or "", "hl": hl, "batch_choices": choices,
+              "select_on": SELECT_ON}
     rdb = storage_for(storage)
     pruner = optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=max(1, epochs // 4))
     study = optuna.create_study(study_name=study_name, storage=rdb, direction="maximize", pruner=pruner,
@@ -241,6 +268,9 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
         paper = {"lr": 0.1, "batch_size": batch_size or default_batch_size(datasize), "adagrad_init": 0.1}
         if paper["batch_size"] in choices:
             study.enqueue_trial(paper)
+    elif isinstance(recorded, dict) and "select_on" not in recorded:
+        raise ConfigError(f"study {study_name} selected on the eval split (it was made before `sv-bench tune` "
+                          f"selected on the validation split) and is not continued; pass another --study")
     elif json.loads(json.dumps(recorded)) != json.loads(json.dumps(config)):
         raise ConfigError(f"study {study_name} was made for {recorded}, not {config}; pass another --study")
     study.set_user_attr("mlflow_experiment", tracker.experiment)
@@ -259,7 +289,7 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
                 "sv_kind": f"tune-{kind}"}
         with tracker.start_run(params, tags=tags, run_name=f"{study_name}-t{trial.number}") as run:
             trial.set_user_attr("mlflow_run_id", run.run_id)
-            key = eval_acc_key(robot)
+            key = val_acc_key(robot)  # select on the validation split, never on the eval split
 
             def on_epoch(epoch, metrics):
                 run.log_metrics(epoch, metrics)
@@ -267,10 +297,10 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
                 if math.isfinite(acc):
                     trial.report(acc, epoch)
                     if trial.should_prune():
-                        raise optuna.TrialPruned(f"pruned at epoch {epoch} (eval accuracy {acc:.2f} %)")
+                        raise optuna.TrialPruned(f"pruned at epoch {epoch} (validation accuracy {acc:.2f} %)")
 
             try:
-                result = train(cfg, ds, net, on_epoch=on_epoch)
+                result = train(cfg, ds, net, on_epoch=on_epoch, validate=True)
             except optuna.TrialPruned as exc:
                 run.set_tags({"optuna_state": "PRUNED"})
                 run.end("killed", str(exc))
@@ -282,7 +312,9 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
             for fit in result.fits.values():
                 run.log_fit(fit)
             run.set_tags({"optuna_state": "COMPLETE"})
-            return result.accuracy
+            # The final epoch's validation accuracy (the epoch of the net kept, had the protocol early-stopped).
+            last = result.epochs.index(result.best_epoch) if result.best_epoch is not None else -1
+            return result.curves[key][last]
 
     left = trials - _counted(study)
     old = torch.get_num_threads()
@@ -312,7 +344,7 @@ def _close_orphans(study, tracker) -> None:
 def summary(study) -> dict:
     optuna = _optuna()
     count = {s.name: len(study.get_trials(deepcopy=False, states=(s,))) for s in optuna.trial.TrialState}
-    out = {"study": study.study_name, "trials": {k: v for k, v in count.items() if v}}
+    out = {"study": study.study_name, "trials": {k: v for k, v in count.items() if v}, "select_on": selects_on(study)}
     try:
         out["best_value"] = study.best_value
         out["best_params"] = best_params(study)

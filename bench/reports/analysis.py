@@ -117,6 +117,9 @@ class AnalysisOptions:
     fixed: str = "zero"
     sequence: str = "consecutive"
     device: str | None = "cpu"
+    # A .npz of the true SVs of the sweeps (``save_true_svs``): read instead of running the engine, so a machine
+    # without the robots or Warp (a GPU box holding the nets) can analyse; written there when absent.
+    true_sv: str | None = None
 
     def __post_init__(self):  # checked before any store is opened or folder written
         if isinstance(self.increments, bool) or not isinstance(self.increments, int) or self.increments < 1:
@@ -129,6 +132,52 @@ class AnalysisOptions:
 def analysis_folder(grid, out=None, tuned=()) -> Path:
     """``--out``, else reports/<grid>/analysis (reports/<grid>-tuned/analysis with ``--tuned``)."""
     return Path(out) if out else Path("reports") / (grid.name + ("-tuned" if tuned else "")) / "analysis"
+
+
+def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: AnalysisOptions) -> tuple[dict, list[str]]:
+    """The engine's SVs of the sweep pairs: from ``options.true_sv`` when that file exists (checked against the
+    pairs, h and step fraction), else computed (and saved there if it is set)."""
+    path = Path(options.true_sv) if options.true_sv else None
+    if path is not None and path.is_file():
+        with np.load(path) as f:
+            same = (f["pairs"].shape == pairs.shape and np.array_equal(f["pairs"], pairs)
+                    and float(f["h"]) == float(info["h"]) and float(f["step_fraction"]) == float(info["step_fraction"]))
+            have = [str(r) for r in f["robots"]]
+            if not same or any(r not in have for r in robots):
+                raise ConfigError(f"--true-sv {path}: made for other sweeps, h, step fraction or robots ({', '.join(have)}); "
+                                  "delete it to recompute, or give the options it was made with")
+            return {r: f[f"sv_{r}"] for r in robots}, [f"true SVs read from {path.name} (sv-bench analyze --true-sv)"]
+    out, notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
+                                   robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"))
+    if path is not None:
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, pairs=pairs, h=info["h"], step_fraction=info["step_fraction"], robots=np.array(list(out)),
+                 **{f"sv_{r}": v for r, v in out.items()})
+        tmp.replace(path)  # never a half-written file under the real name
+    return out, notes
+
+
+def check_true_sv_file(path) -> None:
+    """A --true-sv file that exists must be a .npz with the sweeps' pairs and SVs (one-line error otherwise)."""
+    try:
+        with np.load(path) as f:
+            missing = [k for k in ("pairs", "h", "step_fraction", "robots") if k not in f.files]
+    except Exception as exc:  # noqa: BLE001 - numpy raises several types for a file that is not an archive
+        raise ConfigError(f"--true-sv {path}: not a .npz of true SVs ({exc.__class__.__name__}); delete it to "
+                          "recompute") from None
+    if missing:
+        raise ConfigError(f"--true-sv {path}: not a .npz of true SVs (no {', '.join(missing)}); delete it to recompute")
+
+
+def save_true_svs(session: GridSession, options: AnalysisOptions) -> Path:
+    """Only the engine part of the analysis: write ``options.true_sv`` for the grid's robots (no runs needed)."""
+    if not options.true_sv:
+        raise ConfigError("--engine-only needs --true-sv FILE (where the true SVs go)")
+    grid = session.grid
+    info = _dataset_info(session.tracker, grid, session.data_id, session.robots_dir)
+    pairs, _, _ = sweep_pairs(info["ranges"], options.increments, options.fixed, options.sequence)
+    _true_svs(robot_order(list(grid.robots)), pairs, info, session.robots_dir, options)
+    return Path(options.true_sv)
 
 
 def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOptions(), *, out=None,
@@ -180,8 +229,7 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
         # ---- Eq. 5 on true SVs (seed-independent) and on the nets' predictions
         t0 = time.perf_counter()
         pairs, joints, angles = sweep_pairs(info["ranges"], increments, fixed, sequence)
-        sv_true, sv_notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
-                                              robots_dir=rdir, device=device, robot_info=info.get("robot_info"))
+        sv_true, sv_notes = _true_svs(robots, pairs, info, rdir, options)
         timings[f"engine: {len(pairs) * len(robots)} SVs"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         x = torch.as_tensor(pairs.astype(np.float32))

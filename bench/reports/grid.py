@@ -482,13 +482,34 @@ def tuned_frame(tuning, raw: pd.DataFrame, grid) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+SPLIT_WORDS = {"val": "validation", "eval": "eval"}
+
+
 def _md_tuned(tuned_rows, options) -> list[str]:
     if tuned_rows is None:
         return []
+    # A study made before tuning selected on the validation split has no select_on: it selected on the eval split.
+    splits = [str(r.get("select_on") or "eval") for _, r in tuned_rows.iterrows()]
     rows = [[r["robot"], str(r["datasize"]), f"`{r['study']}`", f"{float(r['lr']):.4g} (0.1)",
              f"{r['batch_size']} ({r['paper_batch_size']})", f"{float(r['adagrad_init']):.4g} (0.1)",
-             f"{_cell_md(r['best_value'], nd=2)} ({r['n_trials']} trials, seed {r['tuning_seed']})",
-             f"{_cell_md(r['final_accuracy_mean'], nd=2)} (n={r['n_runs']})"] for _, r in tuned_rows.iterrows()]
+             f"{_cell_md(r['best_value'], nd=2)} ({SPLIT_WORDS.get(split, split)}; {r['n_trials']} trials, "
+             f"seed {r['tuning_seed']})",
+             f"{_cell_md(r['final_accuracy_mean'], nd=2)} (n={r['n_runs']})"]
+            for split, (_, r) in zip(splits, tuned_rows.iterrows())]
+    if set(splits) == {"val"}:
+        note = ("> The studies select on the validation split (the last n_val rows of the training file, which their "
+                "trials never train on), never on the eval split every table here is computed on. At the tuning seed "
+                "a tuned baseline is still its study's best trial trained again, picked among the trials' nets of "
+                "that seed, so it keeps that net's luck: it is optimistically biased there (less than a selection on "
+                "the eval split would make it), and on other seeds only the hyperparameters carry over. A transfer "
+                "gain that survives them is a conservative finding.")
+    else:
+        legacy = sorted({f"`{r['study']}`" for split, (_, r) in zip(splits, tuned_rows.iterrows()) if split != "val"})
+        which = f"study {legacy[0]} selects" if len(legacy) == 1 else f"studies {', '.join(legacy)} select"
+        note = (f"> The {which} on the eval split (made before `sv-bench tune` "
+                "selected on the validation split), the split every table here is computed on: those tuned "
+                "baselines are optimistically biased (at the tuning seed, a tuned baseline is the study's best trial "
+                "trained again). A transfer gain that survives them is a conservative finding.")
     return ["## Tuned baselines", "",
             f"Run with `--tuned {' --tuned '.join(options[0])} --tune-storage {options[1]}`. These baselines (every "
             "seed) are trained with the best hyperparameters of an Optuna study (`sv-bench tune`); they are tasks of "
@@ -496,10 +517,8 @@ def _md_tuned(tuned_rows, options) -> list[str]:
             "transfer keeps the paper's protocol, so Tables II-IV below compare the unchanged transfers with the "
             f"tuned baselines of their target, size and seed. [`{TUNED_FILE}`]({TUNED_FILE})", "",
             table(["robot", "n", "study", "lr (paper)", "batch size (paper)", "initial accumulator (paper)",
-                       "study's best eval accuracy", "final eval accuracy here"], rows), "",
-            "> The studies select on the eval split, the split every table here is computed on: the tuned baselines "
-            "are optimistically biased (at the tuning seed, a tuned baseline is the study's best trial trained again). "
-            "A transfer gain that survives them is a conservative finding.", ""]
+                   "study's best accuracy (split it selected on)", "final eval accuracy here"], rows), "",
+            note, ""]
 
 
 __all__ = ["build_report", "collect_runs"]

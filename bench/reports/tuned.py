@@ -134,9 +134,9 @@ training seeds {setup['seeds']}.
 
 Setup: smoke dataset (content hash `{setup['dataset']}`), data size n = {setup['datasize']}, {setup['epochs']} epochs,
 the smoke grid's batch rule (b = {setup['batch_size']}). *paper*: Adagrad lr 0.1, initial accumulator 0.1, batch b.
-*tuned*: the best trial of an Optuna study ({setup['trials']} trials, TPE seed 0, median pruning on the per-epoch eval
-accuracy; trial 0 is the paper's values) over lr (log 1e-3..1), batch size (b x 1/4..4) and the initial accumulator
-(log 1e-3..1), trained with seed 0. Transfers are the smoke grid's stage-2 runs from the {setup['n_src']}-source MT-Net (its selected SL/HL), the
+*tuned*: the best trial of an Optuna study ({setup['trials']} trials, TPE seed 0, selecting on the final validation
+accuracy with median pruning on the per-epoch validation accuracy; trial 0 is the paper's values) over lr (log
+1e-3..1), batch size (b x 1/4..4) and the initial accumulator (log 1e-3..1), trained with seed 0. Transfers are the smoke grid's stage-2 runs from the {setup['n_src']}-source MT-Net (its selected SL/HL), the
 source net loaded from the grid's MLflow store.
 
 ## Result
@@ -162,14 +162,17 @@ The same question on the grid itself (`sv-bench run --grid smoke --tuned auto`: 
 
 ## Best hyperparameters per study (on seed 0)
 
+`best_value_seed0` is the study's best final **validation** accuracy (%), not an eval accuracy.
+
 {frame_table(studies)}
 
 ## Caveats
 
-* The studies select on the **eval split** (the only held-out split a dataset has), and the comparison is reported
-  on the same split with other training seeds: the tuned numbers are optimistically biased. The bias favours the
-  tuned baseline, so a transfer gain that survives it is a conservative finding; one that vanishes may be partly an
-  artefact of that bias.
+* The studies select on the **validation split** (the last n_val rows of the training file, which their trials never
+  train on); the comparison is reported on the eval split, which the studies never saw, and with other training
+  seeds than the tuning seed. So neither the split nor the seed the hyperparameters were picked on is the one they
+  are scored on. The validation split is small at this scale (n_val = clip(n_train // 10, 10, 2000) pairs), so the
+  picked hyperparameters are a noisy choice; that costs the tuned baseline accuracy, it does not inflate it.
 * Smoke scale (100 training rows, 12 epochs, built-in approximate arms): a pipeline check, not a reproduction.
 * The optimiser is fixed to Adagrad: `sv.train.TrainConfig` has no optimiser field.
 
@@ -400,11 +403,28 @@ def _write_grid_readme(out, untuned, tuned, spec, sizes, t3, t4, occ, base, sel_
     at_tuning_seed = tb[tb["seed"].astype(str).isin(seeds_tuned)]
     replay = bool(len(at_tuning_seed)) and bool(
         ((at_tuning_seed["tuned_final"].astype(float) - at_tuning_seed["study_best_value"].astype(float)).abs() < 1e-3).all())
-    bias = ("Worse, the grid's seed " + ", ".join(sorted(seeds_tuned)) + " is the studies' tuning seed, so each tuned "
-            "baseline of that seed is its study's best trial trained again"
-            + (" (its final accuracy equals the study's best value, table above)" if replay else "")
-            + ": the maximum over the study's trials on the very data and seed it is reported on."
-            if len(at_tuning_seed) else "The grid's seeds are not the studies' tuning seed, which limits the bias.")
+    # A study made before tuning selected on the validation split records no select_on: it selected on the eval split.
+    splits = {str(t.get("select_on") or "eval") for t in spec_t_tuned}
+    on_val = splits == {"val"}
+    split_words = "validation" if on_val else "eval" if splits == {"eval"} else "validation or eval"
+    if on_val:
+        bias = ("The grid's seed " + ", ".join(sorted(seeds_tuned)) + " is the studies' tuning seed, so each tuned "
+                "baseline of that seed is its study's best trial trained again, picked on the validation split among "
+                "the trials' nets of that seed: it keeps that net's luck, an optimistic bias, though smaller than a "
+                "selection on the eval split would give."
+                if len(at_tuning_seed) else "The grid's seeds are not the studies' tuning seed: only the "
+                "hyperparameters carry over.")
+        selected = ("**Tuned baselines at their tuning seed.** The studies select on the **validation split** (the "
+                    "last n_val rows of the training file, which their trials never train on); the grid reports on "
+                    "the eval split, which they never saw.")
+    else:
+        bias = ("Worse, the grid's seed " + ", ".join(sorted(seeds_tuned)) + " is the studies' tuning seed, so each "
+                "tuned baseline of that seed is its study's best trial trained again"
+                + (" (its final accuracy equals the study's best value, table above)" if replay else "")
+                + ": the maximum over the study's trials on the very data and seed it is reported on."
+                if len(at_tuning_seed) else "The grid's seeds are not the studies' tuning seed, which limits the bias.")
+        selected = ("**Optimistic tuned baselines.** The studies select on the **eval split** (they were made before "
+                    "`sv-bench tune` selected on the validation split), and the grid reports on the same split.")
     t3_rows = [[r["measure"], str(r["datasize"]), str(r["n_src"]), r["triplet_untuned"], r["triplet_tuned"],
                 f"{float(r['untuned']):.2f}", f"{float(r['tuned']):.2f}", pp(r["change"])] for _, r in t3.iterrows()]
     t4_rows = [[str(r["datasize"]), r["row"] + (f", {r['n_src']} src" if str(r["n_src"]) else ""),
@@ -463,7 +483,8 @@ tuned. *Transfers above baseline*: occurrences whose final accuracy beats their 
 Mean change of the tuned baselines' final accuracy: {pp(mean_change)} pp. Paper values: lr 0.1, initial accumulator
 0.1, the grid's batch n // {spec.get('steps_per_epoch') or 100}. [`baselines.csv`](baselines.csv)
 
-{md(["robot", "n", "seed", "study", "lr", "batch", "init. accumulator", "study's best %", "untuned final %",
+{md(["robot", "n", "seed", "study", "lr", "batch", "init. accumulator", f"study's best % ({split_words})",
+      "untuned final %",
       "tuned final %", "change"], hp_rows)}
 
 ## Table III (reduced data, selected triplets): untuned vs tuned baselines
@@ -488,8 +509,7 @@ In a scratch folder (its own `mlflow.db`, `sv-data/` and `tune.db`; the `--out` 
 
 ## Caveats
 
-* **Optimistic tuned baselines.** The studies select on the **eval split** (the only held-out split a dataset has),
-  and the grid reports on the same split. {bias} The bias favours the baseline: a gain that survives is a conservative
+* {selected} {bias} The bias favours the baseline: a gain that survives is a conservative
   finding; one that vanishes may partly be this bias. `reports/tuned_vs_untuned/README.md` (`sv_bench.reports.tuned.compare`)
   retrains on seeds that were not tuned on.
 * A tuned batch size changes the number of optimiser steps per epoch (the paper's rule keeps it fixed), so epochs,

@@ -111,7 +111,27 @@ def world(tmp_path_factory):
                  "--device", "cpu", "--quiet", "--tracking-uri", store]) == 0
     mt = Tracker(store).find_runs({}, status=None)[0].run_id
     (root / "afile").write_text("a file, not a folder")
-    return {"root": root, "ds": str(root / "ds"), "store": store, "mt": mt, "afile": str(root / "afile")}
+    paper, modern = _protocol_reports(root)
+    return {"root": root, "ds": str(root / "ds"), "store": store, "mt": mt, "afile": str(root / "afile"),
+            "paper": paper, "modern": modern}
+
+
+def _protocol_reports(root: Path) -> tuple[str, str]:
+    """A paper- and a modern-protocol report of one grid for compare-protocols: the committed untuned smoke report,
+    and a copy of it whose spec.json says smoke-modern (its numbers do not matter: every case is refused)."""
+    import json
+
+    from sv.datasets.store import validation_size
+
+    paper, modern = root / "reports" / "paper", root / "reports" / "modern"
+    shutil.copytree(UNTUNED, paper)
+    modern.mkdir()
+    shutil.copy(UNTUNED / "raw_runs.csv", modern / "raw_runs.csv")
+    spec = json.loads((UNTUNED / "spec.json").read_text())
+    n_train = spec["data"]["n_train"]
+    spec.update(grid=spec["grid"] + "-modern", protocol="modern", full_size=n_train - validation_size(n_train))
+    (modern / "spec.json").write_text(json.dumps(spec))
+    return str(paper), str(modern)
 
 
 # ------------------------------------------------------------------ the table
@@ -133,6 +153,7 @@ BASE = {
     ("analyze",): ["analyze", "--grid", "tiny", "--tracking-uri", U_NEW, "--out", "{tmp}/ana"],
     ("tune",): TUNE_BASE,
     ("compare-tuned",): ["compare-tuned", str(UNTUNED), str(TUNED), "--out", "{tmp}/cmp"],
+    ("compare-protocols",): ["compare-protocols", "{paper}", "{modern}", "--out", "{tmp}/cmp"],
 }
 INT = r"must be an integer, got 'x'"
 POS = r"must be >= 1, got 0"
@@ -178,6 +199,8 @@ GRID_OPTS = {
     "--tracking-uri": READER_URI,
     "--experiment": [("type", "", "--experiment " + EMPTY)],
     "--tuned": [("type", "", "--tuned " + EMPTY), ("range", "nosuch", r"--tuned needs --tune-storage")],
+    "--protocol": [("type", "keras", r"--protocol: invalid choice: 'keras'")],
+    "--precision": [("type", "fp8", r"--precision: invalid choice: 'fp8'")],
     "--tune-storage": [("type", "", "--tune-storage " + EMPTY),
                        ("range", "sqlite:///{tmp}/t.db", r"--tune-storage .* needs --tuned"),
                        ("range", "foo://x", r"--tune-storage foo://x: not a database .*NoSuchModuleError", ["--tuned", "auto"]),
@@ -253,6 +276,8 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
                    "--increments": [("type", "x", "--increments " + INT), ("range", "0", "--increments " + POS)],
                    "--fixed": [("type", "top", r"--fixed: invalid choice: 'top'")],
                    "--sequence": [("type", "reverse", r"--sequence: invalid choice: 'reverse'")],
+                   "--true-sv": [("type", "", "--true-sv " + EMPTY),
+                                 ("range", "{afile}", r"--true-sv .*afile: not a \.npz of true SVs")],
                    "--device": DEVICE},
     ("tune",): {
         "--kind": [("type", "mt", r"--kind: invalid choice: 'mt'")],
@@ -290,6 +315,14 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
         "--out": OUT,
         "--datasize": [("type", "x", "--datasize " + INT), ("range", "0", "--datasize " + POS),
                        ("range", "7", r"--datasize 7: not a data size of the grid")],
+    },
+    ("compare-protocols",): {
+        "paper_dir": [("type", "", "PAPER_DIR " + EMPTY), ("range", "{tmp}", r"raw_runs\.csv: no such file"),
+                      ("range", "{modern}", r"modern/spec\.json: a report of the modern protocol")],
+        "modern_dir": [("type", "", "MODERN_DIR " + EMPTY),
+                       ("range", "{paper}", r"paper/spec\.json: a report of the paper protocol"),
+                       ("range", "{tmp}", r"raw_runs\.csv: no such file; the second folder must be a report")],
+        "--out": OUT,
     },
 }
 
@@ -338,7 +371,7 @@ def test_the_table_covers_every_option():
 def _argv(path, option, value, extra, ctx) -> list[str]:
     argv = list(BASE[path]) + list(extra)
     if not option.startswith("--"):  # a positional: replace it in place
-        index = {"untuned": 1, "tuned": 2}[option]
+        index = {"untuned": 1, "tuned": 2, "paper_dir": 1, "modern_dir": 2}[option]
         argv[index] = value
     elif option in argv and option not in ("--tuned",):
         argv[argv.index(option) + 1] = value
@@ -359,7 +392,7 @@ def test_every_option_is_refused_in_one_line(world, tmp_path, monkeypatch, capsy
     cwd.mkdir()
     monkeypatch.chdir(cwd)
     ctx = {"tmp": tmp_path, "ds": world["ds"], "store": world["store"], "mt": world["mt"], "afile": world["afile"],
-           "ro": ""}
+           "ro": "", "paper": world["paper"], "modern": world["modern"]}
     if "{ro}" in value:
         ro = tmp_path / "ro"
         ro.mkdir()

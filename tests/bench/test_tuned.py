@@ -152,9 +152,11 @@ def test_tuned_option_errors(store, tmp_path, capsys):
 
 @pytest.mark.skipif(not (COMMITTED / "README.md").is_file(), reason="no committed grid-level comparison")
 def test_committed_grid_comparison_recomputes_exactly(tmp_path):
+    from tests.e2e.test_report_regression import assert_recomputed
+
     for side in ("untuned", "tuned"):
         for name, text in recompute(COMMITTED / side).items():
-            assert (COMMITTED / side / name).read_text() == text, f"{side}/{name}"
+            assert_recomputed(name, (COMMITTED / side / name).read_text(), text, side)
     out = compare_grid(COMMITTED / "untuned", COMMITTED / "tuned", out=tmp_path)
     for name in ("table3.csv", "table4.csv", "occurrences.csv", "baselines.csv"):
-        assert (out / name).read_text() == (COMMITTED / name).read_text(), name
+        assert_recomputed(name, (COMMITTED / name).read_text(), (out / name).read_text(), "tuned_vs_untuned/grid")

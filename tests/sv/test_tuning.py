@@ -10,7 +10,8 @@ from sv.errors import ConfigError
 from sv.tracking import Tracker
 from sv.train import TrainConfig
 from sv.runs import run_task
-from sv.tuning import TUNE_EXPERIMENT_PREFIX, batch_choices, best_params, load_study, tune
+from sv.tuning import TUNE_EXPERIMENT_PREFIX, batch_choices, best_params, load_study, summary, tune
+from tests.conftest import fake_study
 
 EPOCHS = 4
 
@@ -59,7 +60,7 @@ def test_baseline_study_resumes_prunes_and_tracks_every_trial(setup):
         assert r.tags["optuna_state"] == trial.state.name
         assert r.status == {"COMPLETE": "FINISHED", "PRUNED": "KILLED"}[trial.state.name]
         assert float(r.params["lr"]) == pytest.approx(trial.params["lr"])
-        steps, acc = tracker.metric_history(r.run_id, "eval_acc_kuka")
+        steps, acc = tracker.metric_history(r.run_id, "val_acc_kuka")  # pruning reports the validation accuracy
         assert steps == sorted(trial.intermediate_values) and acc == pytest.approx(
             [trial.intermediate_values[s] for s in steps])
 
@@ -103,6 +104,66 @@ def test_transfer_study_and_cli(setup, capsys):
                  "--storage", setup["storage"], "--dataset", setup["dataset"]]) == 2
     assert main(["tune", "--kind", "baseline", "--robot", "baxter", "--datasize", "60", "--trials", "1",
                  "--storage", setup["storage"], "--dataset", setup["dataset"], "--hl", "1"]) == 2
+
+
+@pytest.fixture
+def small(tmp_path):
+    """60 training rows: the validation split is the last 10 (n_val = clip(6, 10, 2000)), n_fit = 50."""
+    make_synthetic(tmp_path / "ds", robots=("kuka", "wam"), n_train=60, n_eval=20, seed=0)
+    ds = load(tmp_path / "ds")
+    assert (ds.n_val, ds.n_fit) == (10, 50)
+    return {"dataset": str(tmp_path / "ds"), "storage": f"sqlite:///{tmp_path}/tune.db",
+            "tracking_uri": f"sqlite:///{tmp_path}/mlflow.db", "ds": ds, "tmp": tmp_path}
+
+
+@pytest.mark.timeout(120)
+def test_study_selects_on_the_validation_split_not_the_eval_split(small):
+    # n_fit itself is the largest accepted size: every training row before the validation split.
+    study = tune("baseline", "kuka", 50, 2, small["storage"], study_name="v", dataset=small["dataset"], epochs=3,
+                 seed=0, batch_size=5, tracking_uri=small["tracking_uri"])
+    assert study.user_attrs["sv_config"]["select_on"] == "val" and summary(study)["select_on"] == "val"
+    tracker = Tracker(small["tracking_uri"], TUNE_EXPERIMENT_PREFIX + "v")
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert done
+    for t in done:
+        run_id = t.user_attrs["mlflow_run_id"]
+        steps, val = tracker.metric_history(run_id, "val_acc_kuka")
+        _, ev = tracker.metric_history(run_id, "eval_acc_kuka")  # still logged, never selected on
+        assert steps == [1, 2, 3] and len(ev) == 3
+        assert t.value == pytest.approx(val[-1]) and t.value != pytest.approx(ev[-1])
+        assert [t.intermediate_values[s] for s in steps] == pytest.approx(val)  # pruning sees validation too
+    assert study.best_value == max(t.value for t in done)
+    # The value is the accuracy on the validation rows: retraining the best trial gives it again.
+    from sv.train import train, val_acc_key
+
+    cfg = TrainConfig("baseline", target="kuka", datasize=50, epochs=3, seed=0, **best_params(study))
+    again = train(cfg, small["ds"], validate=True)
+    assert again.curves[val_acc_key("kuka")][-1] == pytest.approx(study.best_value)
+    assert again.accuracy != pytest.approx(study.best_value)  # the eval accuracy is another number
+
+
+def test_datasize_overlapping_the_validation_split_is_refused(small, capsys):
+    with pytest.raises(ConfigError, match=r"--datasize 51 overlaps the validation split .* last 10 of the 60 "
+                                          r"training rows .*n_val = clip\(n_train // 10, 10, 2000\).* n_fit = 50"):
+        tune("baseline", "kuka", 51, 1, small["storage"], dataset=small["dataset"], epochs=1,
+             tracking_uri=small["tracking_uri"])
+    assert not (small["tmp"] / "tune.db").exists()  # refused before any study or trial
+    rc = main(["tune", "--kind", "baseline", "--robot", "kuka", "--datasize", "60", "--trials", "1", "--storage",
+               small["storage"], "--dataset", small["dataset"], "--epochs", "1", "--tracking-uri", small["tracking_uri"]])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--datasize 60 overlaps the validation split" in err[0]
+    assert "n_fit = 50" in err[0] and "pass --datasize <= 50" in err[0]
+    assert not (small["tmp"] / "tune.db").exists()
+
+
+def test_a_study_that_selected_on_the_eval_split_is_not_continued(small):
+    # A study made before tuning selected on the validation split records no select_on.
+    fake_study(small["storage"], "old", dataset_hash=small["ds"].content_hash)
+    assert summary(load_study("old", small["storage"]))["select_on"] == "eval"
+    with pytest.raises(ConfigError, match="study old selected on the eval split"):
+        tune("baseline", "kuka", 10, 2, small["storage"], study_name="old", dataset=small["dataset"], epochs=8,
+             batch_size=1, tracking_uri=small["tracking_uri"])
+    assert len(load_study("old", small["storage"]).trials) == 1  # nothing ran
 
 
 def test_tuners_creating_one_new_storage_at_once_all_succeed(tmp_path):

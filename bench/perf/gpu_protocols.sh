@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# The GPU runs behind reports/full and reports/full-modern (>= 5 seeds, one store, resumable):
+#   bash bench/perf/gpu_protocols.sh GRID OUT SEEDS PRECISION LIMIT [TRUE_SV]
+# trains the grid's training tasks (data, baselines, MT-Nets, transfers: the reference fits are CPU work, run
+# beside the report with `sv-bench run --kinds data,reference`) on the committed dataset with the batched
+# executor in one process, for at most LIMIT seconds (exit 3: rerun the same command to resume), then writes
+# the report (OUT/GRID-report.tgz, with raw_runs.csv), the runs' start/end times (OUT/GRID-run_times.csv) and,
+# with TRUE_SV (a .npz from `sv-bench analyze --engine-only`), the network analysis of the full-data baselines.
+# Store: $HOME/svstore/mlflow.db (kept while the machine is). Run from the repository root.
+set -uo pipefail
+shim=$HOME/.sv-src
+mkdir -p "$shim"
+for pair in sv:sv sv_bench:bench sv_kernels:kernels; do
+  name=${pair%%:*}; src=$PWD/${pair#*:}
+  [ "$(readlink "$shim/$name")" = "$src" ] || ln -sfn "$src" "$shim/$name"
+done
+case ":${PYTHONPATH:-}:" in *":$shim:"*) ;; *) export PYTHONPATH=$shim${PYTHONPATH:+:$PYTHONPATH} ;; esac
+export PYTHONUNBUFFERED=1
+grid=$1; out=$2; seeds=$3; prec=$4; limit=$5; true_sv=${6:-}
+uri=${SV_GRID_URI:-sqlite:///$HOME/svstore/mlflow.db}
+data=${SV_DATA-data/paper}; device=${SV_DEVICE:-cuda}  # SV_DATA= SV_DEVICE=cpu: a dry run of a small grid on a CPU
+mkdir -p "$HOME/svstore" "$out"
+log=$out/$grid-run.txt
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >>"$log" 2>&1
+t0=$(date +%s.%N)
+echo "$(date +%T) sv-bench run --grid $grid --seeds $seeds --precision $prec (limit $limit s)" >>"$log"
+python -m sv_bench.cli run --grid "$grid" --seeds "$seeds" --precision "$prec" ${data:+--data "$data"} --executor batched \
+  --workers 1 --max-batch 64 --device "$device" --kinds data,baseline,mt,transfer --max-attempts 2 --time-limit "$limit" \
+  --quiet --tracking-uri "$uri" 2>&1 | tail -n 40 >>"$log"
+rc=${PIPESTATUS[0]}
+t1=$(date +%s.%N)
+echo "$(date +%T) run exit $rc after $(python -c "print(round($t1 - $t0, 1))") s" >>"$log"
+python - "$uri" "$out/$grid-run_times.csv" <<'EOF'
+import sys, mlflow
+client = mlflow.tracking.MlflowClient(sys.argv[1])
+rows = []
+for exp in client.search_experiments():
+    for r in client.search_runs([exp.experiment_id], max_results=50000):
+        if "task_key" in r.data.tags:
+            rows.append((r.data.tags["task_key"], r.info.status, r.info.start_time, r.info.end_time or ""))
+with open(sys.argv[2], "w") as f:
+    f.write("task_key,status,start_ms,end_ms\n")
+    f.writelines(f"{k},{s},{a},{b}\n" for k, s, a, b in sorted(rows, key=lambda r: r[2]))
+EOF
+[ "$rc" -eq 0 ] || exit "$rc"
+rep=$HOME/svreports/$grid
+rm -rf "$rep"
+python -m sv_bench.cli report --grid "$grid" --seeds "$seeds" --precision "$prec" ${data:+--data "$data"} \
+  --tracking-uri "$uri" --out "$rep" >>"$log" 2>&1
+if [ -n "$true_sv" ]; then
+  python -m sv_bench.cli analyze --grid "$grid" --seeds "$seeds" --precision "$prec" ${data:+--data "$data"} \
+    --tracking-uri "$uri" --true-sv "$true_sv" --out "$rep/analysis" >>"$log" 2>&1
+fi
+tar czf "$out/$grid-report.tgz" -C "$HOME/svreports" "$grid"
+echo "$(date +%T) done" >>"$log"
