@@ -133,8 +133,12 @@ def _add_train(sub) -> None:
     common.add_argument("--epochs", type=positive_int, default=100, help="training epochs (default 100)")
     common.add_argument("--seed", type=nonneg_int, default=0,
                         help="seed of the initial weights and the data order (default 0)")
-    common.add_argument("--lr", type=positive_float, default=0.1, help="Adagrad learning rate (default 0.1)")
-    common.add_argument("--batch-size", type=positive_int, default=None, help="default: max(1, datasize // 100)")
+    common.add_argument("--protocol", choices=list(PROTOCOLS), default="paper",
+                        help="training protocol (sv/protocols.py): paper (default) or modern")
+    common.add_argument("--lr", type=positive_float, default=None,
+                        help="learning rate (default: the protocol's, paper 0.1 Adagrad, modern 1e-3 AdamW)")
+    common.add_argument("--batch-size", type=positive_int, default=None,
+                        help="default: the protocol's rule (paper max(1, datasize // 100))")
     common.add_argument("--device", type=torch_device, default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
     common.add_argument("--tracking-uri", type=text, default=None,
                         help="MLflow URI: sqlite:///path/mlflow.db or http(s)://host:port "
@@ -174,7 +178,7 @@ def _cmd_train(args) -> int:
     check_uri(uri, create=True)
     pick_device(args.device)
     common = dict(datasize=args.datasize, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
-                  seed=args.seed, device=args.device)
+                  seed=args.seed, device=args.device, protocol=args.protocol)
     if args.kind == "baseline":
         cfg = TrainConfig("baseline", target=args.robot, **common)
     elif args.kind == "mt":
@@ -212,13 +216,13 @@ def train_task_key(cfg, dataset, args) -> str:
     """The ``task_key`` tag of a ``sv-bench train`` run: the harness's key format (``sv_bench.tasks``) of
     its resolved config, with ``data=`` the first 10 hex digits of the dataset's *content* hash (a grid's
     keys use its generation key, so a hand-trained run is never mistaken for a grid task). ``bs=`` and
-    ``lr=`` appear when given (``--batch-size``, an ``--lr`` other than the paper's 0.1)."""
+    ``lr=`` appear when given (``--batch-size``, ``--lr``); ``proto=`` for a protocol other than the paper's."""
     from .tasks import Task
 
     sources = cfg.robots if cfg.kind in ("mt", "transfer") else ()
     return Task(cfg.kind, sources=sources, sl=cfg.sl, hl=cfg.hl, target=cfg.target, datasize=cfg.datasize,
                 seed=cfg.seed, epochs=cfg.epochs, batch_size=args.batch_size, data_id=dataset.content_hash[:10],
-                lr=None if args.lr == 0.1 else args.lr).key
+                lr=args.lr, protocol=cfg.protocol).key
 
 
 class _EpochBar:
