@@ -554,7 +554,7 @@ def _cmd_analyze(args) -> int:
     options = AnalysisOptions(increments=args.increments, fixed=args.fixed, sequence=args.sequence,
                               device=None if args.device == "auto" else args.device, true_sv=args.true_sv)
     grid = _grid(args)
-    if args.true_sv and Path(args.true_sv).is_file():  # a file that is there must be one: checked before the store
+    if args.true_sv:  # a file that is there must be one, a new one writable: checked before the store
         from .reports.analysis import check_true_sv_file
 
         check_true_sv_file(args.true_sv)

@@ -98,6 +98,8 @@ class Grid:
     def variant(self, protocol: str | None = None, precision: str | None = None) -> Grid:
         """This grid under another protocol (named ``<paper grid>-<protocol>``) or precision (same name)."""
         out = self
+        if precision is None:  # a protocol change keeps this grid's precision (the registered grids are fp32)
+            precision = self.precision
         if protocol is not None and protocol != self.protocol:
             base = self.name.removesuffix(f"-{self.protocol}")
             name = base if protocol == "paper" else f"{base}-{protocol}"

@@ -41,7 +41,7 @@ from sv.analysis import (
 )
 from sv.errors import ConfigError
 from sv.runs import load_baseline_net
-from sv.settings import check_output_folder
+from sv.settings import check_output_folder, folder_problem
 
 from ..session import GridSession
 from ..tuned import tuned_cli, tuned_tag
@@ -150,6 +150,7 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
     out, notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
                                    robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"))
     if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, pairs=pairs, h=info["h"], step_fraction=info["step_fraction"], robots=np.array(list(out)),
                  **{f"sv_{r}": v for r, v in out.items()})
@@ -158,7 +159,15 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
 
 
 def check_true_sv_file(path) -> None:
-    """A --true-sv file that exists must be a .npz with the sweeps' pairs and SVs (one-line error otherwise)."""
+    """A --true-sv file that exists must be a .npz with the sweeps' pairs and SVs; one that does not must be
+    writable, its folder creatable (one-line error otherwise, before any work: the engine part may take minutes)."""
+    p = Path(path).expanduser()
+    if p.is_dir():
+        raise ConfigError(f"--true-sv {path}: is a folder, not a .npz file")
+    if not p.is_file():
+        if (problem := folder_problem(p.parent)) is not None:
+            raise ConfigError(f"--true-sv {path}: cannot be written: {problem}")
+        return
     try:
         with np.load(path) as f:
             missing = [k for k in ("pairs", "h", "step_fraction", "robots") if k not in f.files]
@@ -173,6 +182,7 @@ def save_true_svs(session: GridSession, options: AnalysisOptions) -> Path:
     """Only the engine part of the analysis: write ``options.true_sv`` for the grid's robots (no runs needed)."""
     if not options.true_sv:
         raise ConfigError("--engine-only needs --true-sv FILE (where the true SVs go)")
+    check_true_sv_file(options.true_sv)
     grid = session.grid
     info = _dataset_info(session.tracker, grid, session.data_id, session.robots_dir)
     pairs, _, _ = sweep_pairs(info["ranges"], options.increments, options.fixed, options.sequence)
@@ -193,6 +203,8 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
     increments, fixed, sequence, device = options.increments, options.fixed, options.sequence, options.device
     folder = analysis_folder(grid, out, tuned)
     check_output_folder(folder, "--out" if out else "analysis folder")
+    if options.true_sv:
+        check_true_sv_file(options.true_sv)
     if log and (problem := tracker.write_problem()) is not None:  # a read-only store is fine for a reader
         print(f"sv-bench: warning: the analysis is written to {folder} but not logged as an MLflow run: {problem}",
               file=sys.stderr)

@@ -114,3 +114,100 @@ def test_data_id_names_the_dataset():
     assert len(a) == 10 and a == g.data_id("builtin")
     other = replace(g, data=replace(g.data, h=0.06))
     assert other.data_id(None) != a
+
+
+# ---------------------------------------------------------------- protocol and precision variants
+ID = "XXXXXXXXXX"
+
+
+def _keys(grid) -> list[str]:
+    return [t.key for t in grid.stage1(1, ID)]
+
+
+def test_variant_names_the_registered_protocol_grids():
+    full, modern = get("full"), get("full-modern")
+    assert full.variant(protocol="modern") is modern and modern.variant(protocol="paper") is full
+    assert _keys(full.variant(protocol="modern")) == _keys(modern)
+    assert _keys(modern.variant(protocol="paper")) == _keys(full)
+    assert full.variant() is full and full.variant(protocol="paper", precision="fp32") is full
+    smoke = get("smoke").variant(protocol="modern")
+    assert smoke is get("smoke-modern") and smoke.epochs == 30 and smoke.variant(protocol="paper") is get("smoke")
+    # An unregistered grid gets <name>-<protocol>, and back.
+    tiny = get("tiny").variant(protocol="modern")
+    assert (tiny.name, tiny.protocol) == ("tiny-modern", "modern") and "tiny-modern" not in GRIDS
+    assert tiny.variant(protocol="paper") is get("tiny")
+    with pytest.raises(ConfigError):
+        get("full").variant(protocol="bogus")
+    with pytest.raises(ConfigError, match="precision must be one of fp32, tf32"):
+        get("full").variant(precision="fp16")
+
+
+def test_modern_grid_keys_carry_the_protocol_and_its_full_size():
+    from sv.datasets.store import validation_size
+
+    g = get("full-modern")
+    full_size = 100_000 - validation_size(100_000)
+    assert g.full_size == full_size == 98_000 and g.protocol == "modern" and get("full").full_size == 100_000
+    tasks = g.stage1(1, ID)
+    check_graph(tasks)
+    train = [t for t in tasks if t.kind in ("baseline", "mt", "transfer")]
+    assert Counter(t.kind for t in train) == Counter(t.kind for t in get("full").stage1(1, ID)
+                                                     if t.kind in ("baseline", "mt", "transfer"))
+    for t in train:
+        assert "/proto=modern/" in t.key and t.protocol == "modern" and t.tags()["sv_protocol"] == "modern", t.key
+        assert t.train_config("cpu").protocol == "modern"
+    assert all(t.datasize == 98_000 for t in train if t.kind in ("mt", "transfer"))
+    assert {t.datasize for t in train if t.kind == "baseline"} == {100, 1000, 98_000}
+    refs = [t for t in tasks if t.kind == "reference"]
+    assert refs and all("proto" not in t.key for t in refs) and 98_000 in {t.datasize for t in refs}
+    assert tasks[0].key == get("full").data_task(ID).key  # one dataset for both protocols
+    stage2 = g.stage2({2: (1, 1), 3: (1, 1)}, 1, ID)
+    assert stage2 and all("/proto=modern/" in t.key for t in stage2)
+    assert "baseline/tgt=kuka/n=98000/ep=100/proto=modern/seed=0/data=XXXXXXXXXX" in {t.key for t in train}
+    spec = g.spec(1)
+    assert (spec["grid"], spec["protocol"], spec["full_size"]) == ("full-modern", "modern", 98_000)
+
+
+def test_precision_variant_adds_prec_to_training_keys_only():
+    full = get("full")
+    keys = set(_keys(full))
+    # The paper protocol at fp32: the keys stored before protocols and precisions existed.
+    assert {"baseline/tgt=kuka/n=100/ep=100/seed=0/data=XXXXXXXXXX",
+            "mt/src=kuka+wam/sl=1/n=100000/ep=100/seed=0/data=XXXXXXXXXX",
+            "transfer/src=kuka+wam/sl=1/hl=1/tgt=baxter/n=100000/ep=100/seed=0/data=XXXXXXXXXX",
+            "reference/est=ridge/tgt=kuka/n=100/seed=0/data=XXXXXXXXXX"} <= keys
+    assert not any("prec=" in k or "proto=" in k for k in keys)
+    tf32 = full.variant(precision="tf32")
+    assert tf32.name == "full" and tf32.precision == "tf32" and tf32.protocol == "paper" and tf32.spec(1)["precision"] == "tf32"
+    for t in tf32.stage1(1, ID) + tf32.stage2({2: (1, 1)}, 1, ID):
+        assert ("/prec=tf32/" in t.key) == (t.kind in ("baseline", "mt", "transfer")), t.key
+        if t.kind in ("baseline", "mt", "transfer"):
+            assert t.precision == "tf32" and t.key.replace("/prec=tf32", "") in keys | {
+                x.key for x in full.stage2({2: (1, 1)}, 1, ID)}
+    both = get("full-modern").variant(precision="tf32")
+    assert both.name == "full-modern"
+    assert "baseline/tgt=kuka/n=100/ep=100/prec=tf32/proto=modern/seed=0/data=XXXXXXXXXX" in _keys(both)
+    assert both.variant(protocol="paper").precision == "tf32"  # back to the paper grid at tf32, not the registered one
+    assert _keys(both.variant(protocol="paper")) == _keys(tf32)
+
+
+def test_tasks_cli_lists_the_modern_keys(tmp_path, monkeypatch, capsys):
+    from sv_bench.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/none.db"
+    assert main(["tasks", "--grid", "tiny", "--protocol", "modern", "--tracking-uri", uri]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    keys = [line.split()[1] for line in lines if line.startswith("pending ")]
+    assert keys == _keys_of(get("tiny").variant(protocol="modern"))
+    assert keys[0].startswith("data/") and "proto" not in keys[0]
+    assert len(keys) > 1 and all("/proto=modern/" in k for k in keys[1:])
+    assert f"{len(keys)} tasks: {len(keys)} pending" in lines
+    assert main(["tasks", "--grid", "tiny", "--protocol", "modern", "--precision", "tf32", "--tracking-uri", uri]) == 0
+    keys = [line.split()[1] for line in capsys.readouterr().out.splitlines() if line.startswith("pending ")]
+    assert all("/prec=tf32/proto=modern/" in k for k in keys[1:])
+    assert list(tmp_path.iterdir()) == []  # a reader: no store made
+
+
+def _keys_of(grid) -> list[str]:
+    return [t.key for t in grid.stage1(1, grid.data_id(None))]

@@ -1,6 +1,7 @@
 """Network analysis (paper Sec. V-D): KS tests, Eq. 5 proxy, neuron-wise proxy, and the orchestration."""
 
 import json
+import re
 import math
 
 import numpy as np
@@ -228,3 +229,159 @@ def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
     w12 = pd.read_csv(tmp_path / "tuned" / "table5.csv")
     pair = w12[(w12["layer"] == "W12") & (w12["robot_a"] == "kuka") & (w12["robot_b"] == "wam")]
     assert np.allclose(pair["p_value"], 1.0)  # the tuned kuka net is the wam net here
+
+
+# ---------------------------------------------------------------- --true-sv / --engine-only (fake runs, real engine)
+def _fake_tiny_store(root, baselines: bool = True) -> str:
+    """A store with the tiny grid's data run (meta.json of a fake dataset) and, with ``baselines``, a full-data
+    baseline of every robot (untrained nets); its URI."""
+    from sv_bench.grids import get
+    from sv.tracking import Tracker
+
+    grid = get("tiny")
+    uri = f"sqlite:///{root}/mlflow.db"
+    tracker = Tracker(uri)
+    tasks = grid.stage1(1, grid.data_id(None))
+    meta_dir = root / "ds"
+    meta_dir.mkdir()
+    (meta_dir / "meta.json").write_text(json.dumps({
+        "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
+        "sampling_ranges_rad": TABLE_I.tolist(), "approximate_robots": list(grid.robots), "content_hash": "abc"}))
+    tracker.start_run({"kind": "data"}, tags={"task_key": tasks[0].key, "dataset_path": str(meta_dir),
+                                              "dataset_hash": "abc"}).end()
+    if baselines:
+        for i, t in enumerate(t for t in tasks if t.kind == "baseline" and t.datasize == grid.full_size):
+            torch.manual_seed(i)
+            _log_baseline(tracker, t.key, SVNet())
+    return uri
+
+
+def _one_line_error(capsys, argv) -> str:
+    from sv_bench.cli import main
+
+    rc = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("sv-bench: error: ")]
+    assert rc == 2 and "Traceback" not in err and len(errors) == 1 and err.strip().splitlines()[-1] == errors[0], err
+    return errors[0]
+
+
+@pytest.mark.timeout(120)
+def test_true_sv_file_is_written_then_read_instead_of_the_engine(tmp_path, monkeypatch, capsys):
+    import sv.analysis
+    import sv_bench.reports.analysis as analysis
+    from sv_bench.cli import main
+
+    uri = _fake_tiny_store(tmp_path)
+    sv_file = tmp_path / "svs" / "true.npz"
+    sv_file.parent.mkdir()
+    cli = ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "3", "--true-sv", str(sv_file)]
+    assert main([*cli, "--out", str(tmp_path / "a1")]) == 0
+    assert sorted(p.name for p in sv_file.parent.iterdir()) == ["true.npz"]  # written atomically: no .tmp left
+    with np.load(sv_file) as f:
+        assert f["pairs"].shape == (21, 14) and float(f["h"]) == 0.05 and float(f["step_fraction"]) == 0.5
+        assert list(f["robots"]) == ["kuka", "wam", "sawyer"]
+        written = {r: f[f"sv_{r}"] for r in ("kuka", "wam", "sawyer")}
+    assert all(v.shape == (21,) and (v > 0).all() for v in written.values())
+    seq = pd.read_csv(tmp_path / "a1" / "sv_sequences.csv")
+    assert all(np.allclose(seq[f"sv_{r}"], v) for r, v in written.items())
+    stamp = sv_file.stat().st_mtime_ns
+
+    def no_engine(*a, **k):
+        raise AssertionError("the engine ran although --true-sv FILE holds the SVs")
+
+    # Both names: the analysis imports true_sv_sequences into its own module.
+    monkeypatch.setattr(sv.analysis, "true_sv_sequences", no_engine)
+    monkeypatch.setattr(analysis, "true_sv_sequences", no_engine)
+    capsys.readouterr()
+    assert main([*cli, "--out", str(tmp_path / "a2")]) == 0
+    tables = sorted(p.name for p in (tmp_path / "a1").glob("*.csv"))
+    assert {"table5.csv", "distance_proxy.csv", "sv_sequences.csv", "neuron_proxy.csv", "claims.csv"} <= set(tables)
+    for name in tables:
+        assert (tmp_path / "a2" / name).read_bytes() == (tmp_path / "a1" / name).read_bytes(), name
+    assert "true SVs read from true.npz" in (tmp_path / "a2" / "README.md").read_text()
+    assert sv_file.stat().st_mtime_ns == stamp  # read, not rewritten
+
+
+@pytest.mark.timeout(120)
+def test_true_sv_file_of_other_sweeps_is_refused(tmp_path, capsys):
+    from sv_bench.cli import main
+
+    uri = _fake_tiny_store(tmp_path)
+    sv_file = tmp_path / "true.npz"
+    base = ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", sv_file]
+    assert main([str(a) for a in [*base, "--engine-only", "--increments", "1"]]) == 0
+    capsys.readouterr()
+    with np.load(sv_file) as f:
+        saved = {k: f[k] for k in f.files}
+    error = _one_line_error(capsys, [*base, "--increments", "2", "--out", tmp_path / "a"])  # other pairs
+    assert re.search(r"--true-sv .*true\.npz: made for other sweeps, h, step fraction or robots \(kuka, wam, sawyer\)"
+                     r"; delete it to recompute", error), error
+    assert _one_line_error(capsys, [*base, "--increments", "1", "--fixed", "midpoint", "--out", tmp_path / "b"]) == error
+    for changes in ({"h": np.float64(0.02)}, {"step_fraction": np.float64(0.25)}, {"robots": np.array(["kuka", "wam"])}):
+        other = tmp_path / "other.npz"
+        np.savez(other, **{**saved, **changes})
+        error = _one_line_error(capsys, [*base[:-1], other, "--increments", "1", "--out", tmp_path / "c"])
+        assert "made for other sweeps" in error and "other.npz" in error, (changes, error)
+    assert main([str(a) for a in [*base, "--increments", "1", "--out", tmp_path / "ok"]]) == 0  # its own options
+
+
+def test_garbage_true_sv_file_is_refused_before_the_store(tmp_path, monkeypatch, capsys):
+    from sv_bench.reports.analysis import check_true_sv_file
+
+    monkeypatch.chdir(tmp_path)
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not an archive\n")
+    with pytest.raises(ConfigError, match=r"--true-sv .*bad\.npz: not a \.npz of true SVs \(\w+\); delete it"):
+        check_true_sv_file(bad)
+    partial = tmp_path / "partial.npz"
+    np.savez(partial, pairs=np.zeros((7, 14)))
+    with pytest.raises(ConfigError, match=r"partial\.npz: not a \.npz of true SVs \(no h, step_fraction, robots\)"):
+        check_true_sv_file(partial)
+    npy = tmp_path / "array.npz"
+    with open(npy, "wb") as f:  # a .npy under an .npz name
+        np.save(f, np.zeros(3))
+    with pytest.raises(ConfigError, match=r"array\.npz: not a \.npz of true SVs"):
+        check_true_sv_file(npy)
+    uri = f"sqlite:///{tmp_path}/none.db"  # no store: the file is checked first
+    for path in (bad, partial):
+        for extra in ([], ["--engine-only"]):
+            error = _one_line_error(capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", path,
+                                             "--out", tmp_path / "ana", *extra])
+            assert f"--true-sv {path}: not a .npz of true SVs" in error, error
+    assert bad.read_text() == "not an archive\n"  # refused, never overwritten
+    # A new file that could not be written is refused before the store and the engine, not after them.
+    for path, match in ((bad / "sub" / "sv.npz", r"cannot be written: cannot create folder .*\(Not a directory\)"),
+                        (tmp_path, r"is a folder, not a \.npz file")):
+        with pytest.raises(ConfigError, match=match):
+            check_true_sv_file(path)
+        for extra in ([], ["--engine-only"]):
+            error = _one_line_error(capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", path,
+                                             "--out", tmp_path / "ana", *extra])
+            assert error.startswith(f"sv-bench: error: --true-sv {path}: ") and re.search(match, error), error
+    check_true_sv_file(tmp_path / "new" / "sv.npz")  # a folder that can be made is fine
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["array.npz", "bad.npz", "partial.npz"]
+
+
+@pytest.mark.timeout(120)
+def test_engine_only_writes_the_file_without_baselines(tmp_path, monkeypatch, capsys):
+    from sv_bench.cli import main
+    from sv.tracking import Tracker
+
+    monkeypatch.chdir(tmp_path)
+    uri = _fake_tiny_store(tmp_path, baselines=False)  # only the data run
+    runs = len(Tracker(uri).find_runs({}, status=None))
+    assert "--engine-only needs --true-sv FILE" in _one_line_error(
+        capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--engine-only"])
+    sv_file = tmp_path / "new" / "true.npz"  # its folder is made
+    assert main(["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "2", "--engine-only",
+                 "--true-sv", str(sv_file)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == str(sv_file)
+    with np.load(sv_file) as f:
+        assert f["pairs"].shape == (14, 14) and list(f["robots"]) == ["kuka", "wam", "sawyer"]
+        assert all(f[f"sv_{r}"].shape == (14,) and (f[f"sv_{r}"] > 0).all() for r in ("kuka", "wam", "sawyer"))
+    assert not (tmp_path / "reports").exists()  # no analysis folder
+    assert len(Tracker(uri).find_runs({}, status=None)) == runs  # nothing logged
+    # The analysis itself still needs the baselines.
+    assert "no finished full-data baseline" in _one_line_error(
+        capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "2", "--true-sv", sv_file])
