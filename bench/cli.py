@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from sv import __version__
 from sv.errors import ConfigError, SVBenchError

@@ -1,8 +1,8 @@
 """Network analysis (paper Sec. V-D): KS tests, Eq. 5 proxy, neuron-wise proxy, and the orchestration."""
 
 import json
-import re
 import math
+import re
 
 import numpy as np
 import pandas as pd
@@ -269,7 +269,7 @@ def _one_line_error(capsys, argv) -> str:
 @pytest.mark.timeout(120)
 def test_true_sv_file_is_written_then_read_instead_of_the_engine(tmp_path, monkeypatch, capsys):
     import sv.analysis
-    import sv_bench.reports.analysis as analysis
+    from sv_bench.reports import analysis
     from sv_bench.cli import main
 
     uri = _fake_tiny_store(tmp_path)
