@@ -3,8 +3,8 @@
 #   bash bench/perf/gpu_protocols.sh GRID OUT SEEDS PRECISION LIMIT [TRUE_SV]
 # trains the grid's training tasks (data, baselines, MT-Nets, transfers: the reference fits are CPU work, run
 # beside the report with `sv-bench run --kinds data,reference`) on the committed dataset with the batched
-# executor in one process, for at most LIMIT seconds (exit 3: rerun the same command to resume), then writes
-# the report (OUT/GRID-report.tgz, with raw_runs.csv), the runs' start/end times (OUT/GRID-run_times.csv) and,
+# executor in one process, for at most LIMIT seconds (exit 3: rerun the same command to resume; what finished
+# is reported anyway), then writes the report (OUT/GRID-report.tgz, with raw_runs.csv), the runs' start/end times (OUT/GRID-run_times.csv) and,
 # with TRUE_SV (a .npz from `sv-bench analyze --engine-only`), the network analysis of the full-data baselines.
 # Store: $HOME/svstore/mlflow.db (kept while the machine is). Run from the repository root.
 set -uo pipefail
@@ -42,7 +42,8 @@ with open(sys.argv[2], "w") as f:
     f.write("task_key,status,start_ms,end_ms\n")
     f.writelines(f"{k},{s},{a},{b}\n" for k, s, a, b in sorted(rows, key=lambda r: r[2]))
 EOF
-[ "$rc" -eq 0 ] || exit "$rc"
+# A run cut off by LIMIT (exit 3) is still reported: its README counts the tasks with no run as missing.
+[ "$rc" -eq 0 ] || [ "$rc" -eq 3 ] || exit "$rc"
 rep=$HOME/svreports/$grid
 rm -rf "$rep"
 python -m sv_bench.cli report --grid "$grid" --seeds "$seeds" --precision "$prec" ${data:+--data "$data"} \
@@ -52,4 +53,5 @@ if [ -n "$true_sv" ]; then
     --tracking-uri "$uri" --true-sv "$true_sv" --out "$rep/analysis" >>"$log" 2>&1
 fi
 tar czf "$out/$grid-report.tgz" -C "$HOME/svreports" "$grid"
-echo "$(date +%T) done" >>"$log"
+echo "$(date +%T) done (run exit $rc)" >>"$log"
+exit "$rc"
