@@ -60,7 +60,7 @@ import json
 import shutil
 import sys
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -123,25 +123,12 @@ def run_flops(kind: str, n_robots: int, sl: int | None, datasize: int, epochs: i
 
 
 # ---------------------------------------------------------------- a grid at a precision / with fewer epochs
-@dataclass(frozen=True)
-class PrecisionGrid(Grid):
-    """A grid whose training tasks run at ``precision`` (their keys carry it unless fp32; transfers take
-    their MT-Net's)."""
-
-    precision: str = "fp32"
-
-    def mt_tasks(self, seed, data):
-        return [replace(t, precision=self.precision) for t in super().mt_tasks(seed, data)]
-
-    def _baseline(self, robot, size, seed, data, hp=None):
-        return replace(super()._baseline(robot, size, seed, data, hp), precision=self.precision)
-
-
-def part_grid(grid: Grid, epochs: int | None, precision: str) -> PrecisionGrid:
-    values = {f.name: getattr(grid, f.name) for f in fields(Grid)}
+def part_grid(grid: Grid, epochs: int | None, precision: str) -> Grid:
+    """The grid at ``precision`` (``Grid.variant``: keys carry it unless fp32), with ``epochs`` if given."""
+    out = grid.variant(precision=precision)
     if epochs is not None and epochs != grid.epochs:
-        values.update(name=f"{grid.name}-ep{epochs}", epochs=epochs)
-    return PrecisionGrid(**values, precision=precision)
+        out = replace(out, name=f"{grid.name}-ep{epochs}", epochs=epochs)
+    return out
 
 
 # ---------------------------------------------------------------- one path
