@@ -105,9 +105,9 @@ class TrainConfig:
 
     def __post_init__(self):
         object.__setattr__(self, "robots", tuple(self.robots))
+        proto = get_protocol(self.protocol)  # an unknown protocol is refused here
         if self.lr is None:
-            object.__setattr__(self, "lr", get_protocol(self.protocol).lr)
-        get_protocol(self.protocol)
+            object.__setattr__(self, "lr", proto.lr)
         if self.kind not in KINDS:
             raise ConfigError(f"kind must be one of {', '.join(KINDS)}, got kind={self.kind!r}")
         for name in (*self.robots, *([self.target] if self.target else [])):

@@ -21,17 +21,7 @@
 # Tracking store: ./mlflow-full.db (artifacts beside it; a session: DIR/mlflow.db), or $SV_GRID_URI.
 # Needs torch with CUDA and mlflow. Run from the repository root; the project itself need not be installed.
 set -uo pipefail
-# The import packages sv_bench and sv_kernels live in the folders bench/ and kernels/ (pyproject's
-# package-dir), so PYTHONPATH=. alone does not make them importable without an install. A folder of
-# symlinks with the installed names (idempotent: a link is only made or re-pointed where it differs)
-# goes first on PYTHONPATH; the steps of a session, which rerun this script, find it already made.
-shim=$HOME/.sv-src
-mkdir -p "$shim"
-for pair in sv:sv sv_bench:bench sv_kernels:kernels; do
-  name=${pair%%:*}; src=$PWD/${pair#*:}
-  [ "$(readlink "$shim/$name")" = "$src" ] || ln -sfn "$src" "$shim/$name"
-done
-case ":${PYTHONPATH:-}:" in *":$shim:"*) ;; *) export PYTHONPATH=$shim${PYTHONPATH:+:$PYTHONPATH} ;; esac
+source "$(dirname "$0")/shim.sh"  # sv, sv_bench, sv_kernels importable without an install
 what=$1; out=$2
 export PYTHONUNBUFFERED=1
 uri=${SV_GRID_URI:-sqlite:///$PWD/mlflow-full.db}

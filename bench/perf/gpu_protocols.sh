@@ -8,13 +8,7 @@
 # with TRUE_SV (a .npz from `sv-bench analyze --engine-only`), the network analysis of the full-data baselines.
 # Store: $HOME/svstore/mlflow.db (kept while the machine is). Run from the repository root.
 set -uo pipefail
-shim=$HOME/.sv-src
-mkdir -p "$shim"
-for pair in sv:sv sv_bench:bench sv_kernels:kernels; do
-  name=${pair%%:*}; src=$PWD/${pair#*:}
-  [ "$(readlink "$shim/$name")" = "$src" ] || ln -sfn "$src" "$shim/$name"
-done
-case ":${PYTHONPATH:-}:" in *":$shim:"*) ;; *) export PYTHONPATH=$shim${PYTHONPATH:+:$PYTHONPATH} ;; esac
+source "$(dirname "$0")/shim.sh"  # sv, sv_bench, sv_kernels importable without an install
 export PYTHONUNBUFFERED=1
 grid=$1; out=$2; seeds=$3; prec=$4; limit=$5; true_sv=${6:-}
 uri=${SV_GRID_URI:-sqlite:///$HOME/svstore/mlflow.db}
