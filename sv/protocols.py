@@ -16,6 +16,10 @@ optimiser         Adagrad, lr 0.1, accumulator 0.1    AdamW, lr 1e-3, weight dec
                                                       of the steps, then follows a cosine to 0
 batch size        max(1, n // 100)                    clip(n // 100, 10, 1000): ~100 steps an epoch
                                                       for n >= 1,000, 10 rows a step below
+output bias       PyTorch's default init              every output starts at its robot's best constant
+                                                      (``sv.references.best_constant`` of the first n
+                                                      normalised labels): the net starts where the
+                                                      constant reference ends
 epochs            the grid's (100)                    the grid's, as a budget: early stopping
 early stopping    none: the last epoch is the result  on the validation split (``sv.datasets.store``:
                                                       the last rows of the training file): the net
@@ -26,7 +30,9 @@ full data size    the whole training file             the training file without 
 ================  ==================================  ===============================================
 
 The constants were chosen on the validation split of ``data/paper`` at n = 100 (21 features beat
-the 49 of ``sv.references.features``; relative-error loss beat MSE); the eval split was not used.
+the 49 of ``sv.references.features``; relative-error loss beat MSE; the output-bias start gained
+0.6 points of mean validation accuracy over the four arms, 300 epochs instead of 100 only 0.2);
+the eval split was not used.
 """
 
 from __future__ import annotations
@@ -49,6 +55,7 @@ class Protocol:
     max_batch: int | None = None
     weight_decay: float = 0.0
     warmup: float = 0.0  # fraction of the steps with a linear warm-up (then cosine); 0 with "adagrad"
+    output_bias: bool = False  # outputs start at the best constant of their robot's training labels
 
     def batch_size(self, datasize: int, steps_per_epoch: int = 100) -> int:
         bs = max(self.min_batch, datasize // steps_per_epoch)
@@ -62,7 +69,7 @@ class Protocol:
 
 PAPER = Protocol("paper", optimiser="adagrad", lr=0.1, loss="mse", input_map=False, early_stopping=False)
 MODERN = Protocol("modern", optimiser="adamw", lr=1e-3, loss="relative", input_map=True, early_stopping=True,
-                  min_batch=10, max_batch=1000, weight_decay=1e-2, warmup=0.05)
+                  min_batch=10, max_batch=1000, weight_decay=1e-2, warmup=0.05, output_bias=True)
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PAPER, MODERN)}
 ADAMW_BETAS = (0.9, 0.999)
 ADAMW_EPS = 1e-8  # torch.optim.AdamW's default

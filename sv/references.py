@@ -74,11 +74,16 @@ class _Scaler:
         return (f - self.mean) / self.std
 
 
+def best_constant(y: np.ndarray) -> float:
+    """The constant c that minimises sum |y - c| / y (y > 0): the median of y weighted by 1 / y."""
+    y = np.sort(np.asarray(y, dtype=np.float64))
+    w = 1.0 / y
+    return float(y[np.searchsorted(np.cumsum(w), 0.5 * w.sum())])
+
+
 def fit_constant(x: np.ndarray, y: np.ndarray, seed: int = 0) -> Predictor:
     _, y = _check(x, y)
-    order = np.argsort(y)
-    w = 1.0 / y[order]
-    c = float(y[order][np.searchsorted(np.cumsum(w), 0.5 * w.sum())])  # weighted median, weights 1/y
+    c = best_constant(y)
     return lambda q: np.full(len(q), c)
 
 

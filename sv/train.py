@@ -53,6 +53,7 @@ from .gradnorm import GradNorm
 from .models import N_HIDDEN, InputMap, MTNet, SVNet, transfer_init
 from .protocols import ADAMW_BETAS, ADAMW_EPS, PROTOCOLS, lr_factor
 from .protocols import get as get_protocol
+from .references import best_constant
 
 KINDS = ("baseline", "mt", "transfer")
 PRECISIONS = ("fp32", "tf32")
@@ -278,6 +279,14 @@ def input_map(cfg: TrainConfig, dataset: Dataset) -> InputMap | None:
     return InputMap.fit(torch.tensor(dataset.inputs("train", dataset.n_fit)))
 
 
+def output_bias(cfg: TrainConfig, dataset: Dataset, scale: float) -> list[float] | None:
+    """The protocol's starting output bias per trained robot (normalised units): the best constant of the run's
+    own training labels, so a net starts as good as the constant reference. None: PyTorch's default."""
+    if not PROTOCOLS[cfg.protocol].output_bias:
+        return None
+    return [best_constant(dataset.labels("train", r, cfg.datasize)) / scale for r in cfg.train_robots]
+
+
 def losses_of(pred: torch.Tensor, y: torch.Tensor, protocol: str, dim: int = 0) -> torch.Tensor:
     """Per-robot training loss of normalised predictions over ``dim`` (the rows): MSE or mean relative error."""
     if PROTOCOLS[protocol].loss == "relative":
@@ -288,7 +297,8 @@ def losses_of(pred: torch.Tensor, y: torch.Tensor, protocol: str, dim: int = 0) 
 MT_INIT_STREAM = 0x4D54  # "MT": MT-Nets draw their initial weights from their own stream
 
 
-def build_model(cfg: TrainConfig, source: MTNet | None = None, inputs: InputMap | None = None) -> nn.Module:
+def build_model(cfg: TrainConfig, source: MTNet | None = None, inputs: InputMap | None = None,
+                bias: list[float] | None = None) -> nn.Module:
     """Fresh weights from the torch seed; an MT-Net's from a stream of its own.
 
     A baseline and a transfer of the same seed start from the same weights, so a transfer differs
@@ -300,9 +310,17 @@ def build_model(cfg: TrainConfig, source: MTNet | None = None, inputs: InputMap 
         mt_seed = int(np.random.SeedSequence([cfg.seed, MT_INIT_STREAM]).generate_state(1)[0])
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(mt_seed)
-            return MTNet(cfg.robots, cfg.sl, input_map=copy.deepcopy(inputs))
-    net = SVNet(input_map=copy.deepcopy(inputs))
-    return transfer_init(net, source, cfg.hl) if cfg.kind == "transfer" else net
+            net = MTNet(cfg.robots, cfg.sl, input_map=copy.deepcopy(inputs))
+        outs = [head.out for head in net.heads]
+    else:
+        net = SVNet(input_map=copy.deepcopy(inputs))
+        net = transfer_init(net, source, cfg.hl) if cfg.kind == "transfer" else net
+        outs = [net.out]
+    if bias is not None:  # set after the draws: the other weights are the same with or without it
+        with torch.no_grad():
+            for out, b in zip(outs, bias, strict=True):
+                out.bias.fill_(b)
+    return net
 
 
 @torch.no_grad()
@@ -405,7 +423,7 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
     status, reason, best = "finished", None, None
     steps = -(-n // bs)
     with _deterministic(cfg.seed), precision_mode(cfg.precision):
-        model = build_model(cfg, source, inputs).to(cfg.device)
+        model = build_model(cfg, source, inputs, output_bias(cfg, dataset, scale)).to(cfg.device)
         opt = _optimiser(cfg, model)
         gn = GradNorm(len(robots), model.last_shared().weight, lr=cfg.gradnorm_lr) if cfg.kind == "mt" else None
         order = torch.Generator().manual_seed(cfg.seed)  # data order, independent of init

@@ -85,6 +85,7 @@ from .train import (
     input_map,
     label_normaliser,
     losses_of,
+    output_bias,
     pick_device,
     precision_mode,
     val_acc_key,
@@ -311,7 +312,7 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
     tasks = []
     for i, (cfg, src) in enumerate(zip(cfgs, sources)):
         with _deterministic(cfg.seed):  # the same init as sv.train.train
-            model = build_model(cfg, src, inputs).to(device)
+            model = build_model(cfg, src, inputs, output_bias(cfg, dataset, scale)).to(device)
         tasks.append(_Task(i, cfg, model, [robots.index(r) for r in cfg.train_robots],
                            torch.Generator().manual_seed(cfg.seed), {}, []))
     is_mt = cfgs[0].kind == "mt"

@@ -259,7 +259,7 @@ def check(args) -> int:
     with tempfile.TemporaryDirectory() as tmp, \
             mock.patch.object(tb, "_capture", lambda *a: captures.append(1) or real_capture(*a)):
         ok = _check_same(args, Path(tmp), captures)
-        if args.device.startswith("cuda"):  # the timed groups are the grid's: too big for a CPU
+        if args.device.startswith("cuda") and not args.no_speed:  # the timed groups are the grid's: too big for a CPU
             _check_speed(args, Path(tmp))
         else:
             print("\nno CUDA: graphs are never used on a CPU, so this only ran the code; no timings")
@@ -293,6 +293,18 @@ def _check_same(args, tmp: Path, captures: list) -> bool:
              TrainConfig("mt", robots=("wam", "baxter", "sawyer"), sl=2, seed=3, datasize=400, batch_size=40,
                          **{**c, "epochs": 2})],
             [None] * 3),
+        # the modern protocol's step (hand AdamW, device-side schedule, input map, validation) under graphs
+        "modern svnets bs 10/20 (one retires)": (
+            [TrainConfig("baseline", target="kuka", seed=1, datasize=100, protocol="modern", **c),
+             TrainConfig("transfer", target="baxter", hl=2, seed=3, datasize=200, batch_size=20, protocol="modern", **c),
+             TrainConfig("baseline", target="wam", seed=2, datasize=200, batch_size=20, protocol="modern",
+                         **{**c, "epochs": 2})],
+            [None, src, None]),
+        "modern mt-nets bs 10/20": (
+            [TrainConfig("mt", robots=("kuka", "wam", "sawyer"), sl=2, seed=0, datasize=100, protocol="modern", **c),
+             TrainConfig("mt", robots=("baxter", "kuka", "wam"), sl=2, seed=1, datasize=200, batch_size=20,
+                         protocol="modern", **c)],
+            [None] * 2),
     }
     print(f"{torch.cuda.get_device_name(dev) if dev.startswith('cuda') else 'cpu'}, {prec}\n")
     print("| group | captures | max rel diff graphs vs eager | max rel diff graphs vs sv.train.train |")
@@ -387,6 +399,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--check", action="store_true", help="graphs vs eager on synthetic data, then ms per step")
+    ap.add_argument("--no-speed", action="store_true", help="--check: compare only, no timed groups")
     ap.add_argument("--check-epochs", type=int, default=4, help="--check: epochs of each timed group")
     args = ap.parse_args(argv)
     args.device = pick_device(args.device)

@@ -98,3 +98,23 @@ def test_paper_protocol_does_not_validate_unless_asked(ds):
     assert "val_acc_kuka" not in train(cfg, ds).curves
     res = train(cfg, ds, validate=True)
     assert len(res.curves["val_acc_kuka"]) == 2 and res.best_epoch is None  # validated, not early-stopped
+
+
+def test_modern_outputs_start_at_the_best_constant_of_their_training_labels(ds):
+    from sv.references import best_constant
+    from sv.train import build_model, label_normaliser, output_bias
+
+    _, scale = label_normaliser(ds)
+    mt = TrainConfig("mt", robots=("kuka", "wam"), sl=1, datasize=100, protocol="modern").resolve(ds)
+    bias = output_bias(mt, ds, scale)
+    assert bias == pytest.approx([best_constant(ds.labels("train", r, 100)) / scale for r in ("kuka", "wam")])
+    torch.manual_seed(0)
+    net = build_model(mt, bias=bias)
+    assert [float(h.out.bias) for h in net.heads] == pytest.approx(bias)
+    torch.manual_seed(0)
+    plain = build_model(mt)  # the bias is set after the draws: every other weight is the same
+    assert all(torch.equal(a, b) for (k, a), (_, b) in zip(net.state_dict().items(), plain.state_dict().items())
+               if not k.endswith("out.bias"))
+    base = TrainConfig("baseline", target="kuka", datasize=100, protocol="modern").resolve(ds)
+    assert float(build_model(base, bias=output_bias(base, ds, scale)).out.bias) == pytest.approx(bias[0])
+    assert output_bias(TrainConfig("baseline", target="kuka").resolve(ds), ds, scale) is None  # paper: torch's init

@@ -114,7 +114,7 @@ def test_same_seed_same_numbers_different_seed_different(ds):
 def test_seed_sets_data_order(ds, monkeypatch):
     import sv.train
 
-    def fixed_init(cfg, source=None, inputs=None):  # the same initial weights whatever the seed
+    def fixed_init(cfg, source=None, inputs=None, bias=None):  # the same initial weights whatever the seed
         torch.manual_seed(0)
         return SVNet()
 
