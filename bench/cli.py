@@ -85,6 +85,13 @@ def _robots_list(text: str) -> list[str]:
     return names
 
 
+def _ranges_value(value: str) -> str:
+    """A --ranges policy, or a ranges file (read by sv.datasets.generate.ranges_option, which names what is wrong)."""
+    if value in ("common", "strict", "urdf") or value.endswith(".toml"):
+        return value
+    raise argparse.ArgumentTypeError(f"must be common, strict, urdf or a ranges file FILE.toml, got {value!r}")
+
+
 def _check_out(path, what: str = "--out") -> None:
     """An output folder that cannot be created or written fails now, before any work (sv.settings)."""
     from sv.settings import check_output_folder
@@ -103,8 +110,11 @@ def _add_data(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed of the configuration pairs (default 0)")
     p.add_argument("--geometry", choices=["visual", "collision"], default="visual",
                    help="URDF geometry to voxelise: visual (default) or collision")
-    p.add_argument("--ranges", choices=["common", "strict"], default="common",
-                   help="common: Table I narrowed to the robots' URDF limits (reported); strict: Table I or an error")
+    p.add_argument("--ranges", type=_ranges_value, default="common",
+                   help="common: Table I narrowed to the robots' URDF limits (reported); strict: Table I or an error; "
+                        "urdf: the robots' own limits; FILE.toml: ranges in degrees (J3 = [min, max]; others: urdf)")
+    p.add_argument("--package-path", action="append", type=text, default=None, metavar="DIR",
+                   help="folder resolving package:// mesh URIs (repeatable; default $SV_BENCH_PACKAGE_PATH)")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda if present)")
     p.add_argument("--robots-dir", default=None, help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
     p.add_argument("--data-dir", default=None, help="where datasets are stored (default ./sv-data)")
@@ -118,7 +128,7 @@ def _cmd_data(args) -> int:
 
     cfg = DataConfig.from_cli(args)
     path = generate(cfg, robots_dir=args.robots_dir, data_dir=args.data_dir, out=args.out,
-                    device=args.device, progress=not args.quiet)
+                    device=args.device, progress=not args.quiet, package_path=args.package_path)
     print(path)
     return 0
 
@@ -144,6 +154,9 @@ def _add_train(sub) -> None:
                              "(default: $SV_BENCH_TRACKING_URI or sqlite:///mlflow.db)")
     common.add_argument("--experiment", type=text, default=None, help="MLflow experiment (default sv-bench)")
     common.add_argument("--quiet", action="store_true", help="no progress bar (it is shown on a terminal only)")
+    common.add_argument("--register", type=text, default=None, metavar="NAME",
+                        help="also put the run's model (its MLflow Model model/) in the Model Registry as a new "
+                             "version of NAME")
     size = "training samples: the first N rows of the train split (default: all)"
 
     b = kinds.add_parser("baseline", parents=[common], help="one robot, random init")
@@ -176,6 +189,10 @@ def _cmd_train(args) -> int:
     uri = settings.tracking_uri(args.tracking_uri)
     check_uri(uri, create=True)
     pick_device(args.device)
+    if args.register is not None:
+        from sv.predict import check_model_name
+
+        check_model_name(args.register)
     common = dict(datasize=args.datasize, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
                   seed=args.seed, device=args.device, protocol=args.protocol)
     if args.kind == "baseline":
@@ -208,6 +225,10 @@ def _cmd_train(args) -> int:
         return 1
     for robot, acc in result.final_accuracy.items():
         print(f"accuracy {robot} {acc:.2f} %")
+    if args.register is not None:
+        from sv.predict import register
+
+        print(f"registered models:/{args.register}/{register(uri, result.run_id, args.register)}")
     return 0
 
 
@@ -241,6 +262,104 @@ class _EpochBar:
 
     def close(self) -> None:
         self.bar.close()
+
+
+# ---------------------------------------------------------------- trained nets and exact SVs (sv.predict)
+_PAIRS_HELP = ("CSV or Parquet (by suffix) with the columns c1_0..c1_6, c2_0..c2_6 in radians; sv_<robot> label "
+               "columns may be there (a dataset's train/eval.parquet is such a file)")
+_OUT_HELP = "a .csv or .parquet file: the pairs and one sv_<robot> column (litres) per robot (default: CSV on stdout)"
+
+
+def _add_predict(sub) -> None:
+    p = sub.add_parser("predict", help="SVs of given pairs by a trained net (the MLflow Model of a training run)")
+    p.add_argument("--model", type=text, required=True, metavar="URI",
+                   help="runs:/<run id>/model, models:/<name>/<version> or a local model folder")
+    p.add_argument("--pairs", type=text, required=True, metavar="FILE", help=_PAIRS_HELP)
+    p.add_argument("--robot", type=text, default=None, help="only this robot's output of the net (default: all)")
+    p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
+    p.add_argument("--device", type=torch_device, default="cpu", help="cpu (default), auto, cuda or cuda:N")
+    p.add_argument("--tracking-uri", type=text, default=None,
+                   help="the store of runs:/ and models:/ URIs, only read (default: $SV_BENCH_TRACKING_URI or "
+                        "sqlite:///mlflow.db)")
+    p.set_defaults(func=_cmd_predict)
+
+
+def _cmd_predict(args) -> int:
+    import numpy as np
+    import pandas as pd
+
+    from sv.datasets.store import sv_column
+    from sv.predict import check_out_file, load, read_pairs, table
+    from sv.train import pick_device
+
+    if args.out:  # checked in order of cost, all before the model is downloaded or anything written
+        check_out_file(args.out)
+    pick_device(args.device)
+    x, labels = read_pairs(args.pairs)
+    predictor = load(args.model, device=args.device, tracking_uri=args.tracking_uri)
+    robots = [args.robot] if args.robot else list(predictor.robots)
+    columns = [predictor.column(r) for r in robots]  # a robot the net does not predict fails before any work
+    y = predictor(x)
+    values = {r: y[:, j] for r, j in zip(robots, columns)}
+    _emit(table(x, values), args.out)
+    for r in robots:  # the file's own labels, if it has them: the net's accuracy on it (sv.train's definition)
+        true = pd.to_numeric(labels[sv_column(r)], errors="coerce").to_numpy() if sv_column(r) in labels else None
+        if true is not None and np.isfinite(true).all() and (true > 0).all():  # else they are no SV labels
+            acc = 100.0 * (1.0 - np.mean(np.abs(values[r] - true) / true))
+            print(f"accuracy {r} {acc:.4f} % (against the {sv_column(r)} column of {args.pairs})", file=sys.stderr)
+    return 0
+
+
+def _emit(df, out) -> None:
+    from sv.predict import write_table
+
+    if out:
+        write_table(df, out)
+        print(out)  # like `sv-bench data`'s folder: what was written, on stdout
+    else:
+        df.to_csv(sys.stdout, index=False, float_format="%.17g")
+
+
+def _add_sv(sub) -> None:
+    p = sub.add_parser("sv", help="the engine's exact SVs of given pairs, as `sv-bench data` computes its labels")
+    p.add_argument("--robot", type=text, required=True, help="a catalogue name or a URDF spec (as in `sv-bench data`)")
+    p.add_argument("--pairs", type=text, required=True, metavar="FILE", help=_PAIRS_HELP)
+    p.add_argument("--h", type=positive_float, default=None,
+                   help="voxel size in metres (default 0.02); a dataset's labels reproduce at its own h")
+    p.add_argument("--device", type=text, default=None, help="cpu, cuda or cuda:N (default: cuda if present)")
+    p.add_argument("--geometry", choices=["visual", "collision"], default="visual",
+                   help="URDF geometry to voxelise: visual (default) or collision")
+    p.add_argument("--robots-dir", type=text, default=None,
+                   help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
+    p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
+    p.add_argument("--quiet", action="store_true", help="no progress bar (it is shown on a terminal only)")
+    p.set_defaults(func=_cmd_sv)
+
+
+def _cmd_sv(args) -> int:
+    from tqdm import tqdm
+
+    from sv.predict import check_out_file, exact_sv, read_pairs, table
+    from sv.robots.catalogue import resolve
+    from sv.sweep import resolve_device
+
+    if args.out:  # checked in order of cost, all before the engine voxelises anything
+        check_out_file(args.out)
+    x, _ = read_pairs(args.pairs)
+    device = resolve_device(args.device)
+    robot = resolve(args.robot, robots_dir=args.robots_dir, geometry=args.geometry)  # an unknown robot fails here
+    if robot.approximate:
+        print(f"sv-bench: {robot.name}: using the built-in APPROXIMATION (primitive shapes); set --robots-dir for CAD",
+              file=sys.stderr)
+    bar = tqdm(total=len(x), unit="SV", desc=robot.name, file=sys.stderr, dynamic_ncols=True,
+               disable=True if args.quiet else None)
+    try:
+        values = exact_sv(robot, x, h=args.h, device=device, robots_dir=args.robots_dir, geometry=args.geometry,
+                          progress=bar.update)
+    finally:
+        bar.close()
+    _emit(table(x, {robot.name: values}), args.out)
+    return 0
 
 
 # ---------------------------------------------------------------- grid (harness)
@@ -583,7 +702,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-ADDERS = [_add_data, _add_train, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze,
+ADDERS = [_add_data, _add_train, _add_predict, _add_sv, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze,
           _add_compare_tuned, _add_compare_protocols]
 
 

@@ -17,7 +17,7 @@ from sv.datasets.store import read_meta
 from sv.errors import failure_reason
 from sv.references import accuracy as reference_accuracy
 from sv.references import fit as fit_reference
-from sv.runs import run_task
+from sv.runs import data_inputs, run_task
 from sv.tracking import Tracker
 from sv.train import TrainResult, eval_acc_key
 
@@ -92,6 +92,7 @@ def _run_reference(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Out
               "seed": task.seed, "dataset_hash": ds.content_hash}
     with tracker.start_run(params, tags={"task_key": task.key, **run_tags(task, ctx)}, parent_run_id=ctx.parent_run_id,
                            run_name=task.label()) as run:
+        run.log_inputs(data_inputs(ds, task.datasize or ds.size("train")))
         t0 = time.perf_counter()
         with threadpool_limits(ctx.threads or None):  # as torch: results and speed must not depend on the cores
             predict = fit_reference(task.estimator, ds.inputs("train", task.datasize),

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from matplotlib.figure import Figure
 
 from .datasets.store import Dataset
 from .errors import ConfigError
 from .models import InputMap, MTNet, SVNet
-from .tracking import Tracker
+from .tracking import DataInput, Tracker
 from .protocols import get as get_protocol
 from .train import TrainConfig, TrainResult, final_acc_key, label_normaliser, train
 from .train_batched import _resolve_all, group_configs, train_batched
@@ -21,8 +22,12 @@ from .train_batched import _resolve_all, group_configs, train_batched
 CURVES_ARTIFACT = "curves.png"
 
 
-def run_tags(task_key: str | None, source_run_id: str | None, extra: dict[str, str] | None = None) -> dict:
-    return {"task_key": task_key, "source_run_id": source_run_id, **(extra or {})}
+def run_tags(cfg: TrainConfig, task_key: str | None, source_run_id: str | None,
+             extra: dict[str, str] | None = None) -> dict:
+    """Every training run's tags: its key and kind (``sv_kind``, ``sv_protocol``, as a grid's), so runs of
+    ``sv-bench train`` and of grids are found by the same filters; ``extra`` adds or overrides."""
+    return {"task_key": task_key, "source_run_id": source_run_id, "sv_kind": cfg.kind, "sv_protocol": cfg.protocol,
+            **(extra or {})}
 
 
 def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | None = None,
@@ -42,8 +47,10 @@ def run_task(cfg: TrainConfig, dataset: Dataset, tracker, *, task_key: str | Non
             raise ConfigError("a transfer run needs source_run_id (an MT-Net run)")
         source = load_mt_net(tracker, source_run_id)
     cfg = cfg.resolve(dataset, source)
-    with tracker.start_run(run_params(cfg, dataset), tags=run_tags(task_key, source_run_id, tags), parent_run_id=parent_run_id,
+    with tracker.start_run(run_params(cfg, dataset), tags=run_tags(cfg, task_key, source_run_id, tags), parent_run_id=parent_run_id,
                            run_name=run_name or cfg.label()) as run:
+        run.log_inputs(config_inputs(cfg, dataset))
+
         def log(epoch: int, metrics: dict[str, float]) -> None:
             run.log_metrics(epoch, metrics)
             if on_epoch is not None:
@@ -61,8 +68,31 @@ def run_params(cfg: TrainConfig, dataset: Dataset) -> dict[str, str]:
             "normaliser_robot": norm_robot, "normaliser_litres": repr(scale)}
 
 
+def data_inputs(dataset: Dataset, datasize: int, validate: bool = False) -> list[DataInput]:
+    """The MLflow dataset inputs of a run that fits the first ``datasize`` training rows, reads the
+    validation split if ``validate`` and is scored on the eval split. Digest: the content hash; the
+    rows are in the name, as MLflow keeps one record per name and digest."""
+    folder = Path(dataset.path).resolve()
+    columns = _column_types(dataset)
+    splits = [("train", f"train[:{datasize}]", datasize), *([("val", "val", dataset.n_val)] if validate else []),
+              ("eval", "eval", dataset.size("eval"))]
+    return [DataInput(f"{folder.name}/{name}", dataset.content_hash, str(folder), context, rows, columns)
+            for context, name, rows in splits]
+
+
+def config_inputs(cfg: TrainConfig, dataset: Dataset) -> list[DataInput]:
+    """``data_inputs`` of a resolved config (the validation split when its protocol early-stops, as ``sv.train``)."""
+    return data_inputs(dataset, cfg.datasize, get_protocol(cfg.protocol).early_stopping)
+
+
+def _column_types(dataset: Dataset) -> dict[str, str]:
+    """MLflow type names of the training file's columns (the schema of every input of it)."""
+    names = {"f8": "double", "f4": "float", "i8": "long", "i4": "integer"}
+    return {str(c): names.get(f"{t.kind}{t.itemsize}", "string") for c, t in dataset.train.dtypes.items()}
+
+
 def log_result(run, result: TrainResult) -> None:
-    """Everything logged after training: fits, model.pt (if finished), curves.png, end status."""
+    """Everything logged after training: fits, model.pt and the MLflow Model model/ (if finished), curves.png, end status."""
     result.run_id = run.run_id
     single = result.config.kind != "mt"
     for robot, fit in result.fits.items():
@@ -72,6 +102,9 @@ def log_result(run, result: TrainResult) -> None:
                                             **{final_acc_key(r): a for r, a in result.final_accuracy.items()}})
     if result.ok:
         run.log_state_dict(result.model.state_dict())
+        from .predict import log_model  # here: mlflow.pyfunc costs its import only where a model is logged
+
+        log_model(run, result)  # model/: the net as an MLflow Model (sv.predict)
     run.log_figure(curves_figure(result.epochs, result.curves), CURVES_ARTIFACT)
     run.end(result.status, result.failure_reason)
 
@@ -112,9 +145,10 @@ def run_tasks_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, tracker, ta
             runs = {}
             for i in group:
                 runs[i] = stack.enter_context(tracker.start_run(run_params(resolved[i], dataset),
-                                                                tags=run_tags(task_keys[i], source_run_ids[i], tags[i]),
+                                                                tags=run_tags(resolved[i], task_keys[i], source_run_ids[i], tags[i]),
                                                                 parent_run_id=parent_run_id,
                                                                 run_name=run_names[i] or resolved[i].label()))
+                runs[i].log_inputs(config_inputs(resolved[i], dataset))
             results = train_batched([resolved[i] for i in group], dataset, [sources[i] for i in group],
                                     on_epoch=lambda k, epoch, metrics, g=group: runs[g[k]].log_metrics(epoch, metrics))
             for i, res in zip(group, results):

@@ -19,6 +19,7 @@ ENV_DATA_DIR = "SV_BENCH_DATA_DIR"
 ENV_TRACKING_URI = "SV_BENCH_TRACKING_URI"
 ENV_CACHE_DIR = "SV_BENCH_CACHE_DIR"
 ENV_MAX_MEMORY = "SV_BENCH_MAX_MEMORY_GB"
+ENV_PACKAGE_PATH = "SV_BENCH_PACKAGE_PATH"
 DEFAULT_MEMORY_FRACTION = 0.8  # of physical memory: what one engine run may plan to use
 FALLBACK_MEMORY = 8 << 30  # where physical memory cannot be read
 BUILTIN = "builtin"  # robots_dir value that selects the built-in approximations explicitly
@@ -53,6 +54,27 @@ def robots_dir(explicit: str | os.PathLike | None = None) -> Path | None:
         what = "is a file, not a folder" if path.exists() else "does not exist"
         raise ConfigError(f"robots folder {path} {what} (set by flag, ${ENV_ROBOTS_DIR} or {CONFIG_FILE})")
     return path
+
+
+def package_path(explicit=None) -> tuple[Path, ...]:
+    """Folders that resolve URDFs' ``package://NAME/...`` mesh URIs: each holds NAME/ or is the NAME folder itself.
+
+    From ``--package-path`` (repeatable), else ${ENV_PACKAGE_PATH} (os.pathsep-separated, like
+    $ROS_PACKAGE_PATH), else ``package_path`` (a list) in sv-bench.toml; none by default.
+    """
+    value = _resolve(list(explicit) if explicit else None, ENV_PACKAGE_PATH, "package_path", [])
+    if isinstance(value, str):
+        value = [v for v in value.split(os.pathsep) if v]
+    if not isinstance(value, list) or not all(isinstance(v, (str, os.PathLike)) and str(v).strip() for v in value):
+        raise ConfigError(f"package_path in {CONFIG_FILE} must be a list of folders, got {value!r}")
+    out = []
+    for v in value:
+        path = Path(v).expanduser()
+        if not path.is_dir():
+            what = "is a file, not a folder" if path.exists() else "does not exist"
+            raise ConfigError(f"--package-path {path} {what} (set by flag, ${ENV_PACKAGE_PATH} or {CONFIG_FILE})")
+        out.append(path)
+    return tuple(out)
 
 
 def data_dir(explicit: str | os.PathLike | None = None) -> Path:

@@ -9,20 +9,26 @@ id) return plain objects, so callers never import mlflow.
 Conventions: params are strings, 'none' for unset; ``robots`` is comma-joined.
 Tags: task_key, code_version, source_run_id (transfers), status
 (running/finished/failed), failure_reason. Nested runs use MLflow's own
-``mlflow.parentRunId`` tag, so the UI shows children under their parent.
+``mlflow.parentRunId`` tag, so the UI shows children under their parent. The data a run
+read are MLflow dataset inputs (``DataInput``: name, digest, source folder, schema, row
+count; never the rows). Experiments get ``mlflow.experimentKind``, so MLflow 3's UI
+opens them on its model-training view.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import tempfile
 import time
 from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from mlflow.entities import Metric, Param, RunTag, ViewType
+from mlflow.entities import Dataset as MlflowDataset
+from mlflow.entities import DatasetInput, InputTag, Metric, Param, RunTag, ViewType
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
@@ -35,6 +41,12 @@ MODEL_ARTIFACT = "model.pt"
 PARENT_TAG = "mlflow.parentRunId"
 FLUSH_SECONDS = 5.0  # how often buffered per-epoch metrics are written (TrackedRun.log_metrics)
 MAX_BATCH_METRICS = 1000  # MLflow's limit per log_batch call
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"  # read by MLflow 3's UI to pick an experiment's view
+EXPERIMENT_KIND = "custom_model_development"  # its "Machine learning" (model training) view
+# Values MLflow's UI writes by itself (its guesses): not a user's choice, so replaced.
+UNSET_KINDS = ("", "no_inferred_type", "genai_development_inferred", "custom_model_development_inferred")
+CONTEXT_TAG = "mlflow.data.context"  # MLflow's input tag for the role of a dataset (train, val, eval)
+DIGEST_CHARS = 32  # MLflow's datasets.digest column holds 36 characters; a content hash has 64
 
 # Schema-migration chatter and download progress bars are noise on a CLI's stderr.
 for _name in ("alembic", "mlflow.store.db.utils"):
@@ -57,6 +69,39 @@ class RunRecord:
     @property
     def parent_run_id(self) -> str | None:
         return self.tags.get(PARENT_TAG)
+
+
+@dataclass(frozen=True)
+class DataInput:
+    """A dataset a run read, as an MLflow dataset input: listed on the run's page, filterable
+    (``datasets.name``, ``datasets.digest``, ``datasets.context``). MLflow keeps one record per
+    (experiment, name, digest), so ``name`` must tell apart what differs between runs (the rows)."""
+
+    name: str  # e.g. paper/train[:100]
+    digest: str  # the dataset's content hash (stored cut to DIGEST_CHARS)
+    source: str  # the dataset folder
+    context: str  # train | val | eval
+    rows: int
+    columns: dict[str, str]  # column -> MLflow type name (double, float, long, string)
+
+
+def _dataset_input(d: DataInput) -> DatasetInput:
+    # The entity MetaDataset(source, name, digest, schema) would give, plus a profile (MetaDataset has
+    # none) and without building mlflow.data objects: source type "local" with {"uri": folder}, as
+    # mlflow.data's local source, so mlflow.data.get_source() resolves it.
+    schema = [{"type": t, "name": c, "required": True} for c, t in d.columns.items()]
+    entity = MlflowDataset(name=d.name, digest=d.digest[:DIGEST_CHARS], source_type="local",
+                           source=json.dumps({"uri": d.source}), schema=json.dumps({"mlflow_colspec": schema}),
+                           profile=json.dumps({"num_rows": d.rows}))
+    return DatasetInput(entity, tags=[InputTag(CONTEXT_TAG, d.context)])
+
+
+def _data_input(inp: DatasetInput) -> DataInput:
+    ds = inp.dataset
+    context = next((t.value for t in inp.tags if t.key == CONTEXT_TAG), "")
+    schema = json.loads(ds.schema or "{}").get("mlflow_colspec", [])
+    return DataInput(ds.name, ds.digest, json.loads(ds.source).get("uri", ""), context,
+                     int(json.loads(ds.profile or "{}").get("num_rows", -1)), {c["name"]: c["type"] for c in schema})
 
 
 def _record(run) -> RunRecord:
@@ -121,6 +166,12 @@ class TrackedRun:
                 Metric(f"fit_{k}{suffix}", float(getattr(fit, k)), ts, 0) for k in ("a", "b", "c")])
         else:
             self.set_tags({f"fit_failed{suffix}": "true", f"fit_failure_reason{suffix}": fit.reason})
+
+    def log_inputs(self, inputs: Sequence[DataInput]) -> None:
+        """The datasets the run read, in one store call: metadata and schema only, never the rows
+        (a grid logs hundreds of runs on one 100k-row dataset)."""
+        if inputs:
+            self.client.log_inputs(self.run_id, datasets=[_dataset_input(d) for d in inputs])
 
     def log_state_dict(self, state_dict: dict, name: str = MODEL_ARTIFACT) -> None:
         with tempfile.TemporaryDirectory() as tmp:
@@ -334,6 +385,7 @@ class Tracker:
         if exp is not None:
             if create:
                 check_artifacts(exp.artifact_location, f"experiment {name!r} at {self.uri}")
+                self._set_kind(exp)
             return exp.experiment_id
         if not create:
             if not need_experiment:
@@ -343,12 +395,18 @@ class Tracker:
         location = self._default_artifacts()
         check_artifacts(location, f"experiment {name!r} at {self.uri}")
         try:
-            return self.client.create_experiment(name, artifact_location=location)
+            return self.client.create_experiment(name, artifact_location=location,
+                                                 tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
         except MlflowException:  # created concurrently by another worker
             exp = self.client.get_experiment_by_name(name)
             if exp is None:
                 raise
             return exp.experiment_id
+
+    def _set_kind(self, exp) -> None:
+        """Tag an existing experiment with the model-training kind unless a user chose a kind."""
+        if exp.tags.get(EXPERIMENT_KIND_TAG, "") in UNSET_KINDS:
+            self.client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
 
     def write_problem(self) -> str | None:
         """Why runs cannot be logged here (a read-only database, folder or artifact folder), or None.
@@ -404,6 +462,14 @@ class Tracker:
 
     def children(self, parent_run_id: str, status: str | None = None) -> list[RunRecord]:
         return self.find_runs({PARENT_TAG: parent_run_id}, status=status)
+
+    def inputs(self, run_id: str) -> list[DataInput]:
+        """The dataset inputs of a run, as logged (``TrackedRun.log_inputs``)."""
+        try:
+            run = self.client.get_run(run_id)
+        except MlflowException:
+            raise ConfigError(f"no MLflow run with id {run_id!r} at {self.uri}") from None
+        return [_data_input(i) for i in run.inputs.dataset_inputs]
 
     def metric_history(self, run_id: str, key: str) -> tuple[list[int], list[float]]:
         """(steps, values) of one metric, in step order (e.g. eval_acc_kuka per epoch)."""

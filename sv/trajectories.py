@@ -19,6 +19,10 @@ SPLIT_STREAM = {"train": 0, "eval": 1}  # independent streams so train and eval 
 def sample_pairs(n: int, ranges: np.ndarray, seed: int, split: str = "train", start: int = 0) -> np.ndarray:
     """Pairs start..start+n-1 of a split's stream: (n, 2 * dof) = (c1, c2) in radians."""
     ranges = np.asarray(ranges, dtype=np.float64)
+    bad = [j for j, (a, b) in enumerate(ranges) if not (np.isfinite([a, b]).all() and a <= b)]
+    if bad:  # numpy would say only "high - low < 0" (datasets.generate refuses these earlier, with the reason)
+        j = bad[0]
+        raise ValueError(f"sampling range of J{j} [{ranges[j, 0]}, {ranges[j, 1]}] rad is empty or unbounded")
     lo, hi = np.tile(ranges[:, 0], 2), np.tile(ranges[:, 1], 2)
     first, last = start // BLOCK, (start + n - 1) // BLOCK if n > 0 else start // BLOCK - 1
     blocks = []

@@ -50,7 +50,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from .errors import ConfigError
-from .runs import load_mt_net
+from .runs import data_inputs, load_mt_net
 from .train import val_acc_key
 
 TUNE_EXPERIMENT_PREFIX = "sv-bench-tune/"
@@ -289,6 +289,7 @@ def tune(kind: str, robot: str, datasize: int, trials: int, storage: str, *, stu
                 "sv_kind": f"tune-{kind}"}
         with tracker.start_run(params, tags=tags, run_name=f"{study_name}-t{trial.number}") as run:
             trial.set_user_attr("mlflow_run_id", run.run_id)
+            run.log_inputs(data_inputs(ds, cfg.datasize, validate=True))  # a trial reads the validation split
             key = val_acc_key(robot)  # select on the validation split, never on the eval split
 
             def on_epoch(epoch, metrics):

@@ -22,7 +22,8 @@ MODELS = ("baseline_paper", "baseline_tuned", "transfer_paper", "transfer_tuned"
 
 def _grid_transfer(tracker, target: str, datasize: int, n_src: int):
     """The grid's FINISHED stage-2 transfer to ``target`` at ``datasize`` from ``n_src`` sources (newest)."""
-    runs = [r for r in tracker.find_runs({"sv_kind": "transfer"}) if r.params.get("target") == target
+    # sv_grid: `sv-bench train` runs carry sv_kind too, and are not the grid's
+    runs = [r for r in tracker.find_runs({"sv_kind": "transfer"}) if "sv_grid" in r.tags and r.params.get("target") == target
             and r.params.get("datasize") == str(datasize) and len(r.params.get("robots", "").split(",")) == n_src]
     if not runs:
         raise ConfigError(f"no finished {n_src}-source transfer to {target} at n={datasize} in {tracker.uri}")
@@ -57,7 +58,7 @@ def compare(*, grid_tracking_uri: str, dataset: str, robots, datasize: int, epoc
             tr = _grid_transfer(grid, robot, datasize, n_src)
             source, hl = tr.tags["source_run_id"], int(tr.params["hl"])
             net = load_mt_net(grid, source)
-            bl = [r for r in grid.find_runs({"sv_kind": "baseline"}) if r.params.get("target") == robot
+            bl = [r for r in grid.find_runs({"sv_kind": "baseline"}) if "sv_grid" in r.tags and r.params.get("target") == robot
                   and r.params.get("datasize") == str(datasize)]
             grid_rows.append({"robot": robot, "grid_baseline_seed0": bl[0].metrics.get(eval_acc_key(robot)) if bl else None,
                               "grid_transfer_seed0": tr.metrics.get(eval_acc_key(robot)),

@@ -33,8 +33,8 @@ import numpy as np
 
 from .. import __version__, settings
 from ..errors import ConfigError, DatasetError, RobotError
-from ..robots.catalogue import PAPER_ROBOTS, check_ranges, resolve, spec_name
-from ..robots.limits import TABLE_I
+from ..robots.catalogue import PAPER_ROBOTS, TABLE_I_SLACK, check_ranges, resolve, spec_name
+from ..robots.limits import TABLE_I, TABLE_I_DEG, read_ranges_file
 from ..robots.solids import ALGORITHM as SOLID_ALGORITHM
 from ..robots.urdf import GEOMETRY_CHOICES, Robot, require_dof
 from ..sweep import (
@@ -54,7 +54,9 @@ from ..trajectories import sample_pairs
 from .store import INPUT_COLS, META_FILE, read_meta, verify, write_dataset
 
 PART = 1000  # pairs per resumable part
-RANGE_POLICIES = ("common", "strict")
+RANGE_POLICIES = ("common", "strict", "urdf", "file")
+RANGE_HINT = ("use --ranges urdf (the robots' own URDF limits) or --ranges FILE.toml (your ranges in degrees, "
+              "README 'Sampling ranges')")
 MAX_PAIRS = 100_000_000  # per split: 1,000x the paper's; a split is an (n, 14) float64 array in memory
 MAX_SEED = 2**63 - 1
 # A link whose bounding box is thinner than this x h is reported: too few voxel centres across it to
@@ -78,8 +80,11 @@ class DataConfig:
     seed: int = 0
     geometry: str = "visual"
     # "common": Table I, narrowed where a selected robot's URDF limits are tighter (reported);
-    # "strict": Table I exactly, and an error if it leaves any selected robot's limits.
+    # "strict": Table I exactly, and an error if it leaves any selected robot's limits;
+    # "urdf": the robots' own URDF limits (their intersection: one input space for every robot);
+    # "file": as "urdf", with the joints of ``joint_ranges_deg`` (a ranges file) set by the user.
     ranges: str = "common"
+    joint_ranges_deg: tuple = ()  # ((joint, min_deg, max_deg), ...), sorted by joint; only with ranges="file"
 
     def __post_init__(self):
         _check_robot_list(self.robots)
@@ -95,18 +100,51 @@ class DataConfig:
             raise ConfigError(f"--geometry must be one of {', '.join(GEOMETRY_CHOICES)}, got {self.geometry!r}")
         if self.ranges not in RANGE_POLICIES:
             raise ConfigError(f"--ranges must be one of {', '.join(RANGE_POLICIES)}, got {self.ranges!r}")
+        object.__setattr__(self, "joint_ranges_deg", _joint_ranges(self.joint_ranges_deg))
+        if (self.ranges == "file") != bool(self.joint_ranges_deg):
+            raise ConfigError("joint_ranges_deg (a ranges file's ranges) goes with ranges='file', and only with it")
         SweepConfig(h=self.h, step_fraction=self.step_fraction)  # validates h and the step rule
         for attr in ("h", "step_fraction"):
             if isinstance(getattr(self, attr), np.generic):
                 object.__setattr__(self, attr, float(getattr(self, attr)))  # json, and the key, take Python floats
 
+    def record(self) -> dict:
+        """The config as metadata and the dataset key hold it. A field added since data/paper was made is left
+        out at its default, so datasets made before it keep their key (and find_committed finds them)."""
+        out = asdict(self)
+        if not self.joint_ranges_deg:
+            del out["joint_ranges_deg"]
+        return out
+
     @classmethod
     def from_cli(cls, args) -> "DataConfig":
+        ranges, joints = ranges_option(getattr(args, "ranges", "common"))
         return cls(
             robots=tuple(args.robots), n_train=args.train, n_eval=args.eval,
             h=DEFAULT_H if args.h is None else args.h, seed=args.seed, geometry=args.geometry,
-            ranges=getattr(args, "ranges", "common"),
+            ranges=ranges, joint_ranges_deg=joints,
         )
+
+
+def ranges_option(value: str) -> tuple[str, tuple]:
+    """``--ranges VALUE``: a policy (common, strict, urdf), or a TOML file of ranges in degrees (policy "file")."""
+    if value in RANGE_POLICIES and value != "file":
+        return value, ()
+    return "file", read_ranges_file(value)
+
+
+def _joint_ranges(value) -> tuple:
+    """((joint, min_deg, max_deg), ...) as plain sorted tuples (hashable, json-able), or a ConfigError."""
+    try:
+        out = tuple(sorted((int(j), float(lo), float(hi)) for j, lo, hi in value))
+    except (TypeError, ValueError):
+        raise ConfigError(f"joint_ranges_deg must be ((joint, min_deg, max_deg), ...), got {value!r}") from None
+    for j, lo, hi in out:
+        if not (0 <= j < len(TABLE_I) and np.isfinite([lo, hi]).all() and lo <= hi):
+            raise ConfigError(f"joint_ranges_deg: J{j} [{lo}, {hi}] deg is not a finite range of a joint J0..J6")
+    if len({j for j, _, _ in out}) != len(out):
+        raise ConfigError(f"joint_ranges_deg: a joint is given twice in {out}")
+    return out
 
 
 def _check_robot_list(robots) -> None:
@@ -127,15 +165,34 @@ def _check_robot_list(robots) -> None:
         seen[name] = spec
 
 
-def sampling_ranges(robots: list[Robot], policy: str) -> tuple[np.ndarray, list[str]]:
-    """Table I, checked against (strict) or narrowed to (common) every robot's joint limits."""
-    ranges = TABLE_I.copy()
-    notes = []
+def sampling_ranges(robots: list[Robot], policy: str, joint_ranges_deg: tuple = ()) -> tuple[np.ndarray, list[str]]:
+    """One (7, 2) range in radians shared by every robot (one input space), and the narrowings made.
+
+    common: Table I narrowed to every robot's limits; strict: Table I, checked against them; urdf: the
+    intersection of the robots' limits; file: as urdf, with the joints a ranges file gives set by it.
+    """
     for robot in robots:
         require_dof(robot, len(TABLE_I))
-        if policy == "strict":
-            check_ranges(robot, ranges)
-            continue
+    if policy == "strict":
+        for robot in robots:
+            check_ranges(robot, TABLE_I)
+        return TABLE_I.copy(), []
+    if policy == "common":
+        return _narrowed(robots)
+    return _robot_limits(robots, policy, dict((j, (lo, hi)) for j, lo, hi in joint_ranges_deg)), []
+
+
+def _limits_text(robot: Robot, j: int) -> str:
+    lo, hi = np.rad2deg(robot.limits[j])
+    return f"{robot.name}: {robot.joint_names[j]} has limits [{lo:.3f}, {hi:.3f}] deg"
+
+
+def _narrowed(robots: list[Robot]) -> tuple[np.ndarray, list[str]]:
+    """Table I narrowed to every robot's limits; an empty joint names what excludes what, and the options."""
+    ranges = TABLE_I.copy()
+    bound_by = np.full(ranges.shape, -1)  # -1: Table I; else the index of the robot that set the bound
+    notes = []
+    for i, robot in enumerate(robots):
         lim = robot.limits
         for j in range(len(ranges)):
             for side, pick in ((0, max), (1, min)):
@@ -144,21 +201,63 @@ def sampling_ranges(robots: list[Robot], policy: str) -> tuple[np.ndarray, list[
                     notes.append(f"J{j} {'min' if side == 0 else 'max'} {np.rad2deg(ranges[j, side]):.3f} -> "
                                  f"{np.rad2deg(new):.3f} deg ({robot.name}: {robot.joint_names[j]})")
                     ranges[j, side] = new
+                    bound_by[j, side] = i
+    for j in np.flatnonzero(ranges[:, 0] > ranges[:, 1]):
+        lo_by, hi_by = bound_by[j]
+        if -1 in (lo_by, hi_by):  # Table I against one robot: the robot may still be usable with other ranges
+            robot = robots[max(lo_by, hi_by)]
+            raise RobotError(f"J{j}: Table I's range [{TABLE_I_DEG[j, 0]:g}, {TABLE_I_DEG[j, 1]:g}] deg and "
+                             f"{robot.name}'s limits do not overlap ({_limits_text(robot, j)}); {RANGE_HINT}")
+        _no_overlap(robots[lo_by], robots[hi_by], j)
     return ranges, notes
 
 
+def _no_overlap(a: Robot, b: Robot, j: int):
+    raise RobotError(f"J{j}: the robots' joint limits do not overlap ({_limits_text(a, j)}; {_limits_text(b, j)}); "
+                     "no configuration suits them all; leave one of them out of --robots")
+
+
+def _robot_limits(robots: list[Robot], policy: str, given: dict) -> np.ndarray:
+    """The intersection of the robots' limits, joints of ``given`` (degrees, a ranges file) replaced by those."""
+    ranges = np.empty((len(TABLE_I), 2))
+    for j in range(len(ranges)):
+        if j in given:
+            ranges[j] = _given_range(robots, j, given[j])
+            continue
+        lows, highs = [r.limits[j, 0] for r in robots], [r.limits[j, 1] for r in robots]
+        a, b = int(np.argmax(lows)), int(np.argmin(highs))
+        if not np.isfinite([lows[a], highs[b]]).all():
+            free = next(r for r in robots if not np.isfinite(r.limits[j]).all())
+            raise RobotError(f"J{j}: {free.name}'s joint {free.joint_names[j]} has no limits (continuous, or no "
+                             f"<limit lower upper>), so --ranges {'urdf' if policy == 'urdf' else 'FILE'} has no range "
+                             f"for it; give one in a ranges file (J{j} = [min, max], degrees) with --ranges FILE.toml")
+        if lows[a] > highs[b]:
+            _no_overlap(robots[a], robots[b], j)
+        ranges[j] = lows[a], highs[b]
+    return ranges
+
+
+def _given_range(robots: list[Robot], j: int, deg: tuple[float, float]) -> np.ndarray:
+    """A ranges file's J<j>, which must lie in every robot's limits (within the Table I rounding slack, clipped)."""
+    rng = np.deg2rad(np.asarray(deg, dtype=np.float64))
+    for r in robots:
+        llo, lhi = r.limits[j]
+        if rng[0] < llo - TABLE_I_SLACK or rng[1] > lhi + TABLE_I_SLACK:
+            raise RobotError(f"ranges file: J{j} [{deg[0]:g}, {deg[1]:g}] deg is not inside {_limits_text(r, j)}; "
+                             "every sampled configuration must be valid for every robot")
+        rng = np.array([max(rng[0], llo), min(rng[1], lhi)])
+    return rng
+
+
 def range_warnings(robots: list[Robot], ranges: np.ndarray) -> list[str]:
-    """A joint whose common range is a point fixes it for every robot; one that is empty has no common range."""
+    """A joint whose common range is a point fixes it for every robot (sampling_ranges refuses an empty one)."""
     out = []
     for j, (lo, hi) in enumerate(ranges):
         if lo < hi:
             continue
-        who = "; ".join(f"{r.name}: {r.joint_names[j]} has limits [{np.rad2deg(r.limits[j, 0]):.3f}, "
-                        f"{np.rad2deg(r.limits[j, 1]):.3f}] deg" for r in robots
-                        if r.limits[j, 0] == lo or r.limits[j, 1] == hi)
-        if lo > hi:
-            raise RobotError(f"J{j}: the robots' joint limits do not overlap ({who}); no configuration suits them all")
-        out.append(f"J{j} is fixed at {np.rad2deg(lo):.3f} deg for every robot of the dataset ({who})")
+        who = "; ".join(_limits_text(r, j) for r in robots if r.limits[j, 0] == lo or r.limits[j, 1] == hi)
+        out.append(f"J{j} is fixed at {np.rad2deg(lo):.3f} deg for every robot of the dataset "
+                   f"({who or 'its sampling range is a point'})")
     return out
 
 
@@ -185,16 +284,17 @@ class Plan:
     warnings: list[str] = field(default_factory=list)  # printed when generating, and kept in meta.json's notes
 
 
-def plan(cfg: DataConfig, robots_dir=None) -> Plan:
-    robots = [resolve(name, robots_dir=robots_dir, geometry=cfg.geometry) for name in cfg.robots]
+def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
+    robots = [resolve(name, robots_dir=robots_dir, geometry=cfg.geometry, package_path=package_path)
+              for name in cfg.robots]
     names = [r.name for r in robots]
     if len(set(names)) != len(names):  # spec_name and resolve agree; this is the last word
         dup = next(n for n in names if names.count(n) > 1)
         raise ConfigError(f"--robots: two robots are named {dup!r} (one sv_{dup} column); name one with name=path.urdf:root:tip")
-    ranges, notes = sampling_ranges(robots, cfg.ranges)
+    ranges, notes = sampling_ranges(robots, cfg.ranges, cfg.joint_ranges_deg)
     warnings = range_warnings(robots, ranges) + shapeless_warnings(robots)
     identity = {
-        "config": asdict(cfg),
+        "config": cfg.record(),
         "robots": {r.name: {"sources": r.sources, "approximate": r.approximate, "geometry": r.geometry_source,
                             "chain": [r.root, r.tip]} for r in robots},
         "ranges_rad": [[repr(float(v)) for v in row] for row in ranges],
@@ -204,7 +304,7 @@ def plan(cfg: DataConfig, robots_dir=None) -> Plan:
     info = {
         "key": key,
         "synthetic": False,
-        "config": asdict(cfg),
+        "config": cfg.record(),
         "units": {"inputs": "rad", "sv": "litre"},
         "sampling_ranges_rad": ranges.tolist(),
         "sampling_range_notes": notes,
@@ -239,9 +339,9 @@ def pinned(cfg: DataConfig, folder) -> tuple[Path, dict]:
     if meta.get("synthetic"):
         raise DatasetError(f"--data {folder}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
     recorded = meta.get("config") or {}
-    for name, want in asdict(cfg).items():
+    for name, want in cfg.record().items():
         have = recorded.get(name)
-        have, want = (list(v) if isinstance(v, (list, tuple)) else v for v in (have, want))
+        have, want = (json.loads(json.dumps(v)) for v in (have, want))  # tuples as the JSON lists recorded
         if have != want:
             raise DatasetError(f"--data {folder}: {name} is {have!r}, the grid needs {want!r}")
     return folder.resolve(), meta
@@ -283,10 +383,13 @@ def _load_part(path: Path, n: int) -> np.ndarray | None:
 
 
 def generate(cfg: DataConfig, *, robots_dir=None, data_dir=None, out=None, device=None, progress=True,
-             cache_dir=None) -> Path:
-    """Make (or find) the dataset for ``cfg`` and return its folder."""
+             cache_dir=None, package_path=None) -> Path:
+    """Make (or find) the dataset for ``cfg`` and return its folder.
+
+    ``package_path``: folders that resolve URDFs' package:// mesh URIs (default: settings.package_path()).
+    """
     try:
-        return _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir)
+        return _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, package_path)
     except OSError as exc:  # disk full, permissions...: finished parts stay, nothing looks complete
         where = exc.filename or (out or settings.data_dir(data_dir))
         raise DatasetError(f"{where}: cannot write the dataset ({exc.strerror or exc}); "
@@ -304,8 +407,8 @@ def _finished(folder: Path, key: str) -> Path | None:
     return folder
 
 
-def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir) -> Path:
-    p = plan(cfg, robots_dir)
+def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, package_path) -> Path:
+    p = plan(cfg, robots_dir, package_path)
     device = resolve_device(device)  # a bad --device fails before any work or output
     if not out and (found := find_committed(p.key)) is not None:
         return found

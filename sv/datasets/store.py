@@ -6,6 +6,12 @@ A dataset is a folder::
     <folder>/eval.parquet    same columns
     <folder>/meta.json       config, robot sources and hashes, file hashes, content hash
 
+The content hash names what the data is. Version 2 (``hash_version``) hashes the metadata with each file's
+*values* (``values_sha256``: column names and float64 values), not its Parquet bytes, so the same data written
+by another pyarrow version or with other Parquet options has the same hash; each file's ``sha256`` stays for
+integrity. Datasets without ``hash_version`` (version 1, e.g. data/paper) hash the metadata with the byte
+checksums and are verified that way, so they keep their hash.
+
 Both Parquet files also carry the metadata in their schema (key ``sv_bench``),
 so plain ``pandas.read_parquet`` users see where the numbers came from.
 Every write goes to a temporary name first and is renamed into place, so a
@@ -29,6 +35,7 @@ import pyarrow.parquet as pq
 from ..errors import DatasetError
 
 FORMAT_VERSION = 1
+HASH_VERSION = 2  # of new datasets; metadata without "hash_version" is version 1 (see the module docstring)
 SPLITS = ("train", "eval")  # the files
 VIEWS = ("train", "val", "eval")  # what code may read: "val" is the tail of the training file
 # The validation split: the LAST n_val rows of the training file, n_val = clip(n_train // 10, 10, 2000) (2,000 of
@@ -65,8 +72,20 @@ PROVENANCE = "provenance"
 
 
 def content_hash(meta_without_hash: dict) -> str:
-    """Hash of what the data is: the metadata (which includes every data file's sha256), less its provenance."""
-    return hashlib.sha256(_canonical({k: v for k, v in meta_without_hash.items() if k != PROVENANCE})).hexdigest()
+    """Hash of what the data is: the metadata less its provenance, with each file's values hash (version 2) or,
+    for version-1 metadata, each file's sha256 (its bytes)."""
+    meta = {k: v for k, v in meta_without_hash.items() if k != PROVENANCE}
+    if meta.get("hash_version", 1) != 1:
+        meta["files"] = {name: {k: v for k, v in rec.items() if k != "sha256"} for name, rec in meta["files"].items()}
+    return hashlib.sha256(_canonical(meta)).hexdigest()
+
+
+def values_hash(df: pd.DataFrame) -> str:
+    """sha256 of a table's column names, row count and float64 values (little-endian): independent of Parquet bytes."""
+    h = hashlib.sha256(_canonical({"columns": list(map(str, df.columns)), "rows": len(df), "dtype": "<f8"}))
+    for col in df.columns:
+        h.update(np.ascontiguousarray(df[col].to_numpy(dtype=np.float64), dtype="<f8").tobytes())
+    return h.hexdigest()
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -100,16 +119,17 @@ def _frame(pairs: np.ndarray, labels: dict[str, np.ndarray]) -> pd.DataFrame:
 
 
 def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]], info: dict,
-                  provenance: dict | None = None) -> dict:
+                  provenance: dict | None = None, parquet_options: dict | None = None) -> dict:
     """Write a complete dataset atomically-per-file; meta.json is written last.
 
     ``splits`` maps "train"/"eval" to (pairs (n, 14) radians, {robot: SV litres}).
     ``info`` is free metadata (config, robots, code version...), hashed; ``provenance`` (device, wall time)
-    is recorded in meta.json only, not hashed. Returns the metadata.
+    is recorded in meta.json only, not hashed. ``parquet_options`` go to pyarrow.parquet.write_table (they change
+    the bytes, not the content hash). Returns the metadata.
     A folder with no meta.json is, by construction, incomplete.
     """
-    if PROVENANCE in info:  # checked before anything is written
-        raise ValueError(f"info must not hold {PROVENANCE!r}; pass it as provenance=")
+    if PROVENANCE in info or "hash_version" in info:  # checked before anything is written
+        raise ValueError(f"info must not hold {PROVENANCE!r} or 'hash_version'; pass provenance as provenance=")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / META_FILE).unlink(missing_ok=True)  # an old meta must never bless new files
@@ -121,11 +141,11 @@ def write_dataset(folder: Path, splits: dict[str, tuple[np.ndarray, dict[str, np
         table = pa.Table.from_pandas(df, preserve_index=False)
         table = table.replace_schema_metadata({b"sv_bench": _canonical(info)})
         sink = pa.BufferOutputStream()
-        pq.write_table(table, sink)
+        pq.write_table(table, sink, **(parquet_options or {}))
         name = f"{split}.parquet"
         atomic_write_bytes(folder / name, sink.getvalue().to_pybytes())
-        files[name] = {"sha256": sha256_file(folder / name), "rows": len(df)}
-    meta = {"format": FORMAT_VERSION, "robots": robots, "files": files, **info}
+        files[name] = {"sha256": sha256_file(folder / name), "rows": len(df), "values_sha256": values_hash(df)}
+    meta = {"format": FORMAT_VERSION, "hash_version": HASH_VERSION, "robots": robots, "files": files, **info}
     if provenance:
         meta[PROVENANCE] = dict(provenance)
     meta["content_hash"] = content_hash(meta)
@@ -143,6 +163,9 @@ def read_meta(folder: Path) -> dict:
         raise DatasetError(f"{path}: not valid JSON ({exc.__class__.__name__}); {REGENERATE_HINT}") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT_VERSION or "content_hash" not in meta:
         raise DatasetError(f"{path}: not an sv-bench dataset metadata file (format {FORMAT_VERSION}); {REGENERATE_HINT}")
+    if meta.get("hash_version", 1) not in (1, HASH_VERSION):
+        raise DatasetError(f"{path}: hash_version {meta['hash_version']!r} is newer than this sv-bench reads "
+                           f"(1..{HASH_VERSION}); upgrade sv-bench")
     return meta
 
 
@@ -154,6 +177,8 @@ def verify(folder: Path) -> dict:
     if content_hash(meta) != stored:
         raise DatasetError(f"{folder / META_FILE}: content hash mismatch (metadata changed); {REGENERATE_HINT}")
     meta["content_hash"] = stored
+    if meta.get("hash_version", 1) != 1 and not all("values_sha256" in rec for rec in meta["files"].values()):
+        raise DatasetError(f"{folder / META_FILE}: a file has no values_sha256 (hash_version 2); {REGENERATE_HINT}")
     for name, rec in meta["files"].items():
         path = folder / name
         if not path.is_file():
@@ -244,6 +269,9 @@ def load(folder: str | os.PathLike) -> Dataset:
         missing = [c for c in expected if c not in df.columns]
         if missing:
             raise DatasetError(f"{path}: missing columns {', '.join(missing)}")
+        recorded = meta["files"].get(path.name, {}).get("values_sha256")
+        if recorded is not None and values_hash(df) != recorded:  # version 2: the values the content hash names
+            raise DatasetError(f"{path}: values differ from those recorded (values_sha256); {REGENERATE_HINT}")
         if len(df) == 0:
             raise DatasetError(f"{path}: empty dataset (0 rows)")
         values = df[expected].to_numpy(dtype=np.float64)

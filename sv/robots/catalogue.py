@@ -69,16 +69,18 @@ def spec_name(spec: str) -> str | None:
         return None  # resolve() reports it
 
 
-def resolve(spec: str, *, robots_dir: str | Path | None = None, geometry: str = "visual") -> Robot:
-    """Load a robot by catalogue name or URDF spec."""
+def resolve(spec: str, *, robots_dir: str | Path | None = None, geometry: str = "visual", package_path=None) -> Robot:
+    """Load a robot by catalogue name or URDF spec; package_path: see settings.package_path."""
+    packages = settings.package_path(package_path)
     if spec in CATALOGUE:
         entry = CATALOGUE[spec]
         folder = settings.robots_dir(robots_dir)
         if folder is None:
             return load_robot(BUILTIN_DIR / f"{spec}.urdf", entry.root, entry.tip, name=spec, geometry=geometry, approximate=True)
-        return load_robot(folder / entry.folder / entry.urdf, entry.root, entry.tip, name=spec, geometry=geometry)
+        return load_robot(folder / entry.folder / entry.urdf, entry.root, entry.tip, name=spec, geometry=geometry,
+                          package_path=packages)
     name, path, root, tip = _parse_spec(spec)
-    return load_robot(path, root, tip, name=name, geometry=geometry)
+    return load_robot(path, root, tip, name=name, geometry=geometry, package_path=packages)
 
 
 def check_ranges(robot: Robot, ranges: np.ndarray = TABLE_I) -> None:

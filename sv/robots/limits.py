@@ -17,3 +17,41 @@ TABLE_I_DEG = np.array(
     ]
 )
 TABLE_I = np.deg2rad(TABLE_I_DEG)  # radians, shape (7, 2); code works in radians
+
+RANGE_KEYS = tuple(f"J{j}" for j in range(len(TABLE_I_DEG)))
+
+
+def read_ranges_file(path) -> tuple[tuple[int, float, float], ...]:
+    """A TOML file of sampling ranges in degrees, ``J3 = [-170, -10]`` per joint (any subset of J0..J6).
+
+    Returns ((joint, min_deg, max_deg), ...) sorted by joint. Raises ConfigError naming the file and key.
+    """
+    import math
+    import tomllib
+    from pathlib import Path
+
+    from ..errors import ConfigError
+
+    path = Path(path).expanduser()
+    where = f"ranges file {path}"
+    if not path.is_file():
+        raise ConfigError(f"{where}: {'is a folder' if path.is_dir() else 'no such file'}")
+    try:
+        table = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    out = []
+    for key, value in table.items():
+        if key not in RANGE_KEYS:
+            raise ConfigError(f"{where}: unknown key {key!r}; give joints as {RANGE_KEYS[0]}..{RANGE_KEYS[-1]} = [min, max] (degrees)")
+        ok = (isinstance(value, list) and len(value) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
+        if not ok:
+            raise ConfigError(f"{where}: {key} must be [min, max] in degrees (two finite numbers), got {value!r}")
+        lo, hi = (float(v) for v in value)
+        if lo > hi:
+            raise ConfigError(f"{where}: {key} has min {lo:g} > max {hi:g} deg")
+        out.append((RANGE_KEYS.index(key), lo, hi))
+    if not out:
+        raise ConfigError(f"{where}: gives no ranges; write one line per joint such as J3 = [-170, -10] (degrees)")
+    return tuple(sorted(out))

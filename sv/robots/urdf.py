@@ -34,6 +34,7 @@ class Geometry:
     size: tuple[float, ...] = ()  # box: (x, y, z); cylinder: (radius, length); sphere: (radius,)
     mesh: Path | None = None
     scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    uri: str = ""  # a mesh's package:// URI as the URDF gives it (it names the mesh in Robot.sources)
 
 
 @dataclass(frozen=True)
@@ -195,13 +196,25 @@ def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     )
 
 
-def _resolve_mesh(path: Path, filename: str) -> Path:
+def _find_package(path: Path, uri: str, package_path: tuple[Path, ...]) -> Path:
+    """package://NAME/rest -> DIR/NAME/rest or DIR/rest (DIR named NAME), for the first DIR of the package path."""
+    package, _, rest = uri[len("package://"):].partition("/")
+    if not package or not rest:
+        raise RobotError(f"{path}: mesh {uri!r} is not package://NAME/path")
+    for folder in package_path:
+        for base in (folder / package, folder if folder.name == package else None):
+            if base is not None and base.is_dir():
+                return base / rest
+    searched = ", ".join(str(f) for f in package_path) or "no folders"
+    raise RobotError(f"{path}: mesh {uri!r}: package {package!r} not found on the package path ({searched}); "
+                     f"give --package-path DIR, a folder holding {package}/ or the {package} folder itself")
+
+
+def _resolve_mesh(path: Path, filename: str, package_path: tuple[Path, ...] = ()) -> Path:
     name = filename
     if name.startswith("file://"):
         name = name[len("file://") :]
-    if name.startswith("package://"):
-        raise RobotError(f"{path}: mesh {filename!r} uses package://, which needs ROS; rewrite it relative to the URDF")
-    mesh = Path(name)
+    mesh = _find_package(path, name, package_path) if name.startswith("package://") else Path(name)
     if not mesh.is_absolute():
         mesh = path.parent / mesh
     if mesh.suffix.lower() not in MESH_SUFFIXES:
@@ -211,7 +224,7 @@ def _resolve_mesh(path: Path, filename: str) -> Path:
     return mesh
 
 
-def _geometry(link, path: Path, source: str) -> tuple[Geometry, ...]:
+def _geometry(link, path: Path, source: str, package_path: tuple[Path, ...] = ()) -> tuple[Geometry, ...]:
     out = []
     elements = link.visuals if source == "visual" else link.collisions
     for el in elements:
@@ -232,11 +245,15 @@ def _geometry(link, path: Path, source: str) -> tuple[Geometry, ...]:
                 scale = (1.0, 1.0, 1.0)
             elif np.isscalar(scale):
                 scale = (float(scale),) * 3
-            out.append(Geometry("mesh", origin, (), _resolve_mesh(path, g.mesh.filename), tuple(float(s) for s in scale)))
+            uri = g.mesh.filename if g.mesh.filename.startswith("package://") else ""
+            out.append(Geometry("mesh", origin, (), _resolve_mesh(path, g.mesh.filename, package_path),
+                                tuple(float(s) for s in scale), uri))
     for g in out:
-        dims = g.size if g.kind != "mesh" else g.scale
+        # A negative mesh scale mirrors the mesh (URDFs use it for left/right parts); zero flattens it.
+        dims = g.size if g.kind != "mesh" else tuple(abs(v) for v in g.scale)
         if not all(math.isfinite(v) and v > 0 for v in dims):
-            raise RobotError(f"{path}: link {link.name!r} has a {g.kind} with non-positive or NaN size {dims}")
+            raise RobotError(f"{path}: link {link.name!r} has a {g.kind} with zero, negative or NaN size "
+                             f"{g.size if g.kind != 'mesh' else g.scale}")
     return tuple(out)
 
 
@@ -264,6 +281,14 @@ def _resolve_mimics(joints: list[ChainJoint], mimics: dict, path: Path, chain: s
     return [replace(j, mimic=follow(j.name, (j.name,))) if j.name in mimics else j for j in joints]
 
 
+def _source_name(g: Geometry, path: Path) -> str:
+    """A mesh's name in Robot.sources: its package:// URI (portable across machines), else relative to the URDF,
+    else absolute."""
+    if g.uri:
+        return g.uri
+    return str(g.mesh.relative_to(path.parent)) if g.mesh.is_relative_to(path.parent) else str(g.mesh)
+
+
 def load_robot(
     path: str | Path,
     root: str,
@@ -272,9 +297,16 @@ def load_robot(
     name: str | None = None,
     geometry: str = "visual",
     approximate: bool = False,
+    package_path=(),
 ) -> Robot:
-    """Load the chain root -> tip of a URDF. Raises RobotError with a one-line reason."""
+    """Load the chain root -> tip of a URDF. Raises RobotError with a one-line reason.
+
+    ``package_path``: folders for package:// mesh URIs (settings.package_path). A continuous joint, or a
+    revolute joint with no <limit lower upper>, has limits (-inf, inf): its sampling range must come from
+    Table I or a ranges file (datasets.generate.sampling_ranges).
+    """
     path = Path(path)
+    package_path = tuple(Path(p) for p in package_path)
     if geometry not in GEOMETRY_CHOICES:
         raise RobotError(f"geometry must be one of {', '.join(GEOMETRY_CHOICES)}, got {geometry!r}")
     robot = _parse(path)
@@ -293,11 +325,11 @@ def load_robot(
             norm = np.linalg.norm(axis)
             if not math.isfinite(norm) or norm < 1e-9:
                 raise RobotError(f"{path}: joint {j.name!r} has a zero or NaN axis {tuple(axis)}")
-            if j.type == "continuous":
-                lower, upper = -math.inf, math.inf
+            if j.type == "continuous" or j.limit is None or (j.limit.lower is None and j.limit.upper is None):
+                lower, upper = -math.inf, math.inf  # no limits: the sampling range says where it goes
             else:
-                if j.limit is None or j.limit.lower is None or j.limit.upper is None:
-                    raise RobotError(f"{path}: revolute joint {j.name!r} has no <limit lower upper>")
+                if j.limit.lower is None or j.limit.upper is None:
+                    raise RobotError(f"{path}: revolute joint {j.name!r} has only one of <limit lower upper>")
                 lower, upper = float(j.limit.lower), float(j.limit.upper)
                 if not (math.isfinite(lower) and math.isfinite(upper)):
                     raise RobotError(f"{path}: joint {j.name!r} has non-finite limits ({lower}, {upper})")
@@ -312,10 +344,10 @@ def load_robot(
         else:
             raise RobotError(f"{path}: joint {j.name!r} in chain {root}->{tip} is {j.type}; only revolute and fixed joints are supported")
         if joints:  # the child moves once any revolute joint precedes it
-            geoms = _geometry(link_by_name[j.child], path, geometry)
+            geoms = _geometry(link_by_name[j.child], path, geometry, package_path)
             for g in geoms:
                 if g.mesh is not None:
-                    sources[str(g.mesh.relative_to(path.parent)) if g.mesh.is_relative_to(path.parent) else str(g.mesh)] = _sha256(g.mesh)
+                    sources[_source_name(g, path)] = _sha256(g.mesh)
             links.append(MovingLink(j.child, len(joints) - 1, pending.copy(), geoms, fixed=j.type == "fixed"))
     if not joints:
         raise RobotError(f"{path}: chain {root}->{tip} has no revolute joints")

@@ -154,6 +154,10 @@ BASE = {
     ("tune",): TUNE_BASE,
     ("compare-tuned",): ["compare-tuned", str(UNTUNED), str(TUNED), "--out", "{tmp}/cmp"],
     ("compare-protocols",): ["compare-protocols", "{paper}", "{modern}", "--out", "{tmp}/cmp"],
+    ("predict",): ["predict", "--model", "runs:/{mt}/model", "--pairs", "{ds}/eval.parquet", "--tracking-uri", "{store}",
+                   "--device", "cpu", "--out", "{tmp}/pred.csv"],
+    ("sv",): ["sv", "--robot", "kuka", "--pairs", "{ds}/eval.parquet", "--h", "0.2", "--device", "cpu",
+              "--robots-dir", "builtin", "--quiet", "--out", "{tmp}/sv.csv"],
 }
 INT = r"must be an integer, got 'x'"
 POS = r"must be >= 1, got 0"
@@ -188,6 +192,8 @@ TRAIN_OPTS = {
     "--experiment": [("type", "", "--experiment " + EMPTY), ("type", "  ", "--experiment " + EMPTY)],
     "--datasize": [("type", "x", "--datasize " + INT), ("range", "0", "--datasize " + POS),
                    ("range", "61", r"datasize=61 is larger than the training split")],
+    "--register": [("type", "", "--register " + EMPTY),
+                   ("range", "nets/kuka", r"--register 'nets/kuka': a registered model name must .* no '/' or ':'")],
 }
 GRID_OPTS = {
     "--grid": [("type", "", "--grid " + EMPTY), ("range", "everything", r"unknown grid 'everything'")],
@@ -211,6 +217,13 @@ OUT = [("type", "", "--out " + EMPTY),
        ("path", "{afile}/sub", r"--out .*afile/sub: cannot create folder .*\(Not a directory\): .*afile is a file"),
        ("path", "{afile}", r"--out .*afile: cannot create folder .*\(File exists\)"),
        ("path", "{ro}/sub", r"--out .*sub: cannot create folder .*\((Permission denied|Read-only file system)\)")]
+PAIRS = [("type", "", "--pairs " + EMPTY), ("type", "{afile}", r"--pairs .*afile: unknown file type"),
+         ("range", "{tmp}/none.csv", r"--pairs .*none\.csv: no such file"),
+         ("range", "{ds}/meta.json", r"--pairs .*meta\.json: unknown file type '\.json'")]
+OUT_FILE = [("type", "", "--out " + EMPTY), ("type", "{tmp}/p.txt", r"--out .*p\.txt: unknown file type '\.txt'"),
+            ("path", "{afile}/p.csv", r"--out .*afile/p\.csv: cannot create folder .*afile \(File exists\)"),
+            ("path", "{ro}/p.csv", r"--out .*p\.csv: .* is not writable"),
+            ("path", "{tmp}", r"--out .*: unknown file type")]
 OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
     ("data",): {  # its values are checked by sv/datasets (DataConfig, generate): the data side's hardening
         "--robots": [("type", ",", r"--robots must be a comma-separated list"),
@@ -220,7 +233,11 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
         "--h": [("type", "x", r"--h.*'x'"), ("range", "0", r"voxel size h must be a positive number")],
         "--seed": [("type", "x", r"--seed.*'x'"), ("range", "-1", r"--seed")],
         "--geometry": [("type", "mesh", r"--geometry: invalid choice: 'mesh'")],
-        "--ranges": [("type", "loose", r"--ranges: invalid choice: 'loose'")],
+        "--ranges": [("type", "loose", r"--ranges must be common, strict, urdf or a ranges file FILE\.toml, got 'loose'"),
+                     ("range", "{tmp}/nowhere.toml", r"ranges file .*nowhere\.toml: no such file")],
+        "--package-path": [("type", "", "--package-path " + EMPTY),
+                           ("range", "{tmp}/nowhere", r"--package-path .*nowhere does not exist"),
+                           ("type", "{afile}", r"--package-path .*afile is a file, not a folder")],
         "--device": [("type", "tpu", r"--device must be cpu, cuda or cuda:N, got 'tpu'")],
         "--robots-dir": [("type", "{afile}", r"robots folder .*afile is a file"),
                          ("range", "{tmp}/nowhere", r"robots folder .*nowhere does not exist")],
@@ -316,6 +333,32 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
         "--out": OUT,
         "--datasize": [("type", "x", "--datasize " + INT), ("range", "0", "--datasize " + POS),
                        ("range", "7", r"--datasize 7: not a data size of the grid")],
+    },
+    ("predict",): {
+        "--model": [("type", "", "--model " + EMPTY),
+                    ("range", "runs:/deadbeef/model", r"--model runs:/deadbeef/model: cannot load it from .*deadbeef"),
+                    ("range", "models:/nonet/1", r"--model models:/nonet/1: cannot load it"),
+                    ("range", "{tmp}/nowhere", r"--model .*nowhere: no such model folder"),
+                    ("range", "{ds}", r"not an sv-bench model \(no artifacts/net\.json")],
+        "--pairs": PAIRS,
+        "--robot": [("type", "", "--robot " + EMPTY),
+                    ("range", "baxter", r"robot 'baxter' is not an output of this mt net \(it predicts kuka, wam\)")],
+        "--out": OUT_FILE,
+        "--device": DEVICE,
+        "--tracking-uri": READER_URI,
+    },
+    ("sv",): {
+        "--robot": [("type", "", "--robot " + EMPTY), ("range", "optimus", r"unknown robot 'optimus'")],
+        "--pairs": PAIRS,
+        "--h": [("type", "x", r"--h must be a number, got 'x'"), ("range", "0", r"--h must be > 0 and finite"),
+                ("range", "inf", r"--h must be > 0 and finite")],
+        # (no "cuda" row, as for `data`: Warp's own driver notice precedes the one-line refusal on a machine without one)
+        "--device": [("type", "", "--device " + EMPTY), ("type", "tpu", r"--device must be cpu, cuda or cuda:N, got 'tpu'")],
+        "--geometry": [("type", "mesh", r"--geometry: invalid choice: 'mesh'")],
+        "--robots-dir": [("type", "", "--robots-dir " + EMPTY),
+                         ("type", "{afile}", r"robots folder .*afile is a file"),
+                         ("range", "{tmp}/nowhere", r"robots folder .*nowhere does not exist")],
+        "--out": OUT_FILE,
     },
     ("compare-protocols",): {
         "paper_dir": [("type", "", "PAPER_DIR " + EMPTY), ("range", "{tmp}", r"raw_runs\.csv: no such file"),

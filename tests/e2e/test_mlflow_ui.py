@@ -1,10 +1,13 @@
 """The MLflow UI, in headless Chromium, shows the tiny grid logged to a tracking server.
 
 Uses the server and grid run of tests/e2e/test_tracking_server.py (one per session). Checks
-that the runs page lists the grid's parent run and, expanded, all its child runs; that
-a baseline and a transfer to the same robot open in the compare view; and that the
-compare view's eval accuracy metric plots both curves against the step. Screenshots
-go to $SV_BENCH_UI_SCREENSHOTS (e.g. reports/mlflow_ui) or the test's tmp folder.
+that, once *Model training* is chosen (MLflow 3.18's switch, remembered by the browser; its
+UI ignores the experiment's ``mlflow.experimentKind`` tag), the experiment's plain address
+opens on its runs table with the grid's parent run and, expanded, all its child runs; that
+a filter on the task key lists baselines only; that a run's page lists its dataset (name,
+digest, context); that a baseline and a transfer to the same robot open in the compare view;
+and that the compare view's eval accuracy metric plots both curves against the step. Screenshots go to $SV_BENCH_UI_SCREENSHOTS (e.g. reports/mlflow_ui)
+or the test's tmp folder.
 
 Skipped when Chromium, chromedriver or selenium is missing (.ci/run installs
 Debian's chromium and chromium-driver).
@@ -87,8 +90,14 @@ def test_mlflow_ui_lists_grid_and_compares_baseline_with_transfer(served_ui, bro
     shots = _shots(tmp_path)
     wait = WebDriverWait(browser, 60, poll_frequency=0.5)
 
-    # Runs page ("Model training" view): the parent run, then expanded, its children.
-    browser.get(f"{url}/#/experiments/{eid}/runs?workflowType=machine_learning")
+    # A new browser opens on the GenAI view: choose Model training once (as a user does), then the
+    # experiment's own address (no view in the query) opens the runs table: the parent run, then
+    # expanded, its children.
+    browser.get(f"{url}/#/experiments/{eid}")
+    wait.until(lambda d: d.find_elements(By.XPATH, "//span[normalize-space(text())='Model training']"))[0].click()
+    wait.until(lambda d: "workflowType=machine_learning" in d.current_url)
+    browser.get("about:blank")
+    browser.get(f"{url}/#/experiments/{eid}")
 
     def parent_row(d):  # (a rerun of the grid adds another, childless, parent run of the same name)
         return d.find_elements(By.CSS_SELECTOR, f"div[role='row'][row-id='{res.parent_run_id}']")
@@ -108,8 +117,33 @@ def test_mlflow_ui_lists_grid_and_compares_baseline_with_transfer(served_ui, bro
     assert {r.tags["mlflow.runName"] for r in children} <= names
     browser.save_screenshot(str(shots / "runs_parent_and_children.png"))
 
-    # Compare a baseline with a transfer to the same robot at the same data size.
+    # A filter on the task key (the same for `sv-bench train` runs) lists the baselines only.
+    baselines = {r.run_id for r in children if r.params["kind"] == "baseline"}
+    query = urllib.parse.quote("tags.task_key LIKE 'baseline/%'")
+    browser.get(f"{url}/#/experiments/{eid}/runs?searchFilter={query}")
+
+    def only_baselines(d):  # read in one script: the table re-renders while it loads (stale elements)
+        ids = set(d.execute_script("return [...document.querySelectorAll(\"div[role='row'][row-id]\")]"
+                                   ".map(e => e.getAttribute('row-id'))"))
+        return ids if ids and ids <= baselines else False
+
+    assert wait.until(only_baselines)
+    _close_assistant(browser)
+    browser.save_screenshot(str(shots / "runs_filtered_by_task_key.png"))
+
+    # A run's page lists the datasets it read (MLflow dataset inputs), with their digest and context.
     transfer = max((r for r in children if r.params["kind"] == "transfer"), key=lambda r: int(r.params["datasize"]))
+    inputs = {d.context: d for d in tracker.inputs(transfer.run_id)}
+    assert set(inputs) == {"train", "eval"} and inputs["train"].rows == int(transfer.params["datasize"])
+    browser.get(f"{url}/#/experiments/{eid}/runs/{transfer.run_id}")
+    shown = f"{inputs['train'].name} ({inputs['train'].digest})"  # the eval split is behind "+1"
+    wait.until(lambda d: shown in d.find_element(By.TAG_NAME, "body").text)
+    _close_assistant(browser)
+    body = browser.find_element(By.TAG_NAME, "body").text
+    assert body.split(shown, 1)[1].split()[:2] == ["Train", "+1"]
+    browser.save_screenshot(str(shots / "run_datasets.png"))
+
+    # Compare a baseline with a transfer to the same robot at the same data size.
     target, n = transfer.params["target"], transfer.params["datasize"]
     baseline = next(r for r in children if r.params["kind"] == "baseline" and r.params["target"] == target
                     and r.params["datasize"] == n)

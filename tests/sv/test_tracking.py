@@ -157,3 +157,62 @@ def test_readers_refuse_a_store_that_is_not_there(env, tmp_path, capsys):
             expected = "no finished full-data baseline" if cmd[0] == "analyze" and uri == empty else message
             assert rc == 2 and len(err) == 1 and expected in err[0], (cmd, uri, err)
     assert not out.exists() and not (tmp_path / "nope").exists()
+
+
+def test_runs_carry_their_kind_and_dataset_inputs(env):
+    tr, ds = env["tracker"], env["ds"]
+    trf = tr.get_run(env["trf"].run_id)
+    assert (trf.tags["sv_kind"], trf.tags["sv_protocol"]) == ("transfer", "paper")
+    assert tr.get_run(env["mt"].run_id).tags["sv_kind"] == "mt"
+    folder = str((env["root"] / "ds").resolve())
+    inputs = {d.context: d for d in tr.inputs(trf.run_id)}
+    assert set(inputs) == {"train", "eval"}  # the paper protocol never reads the validation split
+    train, ev = inputs["train"], inputs["eval"]
+    assert (train.name, train.rows, ev.name, ev.rows) == ("ds/train[:100]", 100, "ds/eval", 50)
+    assert train.digest == ds.content_hash[:32] and ev.digest == train.digest
+    assert train.source == folder and ev.source == folder
+    assert train.columns["c1_0"] == "double" and train.columns["sv_baxter"] == "double"
+    assert len(train.columns) == len(ds.train.columns)
+    mt_train = next(d for d in tr.inputs(env["mt"].run_id) if d.context == "train")
+    assert (mt_train.name, mt_train.rows) == ("ds/train[:200]", 200)  # the whole file: another dataset record
+
+
+def test_dataset_inputs_are_mlflow_datasets(env):
+    # What the UI and mlflow.search_runs see: a filter on the digest and the rows, the local source resolved.
+    import mlflow
+
+    tr, ds = env["tracker"], env["ds"]
+    run = tr.client.get_run(env["trf"].run_id)
+    source = mlflow.data.get_source(run.inputs.dataset_inputs[0])
+    assert source.uri == str((env["root"] / "ds").resolve())
+    found = tr.client.search_runs([tr.experiment_id], f"datasets.digest = '{ds.content_hash[:32]}' "
+                                                      f"and datasets.name = 'ds/train[:100]'")
+    assert {r.info.run_id for r in found} == {env["trf"].run_id, env["bad"].run_id}
+
+
+def test_modern_and_tuning_inputs_include_the_validation_split(env):
+    from sv.runs import config_inputs, data_inputs
+
+    ds = env["ds"]
+    cfg = TrainConfig("baseline", target="kuka", datasize=50, protocol="modern", **FAST).resolve(ds)
+    got = [(d.context, d.name, d.rows) for d in config_inputs(cfg, ds)]
+    assert got == [("train", "ds/train[:50]", 50), ("val", "ds/val", ds.n_val), ("eval", "ds/eval", 50)]
+    assert [d.context for d in data_inputs(ds, 10, validate=True)] == ["train", "val", "eval"]
+
+
+def test_experiment_kind_opens_the_model_training_view(env, tmp_path):
+    from sv.tracking import EXPERIMENT_KIND, EXPERIMENT_KIND_TAG
+
+    uri = f"sqlite:///{tmp_path}/kind.db"
+    tr = Tracker(uri, "new")
+    client = tr.client
+    tags = lambda eid: client.get_experiment(eid).tags  # noqa: E731
+    assert tags(tr.experiment_id)[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND == "custom_model_development"
+    old = client.create_experiment("old")  # made before sv-bench set the kind
+    guessed = client.create_experiment("guessed", tags={EXPERIMENT_KIND_TAG: "genai_development_inferred"})
+    chosen = client.create_experiment("chosen", tags={EXPERIMENT_KIND_TAG: "genai_development"})
+    assert EXPERIMENT_KIND_TAG not in tags(Tracker(uri, "old", create=False).experiment_id)  # readers write nothing
+    for name, eid in (("old", old), ("guessed", guessed)):
+        assert Tracker(uri, name).experiment_id == eid and tags(eid)[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
+    Tracker(uri, "chosen")
+    assert tags(chosen)[EXPERIMENT_KIND_TAG] == "genai_development"  # a user's choice is kept

@@ -32,3 +32,15 @@ def test_step_counts_follow_the_motion_bound():
     c2 = np.array([[0.1, 0.0], [0.0, 0.1], [0.1, 0.1]])
     n = step_counts(c1, c2, reach, max_move=0.01)
     np.testing.assert_array_equal(n, [10, 5, 15])
+
+
+def test_an_empty_or_unbounded_range_is_named_not_numpy_s_error():
+    import pytest
+
+    ranges = TABLE_I.copy()
+    ranges[3] = [-0.05, -0.07]  # what narrowing Table I to an arm with J4 in [-176, -4] deg would give
+    with pytest.raises(ValueError, match=r"sampling range of J3 \[-0\.05, -0\.07\] rad is empty or unbounded"):
+        sample_pairs(5, ranges, seed=0)
+    ranges[3] = [-np.inf, np.inf]  # a continuous joint with no range given
+    with pytest.raises(ValueError, match=r"J3 \[-inf, inf\] rad is empty or unbounded"):
+        sample_pairs(5, ranges, seed=0)
