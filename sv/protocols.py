@@ -62,6 +62,24 @@ class Protocol:
         bs = min(bs, self.max_batch) if self.max_batch else bs
         return max(1, min(bs, datasize))
 
+    def summary(self, steps_per_epoch: int = 100) -> str:
+        """One line for reports: optimiser, loss, inputs, batch rule, stopping."""
+        if self.optimiser == "adagrad":
+            opt = f"Adagrad lr {self.lr:g}, initial accumulator 0.1"
+        else:
+            opt = (f"AdamW lr {self.lr:g}, weight decay {self.weight_decay:g}, {self.warmup:.0%} warm-up then cosine")
+        batch = f"max({self.min_batch}, n // {steps_per_epoch})"
+        if self.max_batch:
+            batch = f"clip(n // {steps_per_epoch}, {self.min_batch}, {self.max_batch})"
+        parts = [opt, f"{'relative-error' if self.loss == 'relative' else 'MSE'} loss", f"batch {batch}"]
+        if self.input_map:
+            parts.insert(2, "standardised (c1, c2, |c2 - c1|)")
+        if self.output_bias:
+            parts.append("outputs start at the best constant")
+        if self.early_stopping:
+            parts.append("early stopping on the validation split (patience max(5, epochs // 5))")
+        return f"protocol `{self.name}`: " + "; ".join(parts)
+
     def patience(self, epochs: int) -> int:
         """Epochs without a better validation accuracy before a run stops."""
         return max(5, epochs // 5)

@@ -29,6 +29,7 @@ import pandas as pd
 
 from sv import __version__
 from sv.errors import ConfigError
+from sv.protocols import get as get_protocol
 from sv.settings import check_output_folder
 
 from .. import selection as select_step
@@ -250,8 +251,9 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
         ["grid", f"`{grid.name}`: {grid.description}"],
         ["dataset", f"robots {', '.join(spec['robots'])}; {d['n_train']} train / {d['n_eval']} eval pairs; "
                     f"h = {d['h']} m; data seed {d['seed']}; content hash `{str(data_row.get('dataset_hash', ''))[:16]}`"],
-        ["training", f"{spec['epochs']} epochs; Adagrad lr 0.1, initial accumulator 0.1; batch max(1, n // {spec.get('steps_per_epoch') or 100})"
-                     f"{'' if spec.get('steps_per_epoch') else ' (the paper)'}; seeds 0..{seeds - 1}"
+        ["training", f"{spec['epochs']} epochs; {get_protocol(grid.protocol).summary(spec.get('steps_per_epoch') or 100)}"
+                     f"{'' if spec.get('steps_per_epoch') or grid.protocol != 'paper' else ' (the paper)'}; "
+                     f"seeds 0..{seeds - 1}"
                      f"{'' if tuned_rows is None else f'; except {len(tuned_rows)} tuned baseline(s), below'}"],
         ["MT-Nets", f"SL in {spec['sls']}; source sets of {spec['n_sources']} robots"],
         ["data sizes", f"full {spec['full_size']} (paper 100k); reduced {spec['small_sizes']} (paper 100, 1000)"],
