@@ -79,6 +79,7 @@ def _close_assistant(driver) -> None:
 
 @pytest.mark.timeout(300)
 def test_mlflow_ui_lists_grid_and_compares_baseline_with_transfer(served_ui, browser, tmp_path):
+    from selenium.common.exceptions import TimeoutException
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -117,16 +118,22 @@ def test_mlflow_ui_lists_grid_and_compares_baseline_with_transfer(served_ui, bro
     assert {r.tags["mlflow.runName"] for r in children} <= names
     browser.save_screenshot(str(shots / "runs_parent_and_children.png"))
 
-    # A filter on the task key (the same for `sv-bench train` runs) lists the baselines only.
+    # A filter on the task key (the same for `sv-bench train` runs) lists the baselines only, under
+    # their parent run.
     baselines = {r.run_id for r in children if r.params["kind"] == "baseline"}
     query = urllib.parse.quote("tags.task_key LIKE 'baseline/%'")
     browser.get(f"{url}/#/experiments/{eid}/runs?searchFilter={query}")
 
     def only_baselines(d):  # read in one script: the table re-renders while it loads (stale elements)
         ids = set(d.execute_script("return [...document.querySelectorAll(\"div[role='row'][row-id]\")]"
-                                   ".map(e => e.getAttribute('row-id'))"))
+                                   ".map(e => e.getAttribute('row-id'))")) - {res.parent_run_id}
         return ids if ids and ids <= baselines else False
 
+    wait.until(parent_row)
+    try:  # still expanded from above (the browser remembers it), or collapsed: expand it
+        WebDriverWait(browser, 10, poll_frequency=0.5).until(only_baselines)
+    except TimeoutException:
+        wait.until(parent_row)[0].find_element(By.CSS_SELECTOR, "button[data-component-id*='runnamecellrenderer']").click()
     assert wait.until(only_baselines)
     _close_assistant(browser)
     browser.save_screenshot(str(shots / "runs_filtered_by_task_key.png"))
