@@ -370,7 +370,8 @@ _SEEDS_HELP = {"run": "repeat every training task with seeds 0..N-1 (default 1)"
 
 
 def _grid_common(p, command: str) -> None:
-    p.add_argument("--grid", type=text, required=True, help="grid name (see `sv-bench grids`)")
+    p.add_argument("--grid", type=text, required=True,
+                   help="grid name (see `sv-bench grids`) or a grid file FILE.toml (`sv-bench grids --show NAME`)")
     p.add_argument("--seeds", type=positive_int, default=1, help=_SEEDS_HELP[command])
     p.add_argument("--robots-dir", type=text, default=None,
                    help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
@@ -392,10 +393,10 @@ def _grid_common(p, command: str) -> None:
 
 
 def _grid(args):
-    """The grid a grid command names, under its --protocol and --precision."""
-    from .grids import get
+    """The grid a grid command names (a built-in grid or a grid file), under its --protocol and --precision."""
+    from .grid_files import resolve_grid
 
-    return get(args.grid).variant(protocol=args.protocol, precision=args.precision)
+    return resolve_grid(args.grid).variant(protocol=args.protocol, precision=args.precision)
 
 
 def _tuned_args(p, command: str) -> None:
@@ -414,13 +415,28 @@ def _tuned_args(p, command: str) -> None:
 
 
 def _add_grids(sub) -> None:
-    p = sub.add_parser("grids", help="list the named grids")
+    p = sub.add_parser("grids", help="list the named grids, or print one as a grid file (--show)")
+    p.add_argument("--show", type=text, default=None, metavar="GRID",
+                   help="print this grid (a name, or a grid file) as a grid file FILE.toml, which --grid takes")
+    p.add_argument("--out", type=text, default=None, metavar="FILE.toml",
+                   help="with --show: write the grid file here instead of to stdout")
     p.set_defaults(func=_cmd_grids)
 
 
 def _cmd_grids(args) -> int:
     from .grids import GRIDS
 
+    if args.out is not None and args.show is None:
+        raise ConfigError("--out goes with --show GRID (the grid to write)")
+    if args.show is not None:
+        from .grid_files import grid_toml, resolve_grid, write_grid
+
+        grid = resolve_grid(args.show)
+        if args.out is None:
+            sys.stdout.write(grid_toml(grid))
+        else:
+            print(write_grid(grid, args.out))
+        return 0
     for g in GRIDS.values():
         n_mt = sum(len(g.source_sets(n)) for n in g.n_sources) * len(g.sls)
         print(f"{g.name:6s} {g.description}")

@@ -42,7 +42,7 @@ from sv.gains import THRESHOLDS
 from sv.protocols import get as get_protocol
 from sv.train import PRECISIONS
 from sv.references import REFERENCES
-from sv.robots.catalogue import PAPER_ROBOTS
+from sv.robots.catalogue import PAPER_ROBOTS, spec_name
 
 from .tasks import Task, baseline_task, data_task, mt_task, reference_task, transfer_task
 
@@ -103,14 +103,19 @@ class Grid:
         if protocol is not None and protocol != self.protocol:
             base = self.name.removesuffix(f"-{self.protocol}")
             name = base if protocol == "paper" else f"{base}-{protocol}"
-            out = GRIDS[name] if name in GRIDS else replace(self, name=name, protocol=protocol)
+            # The registered variant only of a registered grid (or of the grid that is it but for the protocol):
+            # a grid file's grid (sv_bench.grid_files) of another name, or edited, is only itself otherwise.
+            out = replace(self, name=name, protocol=protocol)
+            if name in GRIDS and (GRIDS.get(self.name) == self or GRIDS[name] == out):
+                out = GRIDS[name]
         if precision is not None and precision != out.precision:
             out = replace(out, precision=precision)
         return out
 
     @property
     def robots(self) -> tuple[str, ...]:
-        return tuple(self.data.robots)
+        """The robots' names (their dataset columns): a URDF spec ``name=path.urdf:root:tip`` gives its name."""
+        return tuple(spec_name(spec) or spec for spec in self.data.robots)
 
     @property
     def full_size(self) -> int:

@@ -26,7 +26,6 @@ def read_ranges_file(path) -> tuple[tuple[int, float, float], ...]:
 
     Returns ((joint, min_deg, max_deg), ...) sorted by joint. Raises ConfigError naming the file and key.
     """
-    import math
     import tomllib
     from pathlib import Path
 
@@ -40,6 +39,16 @@ def read_ranges_file(path) -> tuple[tuple[int, float, float], ...]:
         table = tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    return ranges_from_table(table, where)
+
+
+def ranges_from_table(table: dict, where: str) -> tuple[tuple[int, float, float], ...]:
+    """A ranges file's table, ``{"J3": [-170, -10], ...}`` in degrees (also a grid file's inline ``data.ranges``),
+    as ((joint, min_deg, max_deg), ...) sorted by joint; a ConfigError starts with ``where``."""
+    import math
+
+    from ..errors import ConfigError
+
     out = []
     for key, value in table.items():
         if key not in RANGE_KEYS:

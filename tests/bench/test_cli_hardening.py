@@ -156,6 +156,7 @@ BASE = {
     ("compare-protocols",): ["compare-protocols", "{paper}", "{modern}", "--out", "{tmp}/cmp"],
     ("predict",): ["predict", "--model", "runs:/{mt}/model", "--pairs", "{ds}/eval.parquet", "--tracking-uri", "{store}",
                    "--device", "cpu", "--out", "{tmp}/pred.csv"],
+    ("grids",): ["grids", "--show", "tiny", "--out", "{tmp}/g.toml"],
     ("sv",): ["sv", "--robot", "kuka", "--pairs", "{ds}/eval.parquet", "--h", "0.2", "--device", "cpu",
               "--robots-dir", "builtin", "--quiet", "--out", "{tmp}/sv.csv"],
 }
@@ -196,7 +197,9 @@ TRAIN_OPTS = {
                    ("range", "nets/kuka", r"--register 'nets/kuka': a registered model name must .* no '/' or ':'")],
 }
 GRID_OPTS = {
-    "--grid": [("type", "", "--grid " + EMPTY), ("range", "everything", r"unknown grid 'everything'")],
+    "--grid": [("type", "", "--grid " + EMPTY), ("range", "everything", r"unknown grid 'everything'"),
+               ("range", "{tmp}/none.toml", r"none\.toml: no such grid file"),
+               ("type", "{tmp}", r"unknown grid .*; or give a grid file FILE\.toml")],
     "--seeds": [("type", "x", "--seeds " + INT), ("range", "0", "--seeds " + POS),
                 ("range", "-1", r"--seeds must be >= 1, got -1")],
     "--robots-dir": [("type", "{afile}", r"robots folder .*afile is a file"),
@@ -360,6 +363,14 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
                          ("range", "{tmp}/nowhere", r"robots folder .*nowhere does not exist")],
         "--out": OUT_FILE,
     },
+    ("grids",): {  # bad grid files: tests/bench/test_grid_files.py
+        "--show": [("type", "", "--show " + EMPTY), ("range", "everything", r"unknown grid 'everything'"),
+                   ("range", "{tmp}/none.toml", r"none\.toml: no such grid file")],
+        "--out": [("type", "", "--out " + EMPTY), ("type", "{tmp}/g.txt", r"--out .*g\.txt: a grid file ends in \.toml"),
+                  ("path", "{afile}/g.toml", r"--out .*afile: cannot create folder .*\(File exists\)"),
+                  ("path", "{ro}/g.toml", r"--out .*: .* is not writable"),
+                  ("path", "{tmp}", r"--out .*: a grid file ends in \.toml")],
+    },
     ("compare-protocols",): {
         "paper_dir": [("type", "", "PAPER_DIR " + EMPTY), ("range", "{tmp}", r"raw_runs\.csv: no such file"),
                       ("range", "{modern}", r"modern/spec\.json: a report of the modern protocol")],
@@ -404,7 +415,7 @@ CASES = list(_cases())
 def test_the_table_covers_every_option():
     """A new option without a row here fails: its type, range and path must be checked up front too."""
     parsers = _value_options(build_parser())
-    assert set(parsers) == set(OPTIONS) | {("grids",)}, set(parsers) ^ set(OPTIONS)
+    assert set(parsers) == set(OPTIONS), set(parsers) ^ set(OPTIONS)
     for path, names in parsers.items():
         assert set(names) == set(OPTIONS.get(path, {})), (path, set(names) ^ set(OPTIONS.get(path, {})))
     for path, options in OPTIONS.items():
