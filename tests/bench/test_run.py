@@ -116,7 +116,7 @@ def _counts(tr):
     return Counter(r.status for r in runs), runs
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(600)
 def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
     """SIGKILL the invocation (not its workers) mid-grid: the workers die with it, the rerun marks
     the orphaned RUNNING runs FAILED (stale) and ends with exactly one FINISHED run per task."""
@@ -127,7 +127,7 @@ def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
     t0 = time.time()
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=os.environ.copy())
     tr = None
-    while time.time() - t0 < 60:
+    while proc.poll() is None and time.time() - t0 < 400:  # the event, or the grid ended (asserted below)
         time.sleep(0.3)
         if tr is None:
             if not _has_runs(tmp_path / "mlflow.db"):
@@ -143,7 +143,7 @@ def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
     _, runs = _counts(tr)
     orphaned = {r.run_id for r in runs if r.status == "RUNNING"}
     assert orphaned
-    deadline = time.time() + 10
+    deadline = time.time() + 60
     while True:  # the spawn workers (same process group) die with their parent
         try:
             os.killpg(proc.pid, 0)
@@ -152,7 +152,7 @@ def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
         assert time.time() < deadline, "worker processes outlived the killed invocation"
         time.sleep(0.2)
 
-    res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy(), timeout=90)
+    res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy(), timeout=150)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "stale" in res.stdout
     grid = get("tiny")

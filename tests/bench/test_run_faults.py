@@ -176,14 +176,14 @@ def test_forced_race_one_invocation_claims_the_grid(tmp_path, monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(executor_mod, "stale_invocations", held)
-    monkeypatch.setattr(executor_mod, "CLAIM_WAIT_S", 3.0)  # below the 10 s the winner holds the grid
+    monkeypatch.setattr(executor_mod, "CLAIM_WAIT_S", 3.0)  # the winner holds the grid until the loser has left
     left = threading.Event()  # one invocation has left run_grid
     ran = []
 
-    class Holding:  # stays live until the other invocation has given up (10 s at most), then "finishes"
+    class Holding:  # stays live until the other invocation has given up, then "finishes"
         def run(self, tasks, fn, done=None, on_done=None):
             ran.append(threading.current_thread().name)
-            left.wait(10)
+            left.wait(240)  # an event, not a window: the bound only ends a run that two invocations both won
             return {t.key: Outcome(t.key, "finished") for t in tasks}
 
     results = {}
@@ -201,7 +201,7 @@ def test_forced_race_one_invocation_claims_the_grid(tmp_path, monkeypatch):
     for t in threads:
         t.start()
     for t in threads:
-        t.join(120)
+        t.join(280)
     assert set(results) == {"a", "b"}
     won = [n for n, r in results.items() if not isinstance(r, Exception)]
     assert len(won) == 1, results

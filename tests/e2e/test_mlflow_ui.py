@@ -32,7 +32,10 @@ FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-u
          "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
          "--window-size=1600,1400"]
 
-pytestmark = pytest.mark.skipif(not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()),
+HAVE_BROWSER = Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()
+# CI (.ci/run sets SV_BENCH_REQUIRE_BROWSER=1) must run this test: there a missing browser fails, never skips.
+REQUIRED = os.environ.get("SV_BENCH_REQUIRE_BROWSER") == "1"
+pytestmark = pytest.mark.skipif(not HAVE_BROWSER and not REQUIRED,
                                 reason="chromium/chromedriver not installed (apt-get install chromium chromium-driver)")
 
 
@@ -45,7 +48,8 @@ def served_ui(tmp_path_factory):
 
 @pytest.fixture
 def browser(tmp_path):
-    webdriver = pytest.importorskip("selenium.webdriver")
+    assert HAVE_BROWSER, f"SV_BENCH_REQUIRE_BROWSER=1 but {CHROMIUM} or {CHROMEDRIVER} is missing"
+    from selenium import webdriver  # the test extra: a missing selenium is an error, not a skip
     from selenium.webdriver.chrome.service import Service
 
     opts = webdriver.ChromeOptions()

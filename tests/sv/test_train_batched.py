@@ -306,28 +306,35 @@ def test_batched_workers_survive_a_dead_worker_process():
 
 
 class _SlowExecutor(BatchedExecutor):
-    """A BatchedExecutor whose groups take a second each in the worker. Module level, for spawn."""
+    """A BatchedExecutor whose groups end only once the time limit has passed (SV_TEST_GROUPS_END_AFTER, a
+    time.monotonic() value: one clock for every process on Linux). Module level, for spawn."""
 
     @staticmethod
     def _train_group(group, outcomes, ctx):
+        import os
         import time
 
         from sv_bench.outcomes import Outcome
 
-        time.sleep(1.0)
+        while time.monotonic() <= float(os.environ["SV_TEST_GROUPS_END_AFTER"]):
+            time.sleep(0.05)
         return [Outcome(t.key, "finished", f"run-{t.target}", None) for t in group]
 
 
-def test_batched_workers_time_limit_lets_running_groups_finish():
+def test_batched_workers_time_limit_lets_running_groups_finish(monkeypatch):
     """--time-limit with workers: the groups already running finish, the rest are stopped (not failed)."""
     import time
 
     from sv_bench.outcomes import STOPPED_REASON
 
     tasks, done, fn = _worker_inputs(("kuka", "wam", "sawyer"))
-    ex = _SlowExecutor(max_batch=1, workers=2, deadline=time.monotonic() + 0.5)
+    # kuka and wam are submitted at once (milliseconds; 3 s is generous on a loaded box) and end after the limit
+    # by construction, whatever the workers' start-up takes: sawyer can only start past it.
+    deadline = time.monotonic() + 3.0
+    monkeypatch.setenv("SV_TEST_GROUPS_END_AFTER", repr(deadline))
+    ex = _SlowExecutor(max_batch=1, workers=2, deadline=deadline)
     try:
-        out = ex.run(tasks, fn, done=done)  # kuka and wam start at once; both end after the limit
+        out = ex.run(tasks, fn, done=done)
     finally:
         ex.close()
     status = {t.target: (out[t.key].status, out[t.key].reason) for t in tasks}
