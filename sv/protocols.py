@@ -73,7 +73,7 @@ class Protocol:
             batch = f"clip(n // {steps_per_epoch}, {self.min_batch}, {self.max_batch})"
         parts = [opt, f"{'relative-error' if self.loss == 'relative' else 'MSE'} loss", f"batch {batch}"]
         if self.input_map:
-            parts.insert(2, "standardised (c1, c2, |c2 - c1|)")
+            parts.insert(2, "standardised (c1, c2, abs(c2 - c1))")  # no pipes: it goes into Markdown tables
         if self.output_bias:
             parts.append("outputs start at the best constant")
         if self.early_stopping:
