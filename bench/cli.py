@@ -110,6 +110,9 @@ def _add_data(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="sampling seed of the configuration pairs (default 0)")
     p.add_argument("--geometry", choices=["visual", "collision"], default="visual",
                    help="URDF geometry to voxelise: visual (default) or collision")
+    p.add_argument("--estimator", choices=["count", "fraction"], default="count",
+                   help="SV estimator: count (voxel centres inside, default) or fraction (sub-voxel, from the "
+                        "min signed distance; O(h^2), continuous in the pair; recorded in the dataset key)")
     p.add_argument("--ranges", type=_ranges_value, default="common",
                    help="common: Table I narrowed to the robots' URDF limits (reported); strict: Table I or an error; "
                         "urdf: the robots' own limits; FILE.toml: ranges in degrees (J3 = [min, max]; others: urdf)")

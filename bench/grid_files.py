@@ -41,7 +41,7 @@ from sv.datasets.generate import DataConfig
 from sv.errors import ConfigError
 from sv.protocols import PROTOCOLS
 from sv.references import REFERENCES
-from sv.robots.catalogue import CATALOGUE, spec_name
+from sv.robots.catalogue import NAMES, is_catalogue_name, spec_name
 from sv.robots.limits import RANGE_KEYS, ranges_from_table, read_ranges_file
 from sv.robots.urdf import GEOMETRY_CHOICES
 from sv.train import PRECISIONS
@@ -52,7 +52,7 @@ SUFFIX = ".toml"
 DATA = "data"  # the [data] table: Grid.data, a DataConfig
 RANGE_NAMES = ("common", "strict", "urdf")  # --ranges policies; "file" is what a ranges file or table becomes
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")  # a grid name is a report folder and an MLflow tag
-ALLOW_EMPTY = {"references", "notes"}  # lists that may be empty: no reference estimators, no notes
+ALLOW_EMPTY = {"references", "notes", "targets"}  # lists that may be empty: no references, no notes, no targets-only robots
 FILE_ONLY = {"joint_ranges_deg"}  # folded into data.ranges (a table), not a key of its own
 
 # Per-key checks beyond the type: (holds for each value, what it must be).
@@ -174,10 +174,10 @@ def _path(text: str, folder: Path) -> str:
 
 def _robot(spec: str, folder: Path, where: str) -> str:
     """A catalogue name as is; a URDF spec with its path resolved and the file there (loaded later, by plan)."""
-    if spec in CATALOGUE:
+    if is_catalogue_name(spec):
         return spec
     if spec_name(spec) is None:
-        raise ConfigError(f"{where}: data.robots: unknown robot {spec!r}; use one of {', '.join(CATALOGUE)} or "
+        raise ConfigError(f"{where}: data.robots: unknown robot {spec!r}; use one of {', '.join(NAMES)} or "
                           "'name=path/to/arm.urdf:root_link:tip_link'")
     name, sep, rest = spec.partition("=") if "=" in spec else ("", "", spec)  # as catalogue._parse_spec
     urdf, root, tip = rest.rsplit(":", 2)

@@ -4,7 +4,8 @@ A grid is data: its dataset config, epochs, shared-layer counts, source-set size
 reduced data sizes and speedup thresholds. It expands into tasks in two stages:
 
 * **Stage 1** (paper Sec. V-B): the dataset; an MT-Net for every source set of
-  ``n_sources`` robots (all 2- and 3-robot subsets of the four) x SL in ``sls``;
+  ``n_sources`` robots (all 2- and 3-robot subsets of the four; robots in ``targets`` are
+  in none: targets only) x SL in ``sls``;
   a transfer of every HL k <= SL of each MT-Net to every *unseen* target at full
   data (the Table II "triplet x target" experiments); baselines of every robot at
   every reduced size and at full data.
@@ -72,6 +73,9 @@ class Grid:
     references: tuple[str, ...] = ()
     protocol: str = "paper"  # sv.protocols, for every training task
     precision: str = "fp32"  # sv.train.PRECISIONS, for every training task
+    # Robots that are only ever transfer targets, in no MT-Net's source set (a new arm beside the paper's four:
+    # transfer to it is then always from unseen arms, and the source sets stay the paper's).
+    targets: tuple[str, ...] = ()
 
     def __post_init__(self):
         get_protocol(self.protocol)
@@ -79,9 +83,17 @@ class Grid:
             raise ConfigError(f"grid {self.name}: precision must be one of {', '.join(PRECISIONS)}, "
                               f"got {self.precision!r}")
         n_rob = len(self.data.robots)
+        for t in self.targets:
+            if t not in self.robots:
+                raise ConfigError(f"grid {self.name}: targets: {t!r} is not a robot of the grid's data "
+                                  f"({', '.join(self.robots)})")
+        n_pool = len(self.source_pool)
         for k in self.n_sources:
             if not 2 <= k < n_rob:
                 raise ConfigError(f"grid {self.name}: {k} source robots needs at least {k + 1} robots (has {n_rob})")
+            if k > n_pool:
+                raise ConfigError(f"grid {self.name}: {k} source robots needs {k} robots that are not targets-only "
+                                  f"(has {n_pool}: {', '.join(self.source_pool) or 'none'})")
         if any(s >= self.full_size for s in self.small_sizes):
             raise ConfigError(f"grid {self.name}: reduced sizes {self.small_sizes} must be below the full size "
                               f"{self.full_size}")
@@ -142,8 +154,13 @@ class Grid:
     def data_task(self, data_id: str) -> Task:
         return data_task(self.data, data_id)
 
+    @property
+    def source_pool(self) -> tuple[str, ...]:
+        """The robots a source set draws from: all but the targets-only ones."""
+        return tuple(r for r in self.robots if r not in self.targets)
+
     def source_sets(self, n: int) -> list[tuple[str, ...]]:
-        return [tuple(sorted(c)) for c in combinations(sorted(self.robots), n)]
+        return [tuple(sorted(c)) for c in combinations(sorted(self.source_pool), n)]
 
     def mt_tasks(self, seed: int, data: Task) -> list[Task]:
         return [mt_task(src, sl, self.full_size, epochs=self.epochs, seed=seed, data=data,
@@ -205,7 +222,9 @@ class Grid:
                 "thresholds": list(self.thresholds), "epochs": self.epochs, "seeds": seeds,
                 "steps_per_epoch": self.steps_per_epoch, "protocol": self.protocol, "precision": self.precision,
                 "data": {"n_train": self.data.n_train, "n_eval": self.data.n_eval, "h": self.data.h,
-                         "seed": self.data.seed}}
+                         "seed": self.data.seed},
+                # only when set: the committed reports' spec.json (and its recompute test) stay as they are
+                **({"targets": sorted(self.targets)} if self.targets else {})}
 
 
 GRIDS: dict[str, Grid] = {}

@@ -1,15 +1,18 @@
 """Swept volume (paper Eq. 1) on an occupancy grid, computed by the Warp kernels.
 
-SV(c1, c2) = |union over t in [0, 1] of V(c((1-t) c1 + t c2))|, measured as the
-number of voxels of size h whose centre lies inside some moving link at some
-time step, times h^3, in litres. Time steps are adaptive per trajectory: no
-point of any moving link moves more than ``step_fraction * h`` between two
-consecutive steps (bound: joint deltas x reach beyond each joint).
+SV(c1, c2) = |union over t in [0, 1] of V(c((1-t) c1 + t c2))|, measured (the default
+estimator, "count") as the number of voxels of size h whose centre lies inside some
+moving link at some time step, times h^3, in litres. The "fraction" estimator keeps per
+voxel the minimum over time steps of the links' signed distance and sums the voxel's
+smoothed-Heaviside fraction clamp(1/2 - d/h, 0, 1): O(h^2) per unit of surface where
+counting is O(h), on a fixed grid phase, so the SV is a continuous function of the pair.
+Time steps are adaptive per trajectory: no point of any moving link moves more than
+``step_fraction * h`` between two consecutive steps (bound: joint deltas x reach beyond each joint).
 
 Host code here only stages arrays and picks chunk sizes; kernels/ does the work.
-Memory is bounded whatever the number of pairs: trajectories are processed in
-chunks whose bit grids fit ``grid_bytes``, and time steps in blocks of
-``max_steps``; see ``SweepConfig`` for the bound. What a robot needs at a given
+Memory is bounded whatever the number of pairs: trajectories are processed in chunks whose
+grids fit ``grid_bytes`` (one bit a voxel for "count", a float32 distance for "fraction": 32x),
+and time steps in blocks of ``max_steps``; see ``SweepConfig`` for the bound. What a robot needs at a given
 h (link solids, one trajectory's grid) is estimated from its geometry before
 anything is allocated (``footprint``), and refused above the memory limit.
 """
@@ -44,6 +47,12 @@ STEP_BYTES = 64  # host bytes per time step of a chunk's schedule (step_schedule
 LAUNCH_WORK = {"cpu": 2e8, "cuda": 1e11}
 DEVICE_MEMORY_FRACTION = 0.9  # of a CUDA device's memory that one run may plan to use
 ENGINE_VERSION = "1"  # bump when the numbers the engine produces change
+ESTIMATORS = ("count", "fraction")
+DEFAULT_ESTIMATOR = "count"  # datasets record the estimator only when it is not this one (their keys stay)
+# Grid phase of every "fraction" trajectory, in voxels: fixed so the SV is continuous in the pair (a
+# hash of the pair's bytes is not); generic so the lattice does not line up with the base joint's axis.
+FIXED_PHASE = (0.381966, 0.618034, 0.236068)
+DIST_BYTES = 4  # float32 min-distance per voxel of a "fraction" grid
 CUDA_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 
@@ -115,14 +124,17 @@ class SweepConfig:
     h: float = DEFAULT_H
     step_fraction: float = DEFAULT_STEP_FRACTION
     device: str | None = None  # None: CUDA when present, else CPU
-    grid_bytes: int | None = None  # bit grids per chunk; None: 256 MiB on CPU, 2 GiB on CUDA
+    grid_bytes: int | None = None  # trajectory grids per chunk; None: 256 MiB on CPU, 2 GiB on CUDA
     max_steps: int | None = None  # time steps per kernel launch; None: 2^18 on CPU, 2^21 on CUDA
+    estimator: str = DEFAULT_ESTIMATOR  # "count" (voxel centres) or "fraction" (sub-voxel, see the module doc)
 
     def __post_init__(self):
         if not (_is_number(self.h) and math.isfinite(self.h) and self.h > 0):
             raise ConfigError(f"voxel size h must be a positive number of metres, got {self.h!r}")
         if not (_is_number(self.step_fraction) and 0 < self.step_fraction <= 1):
             raise ConfigError(f"step_fraction must be in (0, 1], got {self.step_fraction!r}")
+        if self.estimator not in ESTIMATORS:
+            raise ConfigError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
         for name in ("grid_bytes", "max_steps"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
@@ -222,10 +234,13 @@ def _footprint(robot, config, device, shapes, pairs_per_call, max_travel) -> Foo
         fp.device_held.append((f"{robot.name} staged link solids", solids))
     n = grid_size(robot, shapes, config.h)
     grid_bytes, max_steps = config.budgets(device)
-    one = n * n * n / 8 + 4  # bit-packed bytes of one trajectory's grid (products: a huge n gives inf, not OverflowError)
+    if config.estimator == "fraction":  # float32 min distances and float64 slab sums
+        one, kind = n * n * n * DIST_BYTES + 8 * n + 8, "min-distance grid"
+    else:  # bit-packed bytes of one trajectory's grid (products: a huge n gives inf, not OverflowError)
+        one, kind = n * n * n / 8 + 4, "occupancy grid"
     pairs = min(max(1, int(grid_bytes // one)), pairs_per_call)
     grids = f"{pairs} {robot.name} trajectories" if pairs > 1 else f"one {robot.name} trajectory"
-    sweep = [(f"occupancy grid of {grids} ({n:.0f}^3 voxels at h = {config.h:g} m)", pairs * one),
+    sweep = [(f"{kind} of {grids} ({n:.0f}^3 voxels at h = {config.h:g} m)", pairs * one),
              (f"{robot.name} time-step poses", max_steps * (len(robot.links) * POSE_BYTES + 12.0))]
     host_sweep = []
     if max_travel is not None:
@@ -265,6 +280,14 @@ class Grid:
     @property
     def words(self) -> int:
         return (self.dims[0] * self.dims[1] * self.dims[2] + 31) // 32
+
+    @property
+    def cells(self) -> int:
+        return self.dims[0] * self.dims[1] * self.dims[2]
+
+    def trajectory_bytes(self, estimator: str) -> int:
+        """Device bytes of one trajectory's grid: bits for "count", float32 distances + slab sums for "fraction"."""
+        return self.cells * DIST_BYTES + 8 * self.dims[0] if estimator == "fraction" else 4 * self.words
 
     @classmethod
     def around(cls, centre: np.ndarray, radius: float, h: float) -> "Grid":
@@ -309,6 +332,34 @@ def grid_phases(pairs: np.ndarray, h: float) -> np.ndarray:
     return out * np.float32(h)
 
 
+def fixed_phases(n: int, h: float) -> np.ndarray:
+    """The "fraction" estimator's grid shift, the same for every pair (continuity in the pair)."""
+    return np.tile(np.asarray(FIXED_PHASE, np.float32) * np.float32(h), (n, 1))
+
+
+def _min_distance(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, dist, device: str) -> None:
+    wp = warp_runtime(device)
+    from sv_kernels.fraction import min_distance_sweep
+
+    wp.launch(
+        min_distance_sweep,
+        dim=(poses.shape[0], poses.shape[1]),
+        inputs=[poses, step_traj, staged.sdf, staged.base, staged.dims, staged.origin, staged.pitch,
+                wp.vec3(*grid.origin.astype(np.float32)), phase, float(grid.h), wp.vec3i(*grid.dims), grid.cells, dist],
+        device=device,
+    )
+
+
+def _fraction_litres(grid: Grid, dist, n_traj: int, device: str) -> np.ndarray:
+    wp = warp_runtime(device)
+    from sv_kernels.fraction import fraction_volume
+
+    partial = wp.zeros((n_traj, grid.dims[0]), dtype=wp.float64, device=device)
+    wp.launch(fraction_volume, dim=(n_traj, grid.dims[0]), device=device,
+              inputs=[dist, float(grid.h), wp.vec3i(*grid.dims), grid.cells, partial])
+    return partial.numpy().sum(axis=1) * grid.h**3 * 1000.0
+
+
 def _mark(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, bits, counts, device: str) -> None:
     wp = warp_runtime(device)
     from sv_kernels.occupancy import mark_sweep
@@ -323,17 +374,27 @@ def _mark(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, bits, coun
 
 
 def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, device: str | None = None,
-                phases: np.ndarray | None = None) -> np.ndarray:
+                phases: np.ndarray | None = None, estimator: str = DEFAULT_ESTIMATOR) -> np.ndarray:
     """Swept volume (litres) of rigid solids moved through given poses, one trajectory per list item.
 
-    ``poses[b]`` is (steps, n_solids, 4, 4). Used for closed-form checks and by
-    callers with their own motions; robots go through ``SweptVolumeEngine``.
+    ``poses[b]`` is (steps, n_solids, 4, 4); ``phases`` (B, 3) shifts each trajectory's grid (metres,
+    default none). Used for closed-form checks and by callers with their own motions; robots go
+    through ``SweptVolumeEngine``.
     """
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
     device = resolve_device(device)
     wp = warp_runtime(device)
     staged = _StagedSolids(solids, device)
     traj = np.concatenate([np.full(len(p), b, np.int32) for b, p in enumerate(poses)])
     flat = np.concatenate([matrices_to_transforms(p) for p in poses])
+    if estimator == "fraction":
+        phases = np.zeros((len(poses), 3), np.float32) if phases is None else np.asarray(phases, np.float32)
+        dist = wp.full(len(poses) * grid.cells, 0.5 * grid.h, dtype=wp.float32, device=device)
+        _min_distance(staged, grid, wp.array(flat, dtype=wp.transformd, device=device),
+                      wp.array(traj, dtype=wp.int32, device=device), wp.array(phases, dtype=wp.vec3, device=device),
+                      dist, device)
+        return _fraction_litres(grid, dist, len(poses), device)
     bits = wp.zeros(len(poses) * grid.words, dtype=wp.uint32, device=device)
     counts = wp.zeros(len(poses), dtype=wp.int32, device=device)
     phases = np.zeros((len(poses), 3), np.float32) if phases is None else np.asarray(phases, np.float32)
@@ -378,7 +439,9 @@ class SweptVolumeEngine:
         self._link_joint = wp.array(np.array([l.joint for l in links], np.int32), dtype=wp.int32, device=d)
         self._link_offset = wp.array(matrices_to_transforms(np.array([l.offset for l in links])), dtype=wp.transformd, device=d)
         grid_bytes, self.max_steps = config.budgets(d)
-        self.chunk = max(1, grid_bytes // (4 * self.grid.words))
+        self.chunk = max(1, grid_bytes // self.grid.trajectory_bytes(config.estimator))
+        if config.estimator == "fraction":  # the kernels index a chunk's voxels with int32
+            self.chunk = min(self.chunk, max(1, (2**31 - 1) // self.grid.cells))
         # Voxels a step may visit (each link's world box): launches of about LAUNCH_WORK visits.
         visits = sum((float(np.linalg.norm(np.array(s.sdf.shape) * s.pitch)) / config.h + 2) ** 3 for s in self.solids)
         work = LAUNCH_WORK["cuda" if d.startswith("cuda") else "cpu"]
@@ -429,9 +492,14 @@ class SweptVolumeEngine:
         traj, t = step_schedule(self.intervals(pairs))
         c1 = wp.array(expand(pairs[:, :dof]), dtype=wp.float64, device=d)
         c2 = wp.array(expand(pairs[:, dof:]), dtype=wp.float64, device=d)
-        bits = wp.zeros(len(pairs) * self.grid.words, dtype=wp.uint32, device=d)
-        counts = wp.zeros(len(pairs), dtype=wp.int32, device=d)
-        phase = wp.array(grid_phases(pairs, self.grid.h), dtype=wp.vec3, device=d)
+        fraction = self.config.estimator == "fraction"
+        if fraction:
+            dist = wp.full(len(pairs) * self.grid.cells, 0.5 * self.grid.h, dtype=wp.float32, device=d)
+            phase = wp.array(fixed_phases(len(pairs), self.grid.h), dtype=wp.vec3, device=d)
+        else:
+            bits = wp.zeros(len(pairs) * self.grid.words, dtype=wp.uint32, device=d)
+            counts = wp.zeros(len(pairs), dtype=wp.int32, device=d)
+            phase = wp.array(grid_phases(pairs, self.grid.h), dtype=wp.vec3, device=d)
         n_links = self._link_joint.shape[0]
         block = self.launch_steps
         for s0 in range(0, len(traj), block):
@@ -440,15 +508,21 @@ class SweptVolumeEngine:
             poses = wp.empty((st.shape[0], n_links), dtype=wp.transformd, device=d)
             wp.launch(fk_steps, dim=st.shape[0], device=d,
                       inputs=[c1, c2, st, tt, self._joint_origin, self._joint_axis, self._link_joint, self._link_offset, poses])
-            _mark(self._staged, self.grid, poses, st, phase, bits, counts, d)
+            if fraction:
+                _min_distance(self._staged, self.grid, poses, st, phase, dist, d)
+            else:
+                _mark(self._staged, self.grid, poses, st, phase, bits, counts, d)
             if step_progress is not None and len(traj) > block:
                 wp.synchronize_device(d)  # report work done, not work queued
                 step_progress(min(s0 + block, len(traj)), len(traj))
+        if fraction:
+            return _fraction_litres(self.grid, dist, len(pairs), d)
         return counts.numpy().astype(np.float64) * self.grid.h**3 * 1000.0
 
     def memory_bound(self) -> int:
         """Upper bound on the engine's working memory in bytes (device and, on CPU, host)."""
-        grid, steps = self.chunk * 4 * self.grid.words, self.max_steps * (self._link_joint.shape[0] * POSE_BYTES + 12)
+        grid = self.chunk * self.grid.trajectory_bytes(self.config.estimator)
+        steps = self.max_steps * (self._link_joint.shape[0] * POSE_BYTES + 12)
         return grid + steps + int(self._staged.sdf.shape[0]) * 4 + self.chunk * 2 * self.robot.dof * 8
 
 

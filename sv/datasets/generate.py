@@ -38,6 +38,7 @@ from ..robots.limits import TABLE_I, TABLE_I_DEG, read_ranges_file
 from ..robots.solids import ALGORITHM as SOLID_ALGORITHM
 from ..robots.urdf import GEOMETRY_CHOICES, Robot, require_dof
 from ..sweep import (
+    DEFAULT_ESTIMATOR,
     DEFAULT_H,
     DEFAULT_STEP_FRACTION,
     ENGINE_VERSION,
@@ -85,6 +86,7 @@ class DataConfig:
     # "file": as "urdf", with the joints of ``joint_ranges_deg`` (a ranges file) set by the user.
     ranges: str = "common"
     joint_ranges_deg: tuple = ()  # ((joint, min_deg, max_deg), ...), sorted by joint; only with ranges="file"
+    estimator: str = DEFAULT_ESTIMATOR  # SV estimator of the engine (sv.sweep.ESTIMATORS)
 
     def __post_init__(self):
         _check_robot_list(self.robots)
@@ -103,7 +105,7 @@ class DataConfig:
         object.__setattr__(self, "joint_ranges_deg", _joint_ranges(self.joint_ranges_deg))
         if (self.ranges == "file") != bool(self.joint_ranges_deg):
             raise ConfigError("joint_ranges_deg (a ranges file's ranges) goes with ranges='file', and only with it")
-        SweepConfig(h=self.h, step_fraction=self.step_fraction)  # validates h and the step rule
+        SweepConfig(h=self.h, step_fraction=self.step_fraction, estimator=self.estimator)  # validates h, steps, estimator
         for attr in ("h", "step_fraction"):
             if isinstance(getattr(self, attr), np.generic):
                 object.__setattr__(self, attr, float(getattr(self, attr)))  # json, and the key, take Python floats
@@ -114,6 +116,8 @@ class DataConfig:
         out = asdict(self)
         if not self.joint_ranges_deg:
             del out["joint_ranges_deg"]
+        if self.estimator == DEFAULT_ESTIMATOR:
+            del out["estimator"]
         return out
 
     @classmethod
@@ -122,7 +126,7 @@ class DataConfig:
         return cls(
             robots=tuple(args.robots), n_train=args.train, n_eval=args.eval,
             h=DEFAULT_H if args.h is None else args.h, seed=args.seed, geometry=args.geometry,
-            ranges=ranges, joint_ranges_deg=joints,
+            ranges=ranges, joint_ranges_deg=joints, estimator=getattr(args, "estimator", DEFAULT_ESTIMATOR),
         )
 
 
@@ -310,8 +314,7 @@ def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
         "sampling_range_notes": notes,
         "step_rule": f"no point of a moving link moves more than {cfg.step_fraction} * h between time steps "
                      f"(bound: sum_j |dq_j| * R_j, R_j = reach beyond joint j)",
-        "voxel_rule": "voxel counted when its centre is inside a moving link at some time step; "
-                      f"link solids: {SOLID_ALGORITHM}",
+        "voxel_rule": (VOXEL_RULES[cfg.estimator] + f"; link solids: {SOLID_ALGORITHM}"),
         "engine_version": ENGINE_VERSION,
         "code_version": __version__,
         "robot_info": {r.name: r.describe() for r in robots},
@@ -320,6 +323,11 @@ def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
     return Plan(cfg, robots, ranges, notes, key, info, warnings)
 
 
+VOXEL_RULES = {
+    "count": "voxel counted when its centre is inside a moving link at some time step",
+    "fraction": "each voxel counts clamp(1/2 - d/h, 0, 1), d the minimum over time steps of the moving links' "
+                "signed distance at its centre; fixed grid phase",
+}
 COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
 
 
@@ -418,7 +426,7 @@ def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, packa
     cache = settings.cache_dir(cache_dir)
     settings.check_output_folder(folder, "--out" if out else "dataset folder")
     settings.check_output_folder(cache, "cache folder")
-    sweep_cfg = SweepConfig(h=cfg.h, step_fraction=cfg.step_fraction, device=device)
+    sweep_cfg = SweepConfig(h=cfg.h, step_fraction=cfg.step_fraction, device=device, estimator=cfg.estimator)
     shapes = {r.name: robot_shapes(r) for r in p.robots}
     check_footprint(dataset_footprint(p, sweep_cfg, device, shapes), _describe(cfg), device)
     t0 = time.perf_counter()

@@ -5,11 +5,16 @@ $SV_BENCH_ROBOTS_DIR or sv-bench.toml) when one is configured, else the
 built-in primitive approximation shipped in sv/robots/builtin (labelled
 ``approximate=True`` wherever it is used). Any other URDF is given as
 ``path/to/arm.urdf:root_link:tip_link`` (optionally ``name=`` in front).
+
+Further arms resolve by name from a robot-description package on the package index, with its
+meshes (PACKAGE_ROBOTS: ``xarm7``, ``panda`` from example-robot-data, the ``robots`` extra);
+without the package installed, resolving one is a one-line error naming what to install.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +48,51 @@ CATALOGUE: dict[str, Entry] = {
 PAPER_ROBOTS = ("kuka", "baxter", "sawyer", "wam")
 
 
+@dataclass(frozen=True)
+class PackageEntry:
+    """An arm shipped, meshes included, by a distribution on the package index."""
+
+    distribution: str  # what `pip install` takes
+    share: str  # the folder, inside the installed distribution, that holds the package:// packages
+    urdf: str  # the URDF, relative to share
+    root: str
+    tip: str
+
+
+ERD = "example-robot-data"  # cmeel wheel: data only (no Python module), laid out under cmeel.prefix/share
+ERD_SHARE = "cmeel.prefix/share"
+# Chains end at the flange or hand: grippers hang off them by prismatic joints (the Panda's fingers, one a
+# <mimic> of the other), which the 7-revolute chain leaves out, so a gripper never sweeps.
+PACKAGE_ROBOTS: dict[str, PackageEntry] = {
+    "xarm7": PackageEntry(ERD, ERD_SHARE, f"{ERD}/robots/xarm_description/urdf/xarm7.urdf", "link_base", "link_eef"),
+    # Its J4 limits [-176, -4] deg leave Table I's [-2.9, 120]: it needs --ranges urdf or a ranges file, and it
+    # cannot share a dataset with the Baxter (J4 [-2.9, 150] deg) at all.
+    "panda": PackageEntry(ERD, ERD_SHARE, f"{ERD}/robots/panda_description/urdf/panda.urdf", "panda_link0",
+                          "panda_hand_tcp"),
+}
+NAMES = (*CATALOGUE, *PACKAGE_ROBOTS)  # every robot a bare name resolves to
+EXTRA = "robots"  # pyproject's optional extra that installs the PACKAGE_ROBOTS' distributions
+
+
+def is_catalogue_name(spec: str) -> bool:
+    return spec in CATALOGUE or spec in PACKAGE_ROBOTS
+
+
+def package_share(name: str) -> Path:
+    """PACKAGE_ROBOTS[name]'s share folder, installed; a one-line RobotError naming what to install if it is absent."""
+    entry = PACKAGE_ROBOTS[name]
+    try:
+        dist = metadata.distribution(entry.distribution)
+    except metadata.PackageNotFoundError:
+        raise RobotError(f"robot {name!r} needs the {entry.distribution!r} package, which is not installed: "
+                         f"pip install {entry.distribution} (or pip install 'sv-bench[{EXTRA}]')") from None
+    share = Path(dist.locate_file(entry.share)).absolute()  # absolute: mesh paths must not depend on the cwd
+    if not (share / entry.urdf).is_file():  # another layout (an old or future release)
+        raise RobotError(f"{entry.distribution} {dist.version} has no {entry.urdf} under {share}; "
+                         f"install the version sv-bench's '{EXTRA}' extra names")
+    return share
+
+
 def _parse_spec(spec: str) -> tuple[str, Path, str, str]:
     name = None
     if "=" in spec:
@@ -50,7 +100,7 @@ def _parse_spec(spec: str) -> tuple[str, Path, str, str]:
     parts = spec.rsplit(":", 2)
     if len(parts) != 3 or not parts[0].endswith(".urdf"):
         raise RobotError(
-            f"unknown robot {spec!r}: use one of {', '.join(CATALOGUE)} or 'path/to/arm.urdf:root_link:tip_link'"
+            f"unknown robot {spec!r}: use one of {', '.join(NAMES)} or 'path/to/arm.urdf:root_link:tip_link'"
         )
     path = Path(parts[0]).expanduser()
     name = name or path.stem
@@ -61,7 +111,7 @@ def _parse_spec(spec: str) -> tuple[str, Path, str, str]:
 
 def spec_name(spec: str) -> str | None:
     """The name a spec gives its robot (its dataset column), without loading it; None if the spec is malformed."""
-    if spec in CATALOGUE:
+    if is_catalogue_name(spec):
         return spec
     try:
         return _parse_spec(spec)[0]
@@ -79,6 +129,12 @@ def resolve(spec: str, *, robots_dir: str | Path | None = None, geometry: str = 
             return load_robot(BUILTIN_DIR / f"{spec}.urdf", entry.root, entry.tip, name=spec, geometry=geometry, approximate=True)
         return load_robot(folder / entry.folder / entry.urdf, entry.root, entry.tip, name=spec, geometry=geometry,
                           package_path=packages)
+    if spec in PACKAGE_ROBOTS:
+        entry = PACKAGE_ROBOTS[spec]
+        share = package_share(spec)
+        # Its own share folder first: the meshes the package ships, whatever else the package path holds.
+        return load_robot(share / entry.urdf, entry.root, entry.tip, name=spec, geometry=geometry,
+                          package_path=(share, *packages))
     name, path, root, tip = _parse_spec(spec)
     return load_robot(path, root, tip, name=name, geometry=geometry, package_path=packages)
 

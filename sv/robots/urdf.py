@@ -204,7 +204,7 @@ def _find_package(path: Path, uri: str, package_path: tuple[Path, ...]) -> Path:
     for folder in package_path:
         for base in (folder / package, folder if folder.name == package else None):
             if base is not None and base.is_dir():
-                return base / rest
+                return (base / rest).absolute()  # a relative --package-path is the cwd's, not the URDF's folder
     searched = ", ".join(str(f) for f in package_path) or "no folders"
     raise RobotError(f"{path}: mesh {uri!r}: package {package!r} not found on the package path ({searched}); "
                      f"give --package-path DIR, a folder holding {package}/ or the {package} folder itself")

@@ -236,6 +236,7 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
         "--h": [("type", "x", r"--h.*'x'"), ("range", "0", r"voxel size h must be a positive number")],
         "--seed": [("type", "x", r"--seed.*'x'"), ("range", "-1", r"--seed")],
         "--geometry": [("type", "mesh", r"--geometry: invalid choice: 'mesh'")],
+        "--estimator": [("type", "area", r"--estimator: invalid choice: 'area'")],
         "--ranges": [("type", "loose", r"--ranges must be common, strict, urdf or a ranges file FILE\.toml, got 'loose'"),
                      ("range", "{tmp}/nowhere.toml", r"ranges file .*nowhere\.toml: no such file")],
         "--package-path": [("type", "", "--package-path " + EMPTY),

@@ -1,0 +1,240 @@
+"""SV estimators ("count", "fraction") against closed forms, their speed, and Warp's own swept-volume field.
+
+    python -m sv_bench.perf.sv_estimators [--hs 0.04,0.02,0.01] [--phases 8] [--device cpu] [--peer-hs 0.04,0.02] [--json OUT]
+
+1. Convergence on CAD-free shapes with closed forms: RMS and max relative error over random grid phases.
+2. SV/s of the engine on the built-in (primitive) Kuka, 20 Table I pairs, per device (CPU; CUDA when present).
+3. The peer, ``warp.geometry.swept_volume_field`` / ``swept_volume_mesh`` (warp-lang 1.19), on the same
+   poses: its exact-mesh signed distance at our voxel centres (counted, and as fractions) and its
+   marching-cubes mesh's volume.
+4. With $SV_BENCH_ROBOTS_DIR: the CAD arms, each h against h = min(hs), both estimators.
+Prints Markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.integrate import quad
+from scipy.spatial.transform import Rotation
+
+from sv.robots.catalogue import PAPER_ROBOTS, resolve
+from sv.robots.limits import TABLE_I
+from sv.robots.solids import voxelize_link
+from sv.robots.urdf import Geometry, MovingLink
+from sv.sweep import (
+    ESTIMATORS,
+    Grid,
+    SweepConfig,
+    SweptVolumeEngine,
+    resolve_device,
+    sweep_poses,
+    warp_runtime,
+)
+from sv.trajectories import sample_pairs
+
+DIRECTION = np.array([1.0, 0.37, 0.23]) / np.linalg.norm([1.0, 0.37, 0.23])
+
+
+def rotating_rect_area(x0, x1, w, theta):
+    """Area swept by [x0, x1] x [-w/2, w/2] (x0 > 0) turned about the origin through [0, theta].
+
+    At radius rho the rectangle covers the angles a <= |phi| <= b; turning sweeps [a, b + theta] and
+    [-b, -a + theta], which merge when theta >= 2a. The 1-D integral is done to 1e-13.
+    """
+    def measure(rho):
+        a = math.acos(min(1.0, x1 / rho))
+        b = min(math.acos(min(1.0, x0 / rho)), math.asin(min(1.0, w / (2 * rho))))
+        if a >= b:
+            return 0.0
+        return min(2 * math.pi, 2 * b + theta if theta >= 2 * a else 2 * (b - a + theta))
+
+    rmax = math.hypot(x1, w / 2)
+    kinks = [p for p in (x1, w / 2, math.hypot(x0, w / 2)) if x0 < p < rmax]
+    return quad(lambda r: r * measure(r), x0, rmax, points=kinks, limit=200, epsabs=1e-13)[0]
+
+
+def _steps(travel: float, h: float) -> int:
+    return math.ceil(travel / (0.5 * h))  # the engine's rule: no point moves more than h/2 a step
+
+
+def shapes(h: float) -> dict:
+    """name -> (geometry, poses (S, 4, 4), grid, closed-form litres)."""
+    out = {}
+    size = (0.3, 0.1, 0.055)
+    out["static bar 0.3x0.1x0.055"] = (Geometry("box", np.eye(4), size), np.eye(4)[None],
+                                       Grid.around(np.zeros(3), 0.25, h), math.prod(size) * 1000)
+    a, b, c, x0, theta = 0.3, 0.1, 0.05, 0.05, 1.0
+    origin = np.eye(4)
+    origin[0, 3] = x0 + a / 2
+    reach = math.hypot(x0 + a, b / 2) + h
+    n = _steps(theta * reach, h)
+    poses = np.tile(np.eye(4), (n + 1, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.linspace(0, theta, n + 1), [0, 0, 1])).as_matrix()
+    out["bar 0.05 thick turned 1 rad"] = (Geometry("box", origin, (a, b, c)), poses, Grid.around(np.zeros(3), reach + h, h),
+                                          rotating_rect_area(x0, x0 + a, b, theta) * c * 1000)
+    r, L = 0.1, 0.3
+    n = _steps(L, h)
+    poses = np.tile(np.eye(4), (n + 1, 1, 1))
+    poses[:, :3, 3] = np.linspace(0, L, n + 1)[:, None] * DIRECTION
+    out["sphere r=0.1 along 0.3"] = (Geometry("sphere", np.eye(4), (r,)), poses, Grid.around(DIRECTION * L / 2, L / 2 + r + h, h),
+                                     (4 / 3 * math.pi * r**3 + math.pi * r**2 * L) * 1000)
+    return out
+
+
+def convergence(hs, n_phases, device) -> list[dict]:
+    rows = []
+    phases = np.random.default_rng(7).random((n_phases, 3))
+    for h in hs:
+        for name, (geom, poses, grid, want) in shapes(h).items():
+            solid = voxelize_link(MovingLink("body", 0, np.eye(4), (geom,)), h / 2)
+            for est in ESTIMATORS:
+                got = sweep_poses([solid], [poses[:, None]] * n_phases, grid, device=device, phases=phases * h, estimator=est)
+                e = (got - want) / want
+                rows.append({"shape": name, "h": h, "estimator": est, "want_l": want, "rms_rel": float(np.sqrt(np.mean(e**2))),
+                             "max_rel": float(np.abs(e).max()), "mean_rel": float(e.mean())})
+    return rows
+
+
+def throughput(device: str, n: int, h: float) -> list[dict]:
+    robot = resolve("kuka")  # built-in primitive approximation: no CAD needed
+    pairs = sample_pairs(n, TABLE_I, seed=777)
+    rows = []
+    for est in ESTIMATORS:
+        engine = SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est))
+        engine.volumes(pairs[:1])  # compiles the kernels
+        t0 = time.perf_counter()
+        sv = engine.volumes(pairs)
+        dt = time.perf_counter() - t0
+        rows.append({"device": device, "estimator": est, "h": h, "pairs": n, "seconds": dt, "sv_per_s": n / dt,
+                     "mean_sv_l": float(sv.mean()), "chunk": engine.chunk, "memory_bound_mib": engine.memory_bound() / 2**20})
+    return rows
+
+
+def _mesh(geom: Geometry):
+    import trimesh
+
+    if geom.kind == "box":
+        m = trimesh.creation.box(extents=geom.size)
+    else:
+        m = trimesh.creation.icosphere(subdivisions=4, radius=geom.size[0])  # 5120 faces: 0.03 % short in volume
+    m.apply_transform(geom.origin)
+    return m
+
+
+def peer(hs, device) -> list[dict]:
+    """warp.geometry's swept-volume field on our voxel centres, and its marching-cubes mesh volume."""
+    wp = warp_runtime(device)
+    try:
+        from warp.geometry import (
+            SweptVolumeSignMode,
+            swept_volume_field,
+            swept_volume_mesh,
+        )
+    except ImportError:
+        return []
+    from sv.sweep import matrices_to_transforms
+
+    rows = []
+    for h in hs:
+        for name, (geom, poses, grid, want) in shapes(h).items():
+            m = _mesh(geom)
+            wm = wp.Mesh(wp.array(np.asarray(m.vertices, np.float32), dtype=wp.vec3, device=device),
+                         wp.array(np.asarray(m.faces, np.int32).ravel(), dtype=wp.int32, device=device),
+                         support_winding_number=True)
+            xf = matrices_to_transforms(poses).astype(np.float32)[None]  # (1 mesh, S, 7)
+            lower = grid.origin + 0.5 * h  # nodes at our voxel centres (phase 0)
+            upper = lower + (np.array(grid.dims) - 1) * h
+            t0 = time.perf_counter()
+            field, _, _ = swept_volume_field([wm], xf, resolution=grid.dims, lower=tuple(lower), upper=tuple(upper),
+                                             sign_mode=SweptVolumeSignMode.WINDING_NUMBER, device=device)
+            d = field.numpy()
+            dt = time.perf_counter() - t0
+            count = float((d <= 0).sum()) * h**3 * 1000
+            frac = float(np.clip(0.5 - d / h, 0, 1).sum()) * h**3 * 1000
+            verts, idx = swept_volume_mesh([wm], xf, voxel_size=h, device=device)
+            v, f = verts.numpy().astype(np.float64), idx.numpy().reshape(-1, 3)
+            mesh_l = float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6) * 1000
+            for est, got in (("peer field, centres <= 0", count), ("peer field, fraction", frac), ("peer mesh (marching cubes)", mesh_l)):
+                rows.append({"shape": name, "h": h, "estimator": est, "rel": (got - want) / want,
+                             "field_seconds": dt})
+    return rows
+
+
+def cad(hs, robots_dir, device, n, robots, cache_dir) -> list[dict]:
+    pairs = sample_pairs(n, TABLE_I, seed=777)  # the pairs of engine_convergence
+    rows = []
+    for name in robots:
+        robot = resolve(name, robots_dir=robots_dir)
+        for est in ESTIMATORS:
+            sv = {h: SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est), cache_dir).volumes(pairs)
+                  for h in hs}
+            print(f"{name} {est}: done", file=sys.stderr, flush=True)
+            ref = sv[min(hs)]
+            for h in hs:
+                rel = np.abs(sv[h] - ref) / ref
+                rows.append({"robot": name, "estimator": est, "h": h, "mean_sv_l": float(sv[h].mean()),
+                             "mean_rel_diff": float(rel.mean()), "max_rel_diff": float(rel.max())})
+    return rows
+
+
+def _shapes_part(out: dict, hs, args, device) -> None:
+    out["convergence"] = convergence(hs, args.phases, device)
+    print("| shape | h (m) | estimator | closed form (L) | RMS rel. error | max rel. error |")
+    print("|---|---|---|---|---|---|")
+    for r in out["convergence"]:
+        print(f"| {r['shape']} | {r['h']} | {r['estimator']} | {r['want_l']:.4f} | {100 * r['rms_rel']:.2f} % | {100 * r['max_rel']:.2f} % |")
+    devices = ["cpu"] + (["cuda:0"] if warp_runtime().get_cuda_device_count() > 0 else [])
+    out["throughput"] = [r for d in devices for r in throughput(d, args.pairs, 0.02)]
+    print("\n| device | estimator | h (m) | pairs | SV/s | mean SV (L) | trajectories per chunk |")
+    print("|---|---|---|---|---|---|---|")
+    for r in out["throughput"]:
+        print(f"| {r['device']} | {r['estimator']} | {r['h']} | {r['pairs']} | {r['sv_per_s']:.2f} | {r['mean_sv_l']:.2f} | {r['chunk']} |")
+    if args.peer_hs:
+        out["peer"] = peer(sorted((float(h) for h in args.peer_hs.split(",")), reverse=True), device)
+        if out["peer"]:
+            print("\n| shape | h (m) | warp.geometry peer | rel. error | field time (s) |")
+            print("|---|---|---|---|---|")
+            for r in out["peer"]:
+                print(f"| {r['shape']} | {r['h']} | {r['estimator']} | {100 * r['rel']:+.2f} % | {r['field_seconds']:.2f} |")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hs", default="0.04,0.02,0.01")
+    ap.add_argument("--phases", type=int, default=8)
+    ap.add_argument("--device", default="cpu", help="device of the convergence and peer runs")
+    ap.add_argument("--pairs", type=int, default=20, help="pairs of the throughput (and CAD) runs")
+    ap.add_argument("--peer-hs", default="0.04,0.02", help="h of the peer runs ('' for none): it is brute force over "
+                    "every node x time step, minutes on a CPU at h = 0.01")
+    ap.add_argument("--robots", default=",".join(PAPER_ROBOTS), help="CAD arms (with $SV_BENCH_ROBOTS_DIR)")
+    ap.add_argument("--cache-dir", default=None, help="link-solid cache of the CAD runs (default: none)")
+    ap.add_argument("--skip-shapes", action="store_true", help="only the CAD arms")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    hs = sorted((float(h) for h in args.hs.split(",")), reverse=True)
+    device = resolve_device(args.device)
+    out = {}
+    if not args.skip_shapes:
+        _shapes_part(out, hs, args, device)
+    if os.environ.get("SV_BENCH_ROBOTS_DIR"):
+        out["cad"] = cad(hs, os.environ["SV_BENCH_ROBOTS_DIR"], device, args.pairs, args.robots.split(","), args.cache_dir)
+        print(f"\n| robot | estimator | h (m) | mean SV (L) | mean rel. diff vs h={min(hs)} | max rel. diff |")
+        print("|---|---|---|---|---|---|")
+        for r in out["cad"]:
+            print(f"| {r['robot']} | {r['estimator']} | {r['h']} | {r['mean_sv_l']:.2f} | {100 * r['mean_rel_diff']:.2f} % | "
+                  f"{100 * r['max_rel_diff']:.2f} % |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

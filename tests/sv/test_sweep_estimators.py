@@ -1,0 +1,164 @@
+"""The sub-voxel ("fraction") SV estimator against closed forms, beside the default ("count").
+
+A bar a few voxels thick is where counting voxel centres fails: its volume jumps by whole
+layers with the grid phase. Errors are RMS over a fixed set of random grid phases.
+Measured (CPU, these phases; bench/perf/sv_estimators.py): static bar 0.055 m thick, fraction
+9.6 / 2.2 / 0.36 % at h = 0.04 / 0.02 / 0.01, count 43 / 11 / 9.1 %; the bar of the issue turned
+1 rad about a joint at h = 0.02: fraction within 0.39 % at every phase, count off by up to 22 %.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from sv_bench.perf.sv_estimators import rotating_rect_area
+
+from sv.errors import ConfigError
+from sv.robots.solids import voxelize_link
+from sv.robots.urdf import Geometry, MovingLink, load_robot
+from sv.sweep import (
+    Grid,
+    SweepConfig,
+    SweptVolumeEngine,
+    footprint,
+    robot_shapes,
+    sweep_poses,
+)
+from tests.conftest import write_urdf
+
+HS = (0.04, 0.02, 0.01)
+PHASES = np.random.default_rng(7).random((8, 3))  # in voxels
+BAR = (0.3, 0.1, 0.05)  # the issue's bar: 0.05 m thick along the joint axis (z)
+X0, THETA = 0.05, 1.0  # bar spans x in [X0, X0 + 0.3]; turned through [0, THETA] about z
+
+
+def _solid(kind, size, h, origin=None):
+    origin = np.eye(4) if origin is None else origin
+    return voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry(kind, origin, size),)), h / 2)
+
+
+def _errors(solid, poses, grid, want, estimator):
+    got = sweep_poses([solid], [poses] * len(PHASES), grid, device="cpu", phases=PHASES * grid.h, estimator=estimator)
+    return (got - want) / want
+
+
+def _rms(e):
+    return float(np.sqrt(np.mean(np.square(e))))
+
+
+def test_closed_form_of_the_rotating_rectangle():
+    assert rotating_rect_area(0.05, 0.35, 0.1, 0.0) == pytest.approx(0.03, rel=1e-9)
+    # A full turn sweeps the annulus between the nearest point (r = x0) and the far corner.
+    full = rotating_rect_area(0.05, 0.35, 0.1, 2 * math.pi - 1e-9)
+    assert full == pytest.approx(math.pi * (0.35**2 + 0.05**2 - 0.05**2), rel=1e-6)
+
+
+def _rotating_bar(h, thickness=BAR[2]):
+    a, b = BAR[0], BAR[1]
+    origin = np.eye(4)
+    origin[0, 3] = X0 + a / 2
+    solid = _solid("box", (a, b, thickness), h, origin)
+    reach = math.hypot(X0 + a, b / 2) + h
+    n = math.ceil(THETA * reach / (0.5 * h))  # the engine's step rule: <= h/2 per step
+    poses = np.tile(np.eye(4), (n + 1, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.linspace(0, THETA, n + 1), [0, 0, 1])).as_matrix()
+    want = rotating_rect_area(X0, X0 + a, b, THETA) * thickness * 1000
+    return solid, poses[:, None], Grid.around(np.zeros(3), reach + h, h), want
+
+
+def test_rotating_bar_within_3_percent_at_any_phase():
+    solid, poses, grid, want = _rotating_bar(0.02)
+    fraction = _errors(solid, poses, grid, want, "fraction")
+    count = _errors(solid, poses, grid, want, "count")
+    assert np.abs(fraction).max() < 0.03, fraction
+    assert np.abs(count).max() > 0.10, count  # what the issue reports for counting: whole layers
+
+
+def test_rotating_bar_through_the_engine(tmp_path):
+    a, b, c = BAR
+    path = write_urdf(tmp_path / "bar.urdf", [{"geometry": f'<box size="{a} {b} {c}"/>', "geom_xyz": f"{X0 + a / 2} 0 0"}])
+    robot = load_robot(path, "base", "l1")
+    engine = SweptVolumeEngine(robot, SweepConfig(device="cpu", estimator="fraction"))
+    got = engine.volumes(np.array([[0.0, THETA], [-0.4, -0.4 + THETA]]))
+    want = rotating_rect_area(X0, X0 + a, b, THETA) * c * 1000
+    np.testing.assert_allclose(got, want, rtol=0.03)
+
+
+def test_static_bar_error_order():
+    # 0.055 m: 1.4, 2.75 and 5.5 voxels thick, never a whole number of layers.
+    size = (0.3, 0.1, 0.055)
+    want = math.prod(size) * 1000
+    pose = np.eye(4)[None, None]
+    err = {est: [_rms(_errors(_solid("box", size, h), pose, Grid.around(np.zeros(3), 0.25, h), want, est)) for h in HS]
+           for est in ("fraction", "count")}
+    f, c = err["fraction"], err["count"]
+    assert f[0] > f[1] > f[2] and f[0] / f[2] > 10, f  # second order: 16x for h / 4 (measured 15.6x)
+    assert c[0] / c[2] < 6, c  # first order: 4x (measured 4.1x)
+    assert f[2] < 0.01 and c[2] > 4 * f[2], (f, c)
+
+
+def test_rotating_bar_error_order():
+    err = {est: [_rms(_errors(*_rotating_bar(h, 0.055), est)) for h in HS] for est in ("fraction", "count")}
+    f, c = err["fraction"], err["count"]
+    assert f[0] > f[1] > f[2] and f[0] / f[2] > 10, f
+    assert all(fi < ci for fi, ci in zip(f, c)), (f, c)
+
+
+DIRECTION = np.array([1.0, 0.37, 0.23]) / np.linalg.norm([1.0, 0.37, 0.23])
+
+
+def test_sphere_segment_error_order():
+    r, L = 0.1, 0.3
+    want = (4 / 3 * math.pi * r**3 + math.pi * r**2 * L) * 1000
+    err = {}
+    for est in ("fraction", "count"):
+        err[est] = []
+        for h in HS:
+            n = math.ceil(L / (0.5 * h))
+            poses = np.tile(np.eye(4), (n + 1, 1, 1))
+            poses[:, :3, 3] = np.linspace(0, L, n + 1)[:, None] * DIRECTION
+            grid = Grid.around(DIRECTION * L / 2, L / 2 + r + h, h)
+            err[est].append(_rms(_errors(_solid("sphere", (r,), h), poses[:, None], grid, want, est)))
+    f, c = err["fraction"], err["count"]
+    assert f[0] / f[2] > 10 and f[2] < 0.001, f  # measured 0.38 / 0.11 / 0.023 %
+    assert all(fi < ci for fi, ci in zip(f, c)), (f, c)
+
+
+def _two_link_arm(tmp_path):
+    path = write_urdf(tmp_path / "arm.urdf", [
+        {"geometry": '<box size="0.3 0.08 0.05"/>', "geom_xyz": "0.15 0 0"},
+        {"geometry": '<cylinder radius="0.03" length="0.25"/>', "xyz": "0.3 0 0", "axis": "0 1 0",
+         "geom_xyz": "0 0 0.12"},
+    ])
+    return load_robot(path, "base", "l2")
+
+
+def test_fraction_sv_is_continuous_in_the_pair(tmp_path):
+    # A 1e-6 rad change of any joint of either configuration moves the fraction SV by far less than
+    # its stated error (3 % at h = 0.02); counting, whose grid phase hashes the pair, jumps by layers.
+    robot = _two_link_arm(tmp_path)
+    base = np.array([[0.1, -0.3, 0.9, 0.4], [-1.2, 0.5, -0.6, 1.1]])
+    moved = np.concatenate([base + 1e-6 * np.eye(4)[j] for j in range(4)])
+    jumps = {}
+    for est in ("fraction", "count"):
+        engine = SweptVolumeEngine(robot, SweepConfig(device="cpu", estimator=est))
+        sv0, sv1 = engine.volumes(base), engine.volumes(moved).reshape(4, len(base))
+        jumps[est] = float(np.max(np.abs(sv1 - sv0) / sv0))
+    assert jumps["fraction"] < 1e-4, jumps
+    assert jumps["count"] > 1e-3, jumps  # the check can fail: the default estimator does
+
+
+def test_estimator_option_and_memory(tmp_path):
+    with pytest.raises(ConfigError, match="estimator must be one of count, fraction"):
+        SweepConfig(estimator="area")
+    assert SweepConfig().estimator == "count"  # the default: old datasets stay reproducible
+    robot = _two_link_arm(tmp_path)
+    shapes = robot_shapes(robot)
+    count = footprint(robot, SweepConfig(), "cpu", shapes, pairs_per_call=1)
+    frac = footprint(robot, SweepConfig(estimator="fraction"), "cpu", shapes, pairs_per_call=1)
+    grid = lambda fp: next(b for p in fp.phases for w, b in p if "grid of" in w)
+    assert grid(frac) / grid(count) == pytest.approx(32, rel=0.01)  # float32 per voxel instead of one bit
+    engine = SweptVolumeEngine(robot, SweepConfig(device="cpu", estimator="fraction", grid_bytes=64 << 20))
+    assert engine.chunk == (64 << 20) // (engine.grid.cells * 4 + 8 * engine.grid.dims[0])
+    assert engine.memory_bound() <= (64 << 20) + 64 * 2**20  # grids within the budget, plus steps and solids
