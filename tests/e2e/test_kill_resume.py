@@ -51,17 +51,19 @@ PHASES = ("data", "training", "logging", "reporting")
 QUOTA = {"data": 3, "training": 4, "logging": 3, "reporting": 2}  # kills wanted per phase (>= 10 in all)
 
 
-def _runs(db: Path) -> dict[str, tuple[str, str, int]]:
-    """run id -> (status, task_key, last logged epoch of train_loss, -1 if none); {} until the schema exists."""
+def _runs(db: Path) -> dict[str, tuple[str, str, int, bool]]:
+    """run id -> (status, task_key, last logged epoch of train_loss (-1 if none), whether its curve fits are
+    logged: the first thing sv.runs.log_result writes after training); {} until the schema exists."""
     try:
         with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as con:
             rows = con.execute(
                 "select r.run_uuid, r.status, t.value, (select max(m.step) from metrics m where m.run_uuid = "
-                "r.run_uuid and m.key = 'train_loss') from runs r join tags t on t.run_uuid = r.run_uuid "
-                "and t.key = 'task_key'").fetchall()
+                "r.run_uuid and m.key = 'train_loss'), exists(select 1 from metrics f where f.run_uuid = r.run_uuid "
+                "and f.key like 'fit_%') or exists(select 1 from tags g where g.run_uuid = r.run_uuid and g.key like "
+                "'fit_failed%') from runs r join tags t on t.run_uuid = r.run_uuid and t.key = 'task_key'").fetchall()
     except sqlite3.Error:  # not created yet, or mid-migration: nothing to see
         return {}
-    return {run: (status, key, -1 if step is None else step) for run, status, key, step in rows}
+    return {run: (status, key, -1 if step is None else step, bool(fits)) for run, status, key, step, fits in rows}
 
 
 def _phase(db: Path, report: Path, before: set[str], since_ns: int, epochs: int) -> str:
@@ -69,11 +71,13 @@ def _phase(db: Path, report: Path, before: set[str], since_ns: int, epochs: int)
     report folder."""
     if report.is_dir() and any(p.stat().st_mtime_ns >= since_ns for p in report.iterdir()):
         return "reporting"
-    live = [(key, step) for run, (status, key, step) in _runs(db).items() if run not in before and status == "RUNNING"
-            and "/" in key]
-    if any(key.startswith("data/") for key, _ in live):
+    live = [(key, step, fits) for run, (status, key, step, fits) in _runs(db).items()
+            if run not in before and status == "RUNNING" and "/" in key]
+    if any(key.startswith("data/") for key, _, _ in live):
         return "data"
-    if any(step >= epochs for _, step in live):
+    # metrics are buffered (sv.tracking), so the last epoch often lands with the end status: the fits, written
+    # right after training, mark the logging phase as well
+    if any(step >= epochs or fits for _, step, fits in live):
         return "logging"
     if live:
         return "training"
@@ -105,7 +109,8 @@ def test_sigkills_in_every_phase_lose_nothing(tmp_path, tiny_store):
                     gone.update(phases[:phases.index(now)])  # e.g. the data is made: no more data phase
                     wanted = next((p for p in phases if p not in gone and where[p] < QUOTA[p]), None)
                 if now == wanted:
-                    time.sleep(rng.uniform(0.0, 0.3))  # somewhere inside the phase, not only at its start
+                    # somewhere inside the phase, not only at its start (logging lasts well under a second)
+                    time.sleep(rng.uniform(0.0, 0.05 if now == "logging" else 0.3))
                     landed = _phase(db, report, before, since, epochs)  # recorded as seen just before the kill
                     os.killpg(proc.pid, signal.SIGKILL)  # the invocation and its workers, at once
                     proc.wait()
