@@ -39,6 +39,52 @@ def sample_trilinear(sdf: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, u:
     return c0 * (1.0 - fz) + c1 * fz
 
 
+@wp.func
+def link_transform(Td: wp.transformd) -> wp.transform:
+    """A link frame (float64, from FK) as the float32 transform the kernels work in."""
+    pd = wp.transform_get_translation(Td)
+    qd = wp.transform_get_rotation(Td)
+    return wp.transform(wp.vec3(float(pd[0]), float(pd[1]), float(pd[2])), wp.quat(float(qd[0]), float(qd[1]), float(qd[2]), float(qd[3])))
+
+
+@wp.func
+def voxel_range(T: wp.transform, lo_l: wp.vec3, ext: wp.vec3, origin: wp.vec3, h: float, dims: wp.vec3i, upper: int) -> wp.vec3i:
+    """First (upper = 0) or last (upper = 1) voxel index, per axis, of the world AABB of a link grid's 8
+    corners (link frame: lo_l .. lo_l + ext), clipped to the occupancy grid (origin, h, dims)."""
+    lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+    hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+    for c in range(8):
+        corner = lo_l + wp.vec3(ext[0] * float(c & 1), ext[1] * float((c >> 1) & 1), ext[2] * float((c >> 2) & 1))
+        w = wp.transform_point(T, corner)
+        lo = wp.min(lo, w)
+        hi = wp.max(hi, w)
+    if upper == 0:
+        return wp.vec3i(wp.max(int(wp.floor((lo[0] - origin[0]) / h - 0.5)), 0),
+                        wp.max(int(wp.floor((lo[1] - origin[1]) / h - 0.5)), 0),
+                        wp.max(int(wp.floor((lo[2] - origin[2]) / h - 0.5)), 0))
+    return wp.vec3i(wp.min(int(wp.ceil((hi[0] - origin[0]) / h - 0.5)), dims[0] - 1),
+                    wp.min(int(wp.ceil((hi[1] - origin[1]) / h - 0.5)), dims[1] - 1),
+                    wp.min(int(wp.ceil((hi[2] - origin[2]) / h - 0.5)), dims[2] - 1))
+
+
+@wp.func
+def column_span(a: wp.vec3, dz: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, k0: int, k1: int) -> wp.vec2:
+    """(t0, t1): the part k0 <= k <= k1 of the grid column a + k * dz (link frame) inside the box (slab test);
+    empty when t0 > t1. Skips most of the AABB's empty corners."""
+    t0 = float(k0)
+    t1 = float(k1)
+    for m in range(3):
+        if wp.abs(dz[m]) < 1.0e-12:
+            if a[m] < box_lo[m] or a[m] > box_hi[m]:
+                t1 = -1.0
+        else:
+            ta = (box_lo[m] - a[m]) / dz[m]
+            tb = (box_hi[m] - a[m]) / dz[m]
+            t0 = wp.max(t0, wp.min(ta, tb))
+            t1 = wp.min(t1, wp.max(ta, tb))
+    return wp.vec2(t0, t1)
+
+
 @wp.kernel
 def mark_sweep(
     poses: wp.array2d(dtype=wp.transformd),  # (S, L) link frames in the world (root) frame
@@ -59,30 +105,21 @@ def mark_sweep(
     s, l = wp.tid()
     b = step_traj[s]
     origin = grid_origin + phase[b]
-    Td = poses[s, l]
-    pd = wp.transform_get_translation(Td)
-    qd = wp.transform_get_rotation(Td)
-    T = wp.transform(wp.vec3(float(pd[0]), float(pd[1]), float(pd[2])), wp.quat(float(qd[0]), float(qd[1]), float(qd[2]), float(qd[3])))
+    T = link_transform(poses[s, l])
     Tinv = wp.transform_inverse(T)
     n = link_dims[l]
     lo_l = link_origin[l]
     pitch = link_pitch[l]
     ext = wp.vec3(float(n[0]), float(n[1]), float(n[2])) * pitch
 
-    # World AABB of the link grid's 8 corners.
-    lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
-    hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-    for c in range(8):
-        corner = lo_l + wp.vec3(ext[0] * float(c & 1), ext[1] * float((c >> 1) & 1), ext[2] * float((c >> 2) & 1))
-        w = wp.transform_point(T, corner)
-        lo = wp.min(lo, w)
-        hi = wp.max(hi, w)
-    i0 = wp.max(int(wp.floor((lo[0] - origin[0]) / h - 0.5)), 0)
-    j0 = wp.max(int(wp.floor((lo[1] - origin[1]) / h - 0.5)), 0)
-    k0 = wp.max(int(wp.floor((lo[2] - origin[2]) / h - 0.5)), 0)
-    i1 = wp.min(int(wp.ceil((hi[0] - origin[0]) / h - 0.5)), dims[0] - 1)
-    j1 = wp.min(int(wp.ceil((hi[1] - origin[1]) / h - 0.5)), dims[1] - 1)
-    k1 = wp.min(int(wp.ceil((hi[2] - origin[2]) / h - 0.5)), dims[2] - 1)
+    first = voxel_range(T, lo_l, ext, origin, h, dims, 0)  # the voxels the link grid's world AABB covers
+    last = voxel_range(T, lo_l, ext, origin, h, dims, 1)
+    i0 = first[0]
+    j0 = first[1]
+    k0 = first[2]
+    i1 = last[0]
+    j1 = last[1]
+    k1 = last[2]
 
     base = link_base[l]
     word0 = b * words
@@ -92,19 +129,10 @@ def mark_sweep(
     dz = wp.transform_vector(Tinv, wp.vec3(0.0, 0.0, h))  # link-frame step along a grid column
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
-            # Clip the column to the link box (slab test): skips most of the AABB's empty corners.
             a = wp.transform_point(Tinv, origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, 0.5 * h))
-            t0 = float(k0)
-            t1 = float(k1)
-            for m in range(3):
-                if wp.abs(dz[m]) < 1.0e-12:
-                    if a[m] < box_lo[m] or a[m] > box_hi[m]:
-                        t1 = -1.0
-                else:
-                    ta = (box_lo[m] - a[m]) / dz[m]
-                    tb = (box_hi[m] - a[m]) / dz[m]
-                    t0 = wp.max(t0, wp.min(ta, tb))
-                    t1 = wp.min(t1, wp.max(ta, tb))
+            span = column_span(a, dz, box_lo, box_hi, k0, k1)
+            t0 = span[0]
+            t1 = span[1]
             if t0 > t1:
                 continue  # also guards the int conversion: t0, t1 now lie in [k0, k1]
             for k in range(int(wp.ceil(t0)), int(wp.floor(t1)) + 1):
