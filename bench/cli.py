@@ -685,7 +685,12 @@ def _add_analyze(sub) -> None:
 
 
 def _cmd_analyze(args) -> int:
-    from .reports.analysis import AnalysisOptions, analysis_folder, run_analysis, save_true_svs
+    from .reports.analysis import (
+        AnalysisOptions,
+        analysis_folder,
+        run_analysis,
+        save_true_svs,
+    )
     from .session import GridSession
 
     options = AnalysisOptions(increments=args.increments, fixed=args.fixed, sequence=args.sequence,
@@ -712,6 +717,69 @@ def _cmd_analyze(args) -> int:
     return 0
 
 
+def _add_planner(sub) -> None:
+    p = sub.add_parser("planner", help="planner benchmark: rank roadmap neighbours by predicted SV, joint distance and "
+                                       "the metric of [9] against the exact SV (recall@k, Spearman's rho, queries/s)")
+    p.add_argument("--data", type=text, required=True, metavar="DIR",
+                   help="the dataset the nets were trained on (its robots, ranges and h give the truth)")
+    p.add_argument("--model", type=text, action="append", default=[], metavar="ROBOT=URI",
+                   help="a net per robot (runs:/<id>/model, models:/<name>/<version> or a folder); repeatable. "
+                        "Default: each robot's newest finished baseline on --data at its largest data size in the store")
+    p.add_argument("--tracking-uri", type=text, default=None,
+                   help="the store the nets are read from, only read (default: $SV_BENCH_TRACKING_URI or "
+                        "sqlite:///mlflow.db)")
+    p.add_argument("--experiment", type=text, default=None, help="MLflow experiment searched for baselines (default sv-bench)")
+    p.add_argument("--protocol", choices=list(PROTOCOLS), default="paper", help="protocol of the baselines searched for")
+    p.add_argument("--run-seed", type=nonneg_int, default=0, help="seed of the baselines searched for (default 0)")
+    p.add_argument("--robots-dir", type=text, default=None,
+                   help="folder of CAD robots the dataset was made from (default: $SV_BENCH_ROBOTS_DIR or built-in)")
+    p.add_argument("--queries", type=positive_int, default=20, help="query configurations (default 20)")
+    p.add_argument("--candidates", type=positive_int, default=50, help="roadmap candidates per query (default 50)")
+    p.add_argument("--ks", type=text, default="1,5,10", help="comma-separated k of recall@k (default 1,5,10)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the roadmap (default 0)")
+    p.add_argument("--device", type=torch_device, default="cpu", help="device of the nets: cpu (default), auto, cuda")
+    p.add_argument("--engine-device", type=torch_device, default="cpu",
+                   help="device of the exact SVs: cpu (default), auto, cuda or cuda:N")
+    p.add_argument("--out", type=text, default="reports/planner", help="report folder (default reports/planner)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_planner, interrupted="rerun the same command (exact SVs already computed are kept)")
+
+
+def _cmd_planner(args) -> int:
+    from sv.tracking import Tracker
+
+    from .planner import PlannerConfig, find_baselines, parse_models
+    from .planner import run as run_planner
+    from .reports.planner import write
+
+    try:
+        ks = tuple(int(k) for k in args.ks.split(","))
+    except ValueError:
+        raise ConfigError(f"--ks must be comma-separated integers, got {args.ks!r}") from None
+    cfg = PlannerConfig(queries=args.queries, candidates=args.candidates, ks=ks, seed=args.seed)
+    _check_out(args.out)  # checked in order of cost, all before a net is loaded or an SV computed
+    models, chosen = parse_models(args.model), {}
+    from sv.datasets import load
+    from sv.settings import robots_dir
+    from sv.sweep import resolve_device
+    from sv.train import pick_device
+
+    pick_device(args.device)
+    engine_device = resolve_device(None if args.engine_device == "auto" else args.engine_device)
+    robots_dir(args.robots_dir)
+    dataset = load(args.data)
+    if not models:
+
+        from sv.tracking import DEFAULT_EXPERIMENT
+
+        tracker = Tracker(args.tracking_uri, experiment=args.experiment or DEFAULT_EXPERIMENT, create=False)
+        models, chosen = find_baselines(tracker, dataset, protocol=args.protocol, seed=args.run_seed)
+    result = run_planner(args.data, models, args.out, cfg, robots_dir=args.robots_dir, tracking_uri=args.tracking_uri,
+                         device=args.device, engine_device=engine_device, chosen=chosen, progress=not args.quiet)
+    print(write(result, args.out) / "README.md")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog=PROG, description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -722,7 +790,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 ADDERS = [_add_data, _add_train, _add_predict, _add_sv, _add_grids, _add_tasks, _add_run, _add_report, _add_tune, _add_analyze,
-          _add_compare_tuned, _add_compare_protocols]
+          _add_compare_tuned, _add_compare_protocols, _add_planner]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,7 +30,6 @@ import difflib
 import json
 import math
 import re
-import tomllib
 import types
 import typing
 from dataclasses import MISSING, fields
@@ -44,6 +43,7 @@ from sv.references import REFERENCES
 from sv.robots.catalogue import NAMES, is_catalogue_name, spec_name
 from sv.robots.limits import RANGE_KEYS, ranges_from_table, read_ranges_file
 from sv.robots.urdf import GEOMETRY_CHOICES
+from sv.settings import read_toml
 from sv.train import PRECISIONS
 
 from .grids import GRIDS, Grid, get
@@ -262,15 +262,9 @@ def parse_grid(table: dict, *, where: str, folder: Path, default_name: str) -> G
 
 def load_grid(path: str | Path) -> Grid:
     """The grid of a grid file; a ConfigError (one line, naming the file and the key) for anything wrong in it."""
-    where = str(path)
     file = Path(path).expanduser()
-    if not file.is_file():
-        raise ConfigError(f"{where}: {'is a folder, not a grid file' if file.is_dir() else 'no such grid file'}")
-    try:
-        table = tomllib.loads(file.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
-    return parse_grid(table, where=where, folder=file.resolve().parent, default_name=file.stem)
+    table = read_toml(path, str(path), "grid file")
+    return parse_grid(table, where=str(path), folder=file.resolve().parent, default_name=file.stem)
 
 
 # ---------------------------------------------------------------- writing

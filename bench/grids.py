@@ -292,6 +292,8 @@ register(Grid(
 
 # The strong-learner protocol (sv.protocols) on the same grids: "does transfer help?" asked of a net a
 # practitioner would train today. Smoke-modern gets 30 epochs: early stopping needs room to stop.
-register(get("full").variant(protocol="modern"))
+register(replace(get("full").variant(protocol="modern"),
+                 description="the full grid under the modern protocol (sv.protocols): 4 arms, 100k/10k pairs at h=0.02, "
+                             "SL 1-3, 2 and 3 sources, reduced sizes 100 and 1000"))
 register(replace(get("smoke").variant(protocol="modern"), epochs=30,
                  description="the smoke grid under the modern protocol (sv.protocols), 30 epochs"))

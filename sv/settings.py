@@ -25,14 +25,23 @@ FALLBACK_MEMORY = 8 << 30  # where physical memory cannot be read
 BUILTIN = "builtin"  # robots_dir value that selects the built-in approximations explicitly
 
 
+def read_toml(path, where: str | None = None, noun: str = "file") -> dict:
+    """A TOML file's table, or one ConfigError starting with ``where`` (default: the path): no such ``noun``,
+    a folder, or not valid TOML. The one reader of sv-bench.toml, ranges files and grid files."""
+    file = Path(path).expanduser()
+    where = str(path) if where is None else where
+    if not file.is_file():
+        kind = "a folder" + ("" if noun == "file" else f", not a {noun}")
+        raise ConfigError(f"{where}: {kind if file.is_dir() else 'no such ' + noun}")
+    try:
+        return tomllib.loads(file.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+
+
 def _config() -> dict:
     path = Path.cwd() / CONFIG_FILE
-    if not path.is_file():
-        return {}
-    try:
-        return tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return read_toml(path) if path.is_file() else {}
 
 
 def _resolve(explicit, env: str, key: str, default):

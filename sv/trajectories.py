@@ -13,7 +13,8 @@ import numpy as np
 from .robots.urdf import Robot
 
 BLOCK = 1000
-SPLIT_STREAM = {"train": 0, "eval": 1}  # independent streams so train and eval never overlap
+# independent streams so train and eval never overlap; "planner": the roadmaps of bench/planner.py, never a dataset pair
+SPLIT_STREAM = {"train": 0, "eval": 1, "planner": 2}
 
 
 def sample_pairs(n: int, ranges: np.ndarray, seed: int, split: str = "train", start: int = 0) -> np.ndarray:

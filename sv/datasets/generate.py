@@ -121,6 +121,11 @@ class DataConfig:
         return out
 
     @classmethod
+    def from_record(cls, record: dict) -> "DataConfig":
+        """The config a dataset's meta.json records (``record()``'s inverse: JSON lists back to tuples)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in record.items()})
+
+    @classmethod
     def from_cli(cls, args) -> "DataConfig":
         ranges, joints = ranges_option(getattr(args, "ranges", "common"))
         return cls(

@@ -26,19 +26,13 @@ def read_ranges_file(path) -> tuple[tuple[int, float, float], ...]:
 
     Returns ((joint, min_deg, max_deg), ...) sorted by joint. Raises ConfigError naming the file and key.
     """
-    import tomllib
     from pathlib import Path
 
-    from ..errors import ConfigError
+    from ..settings import read_toml
 
     path = Path(path).expanduser()
     where = f"ranges file {path}"
-    if not path.is_file():
-        raise ConfigError(f"{where}: {'is a folder' if path.is_dir() else 'no such file'}")
-    try:
-        table = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    table = read_toml(path, where)
     return ranges_from_table(table, where)
 
 
