@@ -332,6 +332,8 @@ def _add_sv(sub) -> None:
     p.add_argument("--device", type=text, default=None, help="cpu, cuda or cuda:N (default: cuda if present)")
     p.add_argument("--geometry", choices=["visual", "collision"], default="visual",
                    help="URDF geometry to voxelise: visual (default) or collision")
+    p.add_argument("--estimator", choices=["count", "fraction"], default="count",
+                   help="SV estimator, as `sv-bench data --estimator`: count (default) or fraction (sub-voxel)")
     p.add_argument("--robots-dir", type=text, default=None,
                    help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
     p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
@@ -358,7 +360,7 @@ def _cmd_sv(args) -> int:
                disable=True if args.quiet else None)
     try:
         values = exact_sv(robot, x, h=args.h, device=device, robots_dir=args.robots_dir, geometry=args.geometry,
-                          progress=bar.update)
+                          progress=bar.update, estimator=args.estimator)
     finally:
         bar.close()
     _emit(table(x, {robot.name: values}), args.out)

@@ -24,7 +24,7 @@ reduced data sizes and speedup thresholds. It expands into tasks in two stages:
 **Protocols** (``sv.protocols``): a grid trains under one protocol, the paper's by default; the
 ``-modern`` grids (``full-modern``, ``smoke-modern``) are the same grids under the strong-learner
 protocol (their full data size is the training file less its validation rows; their keys carry
-``/proto=modern``). ``Grid.variant`` makes either from the other, and sets the precision.
+``/proto=modern.2``: the protocol's key name, with its revision). ``Grid.variant`` makes either from the other, and sets the precision.
 
 ``--seeds N`` repeats every training task with seeds 0..N-1 (the dataset is shared);
 a transfer uses the MT-Net of its own seed and is compared with the baseline of

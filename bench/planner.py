@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
@@ -325,6 +326,7 @@ def run(dataset_dir, models: Mapping[str, str], out, cfg: PlannerConfig = Planne
             "h": data_cfg.h, "estimator": data_cfg.estimator, "config": asdict(cfg), "models": dict(models),
             "chosen": dict(chosen or {}), "net_device": device, "engine_device": sweep_cfg.device,
             "torch_threads": torch.get_num_threads(), "pairs_per_robot": len(pairs),
+            "load_average_1min": os.getloadavg()[0],  # timings on a shared box say so
             "metric_rows": len(x_train)}
     return PlannerResult(cfg, pd.concat(rows, ignore_index=True), pd.DataFrame(summary), pd.DataFrame(verdicts),
                          curves, info)

@@ -19,7 +19,7 @@ A baseline with tuned hyperparameters (``sv-bench run --tuned``) has them in its
 (``repr`` of the floats), and the tag ``sv_tuned_study``; untuned keys have neither.
 A task trained at another precision than float32 (``sv.train.PRECISIONS``) has it in its key,
 ``.../ep=100/prec=tf32/seed=0/...``; float32 (the default) keys have none, so they are unchanged.
-Likewise a task of another training protocol than the paper's (``sv.protocols``): ``.../ep=100/proto=modern/seed=0/...``.
+Likewise a task of another training protocol than the paper's (``sv.protocols``): ``.../ep=100/proto=modern.2/seed=0/...`` (``Protocol.key_name``: the name and, from revision 2, the revision).
 
 Dependencies are explicit keys in ``needs``: every training task needs its dataset
 task; a transfer also needs its MT-Net task (same sources, SL, seed, epochs and
@@ -110,7 +110,7 @@ class Task:
         bs = f"/bs={self.batch_size}" if self.batch_size else ""
         bs += "".join(f"/{k}={float(v)!r}" for k, v in (("lr", self.lr), ("ai", self.adagrad_init)) if v is not None)
         bs += f"/prec={self.precision}" if self.precision != "fp32" else ""
-        bs += f"/proto={self.protocol}" if self.protocol != "paper" else ""
+        bs += f"/proto={PROTOCOLS[self.protocol].key_name}" if self.protocol != "paper" else ""
         tail = f"n={self.datasize}/ep={self.epochs}{bs}/seed={self.seed}/data={self.data_id}"
         if self.kind == "baseline":
             return f"baseline/tgt={self.target}/{tail}"

@@ -27,12 +27,17 @@ early stopping    none: the last epoch is the result  on the validation split (`
                                                       accuracy is kept; training stops after
                                                       ``patience`` epochs without a better one
 full data size    the whole training file             the training file without the validation rows
+training rows     the first n pairs                   the first n pairs and the same n reversed,
+                                                      (c2, c1) with the same labels: the straight-line
+                                                      motion swept backwards covers the same volume, so
+                                                      an epoch passes over 2n rows (batch rule of n)
 ================  ==================================  ===============================================
 
 The constants were chosen on the validation split of ``data/paper`` at n = 100 (21 features beat
 the 49 of ``sv.references.features``; relative-error loss beat MSE; the output-bias start gained
 0.6 points of mean validation accuracy over the four arms, 300 epochs instead of 100 only 0.2);
-the eval split was not used.
+the eval split was not used. Reversed pairs (revision 2 of ``modern``, whose task keys read ``proto=modern.2``)
+were chosen on the validation split at n = 1,000: +2.9 points on the Kuka (88.6 -> 91.5 %, one seed).
 """
 
 from __future__ import annotations
@@ -56,6 +61,17 @@ class Protocol:
     weight_decay: float = 0.0
     warmup: float = 0.0  # fraction of the steps with a linear warm-up (then cosine); 0 with "adagrad"
     output_bias: bool = False  # outputs start at the best constant of their robot's training labels
+    reversed_pairs: bool = False  # train on each pair and its reverse (c2, c1), same label: SV is direction-free
+    revision: int = 1  # bumped when the protocol's training changes; > 1 is part of task keys (a store's old runs stay apart)
+
+    @property
+    def key_name(self) -> str:
+        """The protocol as task keys name it: ``modern`` (revision 1), ``modern.2``, ..."""
+        return self.name if self.revision == 1 else f"{self.name}.{self.revision}"
+
+    def rows(self, datasize: int) -> int:
+        """Training rows an epoch passes over: n, or 2n with reversed pairs."""
+        return 2 * datasize if self.reversed_pairs else datasize
 
     def batch_size(self, datasize: int, steps_per_epoch: int = 100) -> int:
         bs = max(self.min_batch, datasize // steps_per_epoch)
@@ -76,6 +92,8 @@ class Protocol:
             parts.insert(2, "standardised (c1, c2, abs(c2 - c1))")  # no pipes: it goes into Markdown tables
         if self.output_bias:
             parts.append("outputs start at the best constant")
+        if self.reversed_pairs:
+            parts.append("each pair also trained reversed")
         if self.early_stopping:
             parts.append("early stopping on the validation split (patience max(5, epochs // 5))")
         return f"protocol `{self.name}`: " + "; ".join(parts)
@@ -87,7 +105,8 @@ class Protocol:
 
 PAPER = Protocol("paper", optimiser="adagrad", lr=0.1, loss="mse", input_map=False, early_stopping=False)
 MODERN = Protocol("modern", optimiser="adamw", lr=1e-3, loss="relative", input_map=True, early_stopping=True,
-                  min_batch=10, max_batch=1000, weight_decay=1e-2, warmup=0.05, output_bias=True)
+                  min_batch=10, max_batch=1000, weight_decay=1e-2, warmup=0.05, output_bias=True, reversed_pairs=True,
+                  revision=2)
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PAPER, MODERN)}
 ADAMW_BETAS = (0.9, 0.999)
 ADAMW_EPS = 1e-8  # torch.optim.AdamW's default

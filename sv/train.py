@@ -339,6 +339,19 @@ def _tensors(dataset: Dataset, split: str, robots, n, device) -> tuple[torch.Ten
     return x, torch.tensor(y, dtype=torch.float32, device=device)
 
 
+def reversed_pairs(x: torch.Tensor) -> torch.Tensor:
+    """(c1, c2) -> (c2, c1) for each row of raw pairs."""
+    d = x.shape[1] // 2
+    return torch.cat([x[:, d:], x[:, :d]], dim=1)
+
+
+def train_tensors(dataset: Dataset, robots, n: int, device, reverse: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first n training pairs and labels (litres); with ``reverse`` followed by the same n reversed, same labels
+    (both training engines use this layout: row n + i is row i reversed)."""
+    x, y = _tensors(dataset, "train", robots, n, device)
+    return (torch.cat([x, reversed_pairs(x)]), torch.cat([y, y])) if reverse else (x, y)
+
+
 @contextlib.contextmanager
 def _deterministic(seed: int):
     """Seed everything and switch on deterministic kernels, restoring the global flag after."""
@@ -411,10 +424,11 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
     cfg = cfg.resolve(dataset, source)
     proto = PROTOCOLS[cfg.protocol]
     validate = proto.early_stopping if validate is None else validate
-    robots, n, bs = cfg.train_robots, cfg.datasize, cfg.batch_size
+    robots, bs = cfg.train_robots, cfg.batch_size
     norm_robot, scale = label_normaliser(dataset)
-    x, y = _tensors(dataset, "train", robots, n, cfg.device)
+    x, y = train_tensors(dataset, robots, cfg.datasize, cfg.device, proto.reversed_pairs)
     y = y / scale
+    n = len(x)  # rows an epoch passes over (2 x datasize with reversed pairs)
     x_eval, y_eval = _tensors(dataset, "eval", robots, None, cfg.device)
     x_val, y_val = _tensors(dataset, "val", robots, None, cfg.device) if validate else (None, None)
     inputs = input_map(cfg, dataset)

@@ -88,6 +88,7 @@ from .train import (
     output_bias,
     pick_device,
     precision_mode,
+    train_tensors,
     val_acc_key,
 )
 
@@ -110,8 +111,13 @@ def batched_options(*, cuda_graphs: bool | None = None):
         _CUDA_GRAPHS.reset(token)
 
 
+def rows(cfg: TrainConfig) -> int:
+    """Training rows an epoch of the task passes over (``Protocol.rows``: 2n with reversed pairs)."""
+    return PROTOCOLS[cfg.protocol].rows(cfg.datasize)
+
+
 def steps_per_epoch(cfg: TrainConfig) -> int:
-    return -(-cfg.datasize // cfg.batch_size)
+    return -(-rows(cfg) // cfg.batch_size)
 
 
 def shape_key(cfg: TrainConfig) -> tuple:
@@ -124,7 +130,7 @@ def group_key(cfg: TrainConfig, mix_batch_sizes: bool = True) -> tuple:
     are taken as ``TrainConfig.resolve`` fills them), so a scheduler can group tasks before loading data.
     ``mix_batch_sizes=False`` adds the batch size (one batch size per group)."""
     bs = cfg.batch_size or default_batch_size(cfg.datasize, cfg.protocol)
-    key = (*shape_key(cfg), *(() if mix_batch_sizes else (bs,)), -(-cfg.datasize // bs), pick_device(cfg.device),
+    key = (*shape_key(cfg), *(() if mix_batch_sizes else (bs,)), -(-rows(cfg) // bs), pick_device(cfg.device),
            cfg.precision, cfg.protocol)
     return (*key, cfg.gradnorm_lr) if cfg.kind == "mt" else key
 
@@ -291,9 +297,9 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
     norm_robot, scale = label_normaliser(dataset)
     robots = sorted({r for c in cfgs for r in c.train_robots})
     n_max = max(c.datasize for c in cfgs)
-    x = torch.tensor(dataset.inputs("train", n_max), device=device)
-    y = torch.tensor(np.stack([dataset.labels("train", r, n_max) for r in robots], axis=1),
-                     dtype=torch.float32, device=device) / scale
+    # sv.train's layout: the n_max pairs, then (reversed pairs) the same reversed; _draw_perms maps each task's rows
+    x, y = train_tensors(dataset, robots, n_max, device, PROTOCOLS[cfgs[0].protocol].reversed_pairs)
+    y = y / scale
     x_eval = torch.tensor(dataset.inputs("eval", None), device=device)
     y_eval = torch.tensor(np.stack([dataset.labels("eval", r, None) for r in robots], axis=1),
                           dtype=torch.float32, device=device)
@@ -365,15 +371,15 @@ class _Batch:
         bs = [t.cfg.batch_size for t in live]
         self.bs = torch.tensor(bs, device=device)
         self.protocol = live[0].cfg.protocol
-        self.n = torch.tensor([t.cfg.datasize for t in live], device=device)
+        self.n = torch.tensor([rows(t.cfg) for t in live], device=device)
         self.cols = torch.tensor([t.cols for t in live], device=device)  # (T, R) label columns
         self.ar = torch.arange(max(bs), device=device)
-        self.width = max(t.cfg.datasize for t in live)
+        self.width = max(rows(t.cfg) for t in live)
         self.perm = torch.zeros(len(live), self.width, dtype=torch.long, device=device)
         self.step = torch.zeros((), dtype=torch.long, device=device)
         self.loss_sum = torch.zeros(len(live), device=device)
         # Rows to mask: padding up to the largest batch size, or a ragged last batch.
-        self.ragged = any(t.cfg.batch_size != max(bs) or t.cfg.datasize % t.cfg.batch_size for t in live)
+        self.ragged = any(t.cfg.batch_size != max(bs) or rows(t.cfg) % t.cfg.batch_size for t in live)
 
     def start_epoch(self, perm: torch.Tensor) -> None:
         self.perm.copy_(perm, non_blocking=True)
@@ -381,12 +387,20 @@ class _Batch:
         self.loss_sum.zero_()
 
 
-def _draw_perms(live: list[_Task], width: int, pin: bool) -> torch.Tensor:
-    """Next epoch's data order of every task from its own generator (sv.train's), (T, width), zero-padded."""
+def _draw_perms(live: list[_Task], width: int, pin: bool, half: int | None = None) -> torch.Tensor:
+    """Next epoch's data order of every task from its own generator (sv.train's), (T, width), zero-padded.
+
+    ``half``: the shared rows hold ``half`` pairs and then the same reversed; a task of n < half pairs draws
+    sv.train's permutation of its 2n rows, and its reversed rows n + i are row half + i here."""
     out = torch.empty(len(live), width, dtype=torch.long, pin_memory=pin)
     for i, t in enumerate(live):
-        out[i, :t.cfg.datasize] = torch.randperm(t.cfg.datasize, generator=t.order)
-        out[i, t.cfg.datasize:] = 0
+        m = rows(t.cfg)
+        p = torch.randperm(m, generator=t.order)
+        if half is not None:
+            n = t.cfg.datasize
+            p = torch.where(p >= n, p + (half - n), p)
+        out[i, :m] = p
+        out[i, m:] = 0
     return out
 
 
@@ -585,7 +599,8 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
     opt = _Optimiser(stack, live, is_mt, in_place=graphs)
     batch = _Batch(live, device)
     pin = torch.device(device).type == "cuda"
-    perm = _draw_perms(live, batch.width, pin)
+    half = len(x) // 2 if proto.reversed_pairs else None
+    perm = _draw_perms(live, batch.width, pin, half)
     graph = None
     epoch = 0
     while live:
@@ -611,11 +626,11 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
             val_acc = _evaluate(stack, val[0], val[1], batch.cols, scale)[1]
             parts += [val_acc.flatten(), best.update(val_acc)]
         packed = torch.cat(parts)
-        perm = _draw_perms(live, batch.width, pin)  # next epoch's order, on the host while the device works
+        perm = _draw_perms(live, batch.width, pin, half)  # next epoch's order, on the host while the device works
         values = packed.tolist()  # the epoch's one host sync
         # As sv.train: the float32 sum, then Python floats / n (* scale**2 for an MSE).
         unit = scale**2 if proto.loss == "mse" else 1.0
-        train_loss = [v / t.cfg.datasize * unit for v, t in zip(values[:T], live)]
+        train_loss = [v / rows(t.cfg) * unit for v, t in zip(values[:T], live)]
         eval_loss = [values[T + i * R:T + (i + 1) * R] for i in range(T)]
         eval_acc = [values[T + T * R + i * R:T + T * R + (i + 1) * R] for i in range(T)]
         finite = [v != 0.0 for v in values[T + 2 * T * R:2 * T + 2 * T * R]]

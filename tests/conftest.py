@@ -36,6 +36,54 @@ def _one_torch_thread():
     torch.set_num_threads(n)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _migrated_mlflow_schema(tmp_path_factory):
+    """A new MLflow SQLite store gets its tables as a copy of one migrated once per session.
+
+    MLflow builds a new store by replaying its ~140 alembic migration scripts, 3 to 7 s on a 2-core
+    box, and dozens of tests make a store of their own. Here the first new store of the session is
+    migrated by MLflow itself into a template database; every later empty one receives that template
+    page for page (sqlite3 backup): the same tables, indexes, seed rows and alembic revision, which
+    MLflow's schema check (``_verify_schema``) still verifies on every open. Everything of sv-bench's
+    own (sv.tracking's temporary name and link into place, the default experiment, the artifact
+    folder) runs as before. Only this process is affected: the CLI subprocesses the kill, race and
+    e2e tests start still migrate for real, and a database that already has tables (a half-built one)
+    goes to MLflow's own code.
+    """
+    import sqlite3
+    import threading
+
+    import mlflow.store.db.utils as db_utils
+
+    real = db_utils._initialize_tables
+    template = tmp_path_factory.mktemp("mlflow-schema") / "template.db"
+    lock = threading.Lock()
+
+    def initialize_tables(engine):
+        path = engine.url.database if engine.url.get_backend_name() == "sqlite" else None
+        if not path or path == ":memory:" or path.startswith("file:"):
+            return real(engine)
+        with engine.connect() as conn:
+            empty = not conn.connection.dbapi_connection.execute("select count(*) from sqlite_master").fetchone()[0]
+        if not empty:
+            return real(engine)  # a half-built store: MLflow's create_all + upgrade decide what is missing
+        with lock:
+            if not template.exists():  # the session's first new store: MLflow migrates it, then it is kept
+                real(engine)
+                building = template.with_name("building.db")
+                with engine.connect() as conn, contextlib.closing(sqlite3.connect(building)) as copy:
+                    conn.connection.dbapi_connection.backup(copy)
+                building.rename(template)
+                return None
+        with engine.connect() as conn, contextlib.closing(sqlite3.connect(f"file:{template}?mode=ro", uri=True)) as src:
+            src.backup(conn.connection.dbapi_connection)
+        return None
+
+    db_utils._initialize_tables = initialize_tables
+    yield
+    db_utils._initialize_tables = real
+
+
 @pytest.fixture(autouse=True)
 def _isolated(tmp_path, monkeypatch):
     # Every test gets its own cache, data folder and tracking store.
@@ -80,7 +128,7 @@ TINY_RUN = {"workers": 2, "progress": False}  # how tiny_store runs the grid (as
 
 
 @pytest.fixture(scope="session")
-def tiny_store(tmp_path_factory, _one_torch_thread) -> TinyStore:
+def tiny_store(tmp_path_factory, _one_torch_thread, _migrated_mlflow_schema) -> TinyStore:
     """The tiny grid, run once per test session (2 worker processes, its own cache and data folders).
 
     READ ONLY: a test that adds runs, reruns, kills, marks or edits anything must take

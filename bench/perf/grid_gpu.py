@@ -67,6 +67,7 @@ import pandas as pd
 import torch
 
 from sv.models import HIDDEN, N_INPUT
+from sv.protocols import PROTOCOLS
 from sv.tracking import Tracker
 from sv.train import PRECISIONS, pick_device
 
@@ -163,7 +164,8 @@ def count_flops(runs, tracker, n_eval: int) -> tuple[float, float]:
             epochs = len(tracker.metric_history(r.run_id, "train_loss")[0])
         n_robots = len(p["robots"].split(",")) if p["kind"] == "mt" else 1
         sl = int(p["sl"]) if p["kind"] == "mt" else None
-        t, e = run_flops(p["kind"], n_robots, sl, int(p["datasize"]), epochs, n_eval)
+        rows = PROTOCOLS[p.get("protocol", "paper")].rows(int(p["datasize"]))  # 2n with reversed pairs
+        t, e = run_flops(p["kind"], n_robots, sl, rows, epochs, n_eval)
         train, evals = train + t, evals + e
     return train, evals
 

@@ -82,7 +82,9 @@ and Spearman's rho of the ranker's order against the exact one; means over the q
 
 Rankers: {'; '.join(f'`{k}`: {v}' for k, v in RANKER_TEXT.items())}. Queries/s: scoring and ordering the
 {cfg.candidates} candidates of one query at a time (nets on `{info['net_device']}`, {info['torch_threads']}
-torch threads; `exact`: the engine on `{info['engine_device']}`, from the time it took here).
+torch threads, load average {info.get('load_average_1min', float('nan')):.1f} over the last minute when timed;
+`exact`: the engine on `{info['engine_device']}`, from the time it took when the exact SVs were computed, which
+`exact_sv.npz` keeps with them). On a shared machine the rates are lower bounds.
 
 Dataset `{info['dataset']}` (content hash {info['content_hash'][:12]}).
 

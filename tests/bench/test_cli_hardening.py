@@ -361,6 +361,7 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
         # (no "cuda" row, as for `data`: Warp's own driver notice precedes the one-line refusal on a machine without one)
         "--device": [("type", "", "--device " + EMPTY), ("type", "tpu", r"--device must be cpu, cuda or cuda:N, got 'tpu'")],
         "--geometry": [("type", "mesh", r"--geometry: invalid choice: 'mesh'")],
+        "--estimator": [("type", "area", r"--estimator: invalid choice: 'area'")],
         "--robots-dir": [("type", "", "--robots-dir " + EMPTY),
                          ("type", "{afile}", r"robots folder .*afile is a file"),
                          ("range", "{tmp}/nowhere", r"robots folder .*nowhere does not exist")],

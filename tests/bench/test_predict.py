@@ -183,6 +183,20 @@ def test_sv_reproduces_dataset_labels_exactly(tmp_path, capsys):
     np.testing.assert_array_equal(same, ds.labels("eval", "kuka"))  # the library function, too
 
 
+def test_sv_estimator_fraction_reproduces_a_fraction_dataset(tmp_path, capsys):
+    cfg = DataConfig(robots=("wam",), n_train=4, n_eval=3, h=0.1, estimator="fraction")
+    folder = generate(cfg, robots_dir="builtin", data_dir=tmp_path / "data", device="cpu", progress=False)
+    capsys.readouterr()
+    out = tmp_path / "wam.csv"
+    argv = ["sv", "--robot", "wam", "--pairs", folder / "eval.parquet", "--h", "0.1", "--device", "cpu",
+            "--robots-dir", "builtin", "--quiet", "--out", out]
+    assert cli([*argv, "--estimator", "fraction"]) == 0
+    want = load(folder).labels("eval", "wam")
+    np.testing.assert_array_equal(pd.read_csv(out)["sv_wam"].to_numpy(), want)
+    assert cli(argv) == 0  # the default estimator (count) gives other numbers for the same pairs
+    assert not np.array_equal(pd.read_csv(out)["sv_wam"].to_numpy(), want)
+
+
 # ------------------------------------------------------------------ a real model server
 def _free_port() -> int:
     with socket.socket() as s:

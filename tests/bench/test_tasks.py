@@ -154,7 +154,7 @@ def test_modern_grid_keys_carry_the_protocol_and_its_full_size():
     assert Counter(t.kind for t in train) == Counter(t.kind for t in get("full").stage1(1, ID)
                                                      if t.kind in ("baseline", "mt", "transfer"))
     for t in train:
-        assert "/proto=modern/" in t.key and t.protocol == "modern" and t.tags()["sv_protocol"] == "modern", t.key
+        assert "/proto=modern.2/" in t.key and t.protocol == "modern" and t.tags()["sv_protocol"] == "modern", t.key
         assert t.train_config("cpu").protocol == "modern"
     assert all(t.datasize == 98_000 for t in train if t.kind in ("mt", "transfer"))
     assert {t.datasize for t in train if t.kind == "baseline"} == {100, 1000, 98_000}
@@ -162,8 +162,8 @@ def test_modern_grid_keys_carry_the_protocol_and_its_full_size():
     assert refs and all("proto" not in t.key for t in refs) and 98_000 in {t.datasize for t in refs}
     assert tasks[0].key == get("full").data_task(ID).key  # one dataset for both protocols
     stage2 = g.stage2({2: (1, 1), 3: (1, 1)}, 1, ID)
-    assert stage2 and all("/proto=modern/" in t.key for t in stage2)
-    assert "baseline/tgt=kuka/n=98000/ep=100/proto=modern/seed=0/data=XXXXXXXXXX" in {t.key for t in train}
+    assert stage2 and all("/proto=modern.2/" in t.key for t in stage2)
+    assert "baseline/tgt=kuka/n=98000/ep=100/proto=modern.2/seed=0/data=XXXXXXXXXX" in {t.key for t in train}
     spec = g.spec(1)
     assert (spec["grid"], spec["protocol"], spec["full_size"]) == ("full-modern", "modern", 98_000)
 
@@ -186,7 +186,7 @@ def test_precision_variant_adds_prec_to_training_keys_only():
                 x.key for x in full.stage2({2: (1, 1)}, 1, ID)}
     both = get("full-modern").variant(precision="tf32")
     assert both.name == "full-modern"
-    assert "baseline/tgt=kuka/n=100/ep=100/prec=tf32/proto=modern/seed=0/data=XXXXXXXXXX" in _keys(both)
+    assert "baseline/tgt=kuka/n=100/ep=100/prec=tf32/proto=modern.2/seed=0/data=XXXXXXXXXX" in _keys(both)
     assert both.variant(protocol="paper").precision == "tf32"  # back to the paper grid at tf32, not the registered one
     assert _keys(both.variant(protocol="paper")) == _keys(tf32)
 
@@ -201,11 +201,11 @@ def test_tasks_cli_lists_the_modern_keys(tmp_path, monkeypatch, capsys):
     keys = [line.split()[1] for line in lines if line.startswith("pending ")]
     assert keys == _keys_of(get("tiny").variant(protocol="modern"))
     assert keys[0].startswith("data/") and "proto" not in keys[0]
-    assert len(keys) > 1 and all("/proto=modern/" in k for k in keys[1:])
+    assert len(keys) > 1 and all("/proto=modern.2/" in k for k in keys[1:])
     assert f"{len(keys)} tasks: {len(keys)} pending" in lines
     assert main(["tasks", "--grid", "tiny", "--protocol", "modern", "--precision", "tf32", "--tracking-uri", uri]) == 0
     keys = [line.split()[1] for line in capsys.readouterr().out.splitlines() if line.startswith("pending ")]
-    assert all("/prec=tf32/proto=modern/" in k for k in keys[1:])
+    assert all("/prec=tf32/proto=modern.2/" in k for k in keys[1:])
     assert list(tmp_path.iterdir()) == []  # a reader: no store made
 
 

@@ -48,7 +48,9 @@ def _run_all(cmds, timeout=300):
 
 
 PHASES = ("data", "training", "logging", "reporting")
-QUOTA = {"data": 3, "training": 4, "logging": 3, "reporting": 2}  # kills wanted per phase (>= 10 in all)
+# Kills wanted per phase (>= 10 in all). A training kill lands within 0.3 s of the rerun's first training run
+# showing up, the same moment every time: two of them (each ~20 s of start-up on 2 cores) cover what four did.
+QUOTA = {"data": 3, "training": 2, "logging": 3, "reporting": 2}
 
 
 def _runs(db: Path) -> dict[str, tuple[str, str, int, bool]]:

@@ -57,7 +57,11 @@ def start_server(root: Path, timeout: float = 90.0) -> Server:
            "--backend-store-uri", f"sqlite:///{root}/server.db", "--artifacts-destination", str(root / "artifacts"),
            "--host", "127.0.0.1", "--port", str(port), "--workers", "2"]
     log = open(root / "server.log", "wb")
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=root)
+    # MLflow 3's server also starts a job runner (about ten huey consumer processes, for GenAI jobs that
+    # nothing here submits): they cost a 2-core box ~30 CPU-seconds to start and keep polling until the
+    # session ends. Runs, metrics, artifacts and the UI do not use them.
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=root, env=env)
     url = f"http://127.0.0.1:{port}"
     server = Server(proc, url, root)
     deadline = time.monotonic() + timeout

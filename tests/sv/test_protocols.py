@@ -118,3 +118,32 @@ def test_modern_outputs_start_at_the_best_constant_of_their_training_labels(ds):
     base = TrainConfig("baseline", target="kuka", datasize=100, protocol="modern").resolve(ds)
     assert float(build_model(base, bias=output_bias(base, ds, scale)).out.bias) == pytest.approx(bias[0])
     assert output_bias(TrainConfig("baseline", target="kuka").resolve(ds), ds, scale) is None  # paper: torch's init
+
+
+def test_modern_trains_each_pair_and_its_reverse(ds):
+    """Revision 2 of `modern`: row n + i is pair i reversed, (c2, c1), with pair i's label; an epoch passes over 2n
+    rows at the batch size of n, and task keys name the revision (older stores' runs are not taken for these)."""
+    from sv.train import train_tensors
+    from sv.train_batched import _draw_perms, rows, steps_per_epoch
+
+    x, y = train_tensors(ds, ("kuka", "wam"), 50, "cpu", reverse=True)
+    raw = torch.tensor(ds.inputs("train", 50))
+    assert x.shape == (100, 14) and torch.equal(x[:50], raw)
+    assert torch.equal(x[50:, :7], raw[:, 7:]) and torch.equal(x[50:, 7:], raw[:, :7])
+    assert torch.equal(y[50:], y[:50])
+    assert train_tensors(ds, ("kuka",), 50, "cpu", reverse=False)[0].shape == (50, 14)  # the paper's: n rows
+    cfg = TrainConfig("baseline", target="kuka", datasize=100, epochs=1, protocol="modern").resolve(ds)
+    assert cfg.batch_size == 10 and rows(cfg) == 200 and steps_per_epoch(cfg) == 20
+    assert PAPER.rows(100) == 100 and MODERN.key_name == "modern.2" and PAPER.key_name == "paper"
+
+    # the stacked engine's shared rows hold the largest task's n pairs, then those reversed: a smaller task's
+    # reversed row n + i is shared row 180 + i, and its draw is sv.train's permutation of its own 2n rows
+    class T:
+        def __init__(self, n):
+            self.cfg = TrainConfig("baseline", target="kuka", datasize=n, epochs=1, protocol="modern").resolve(ds)
+            self.order = torch.Generator().manual_seed(0)
+
+    small = T(40)
+    (p,) = _draw_perms([small], 80, pin=False, half=180)
+    ref = torch.randperm(80, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(p, torch.where(ref >= 40, ref + 140, ref))

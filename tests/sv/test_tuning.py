@@ -171,16 +171,40 @@ def test_tuners_creating_one_new_storage_at_once_all_succeed(tmp_path):
     crash one of them. The storage is now built aside and linked into place."""
     import subprocess
     import sys
+    import time
 
-    for round_ in range(2):  # without the fix, 6 at once failed in 4 of 5 rounds on a 2-core box
-        db = tmp_path / f"tune{round_}.db"
-        code = ("import sys, time; from sv.tuning import storage_for, _optuna\n"
-                "t = float(sys.argv[1]); time.sleep(max(0, t - time.time()))\n"
-                f"_optuna().create_study(study_name='s', storage=storage_for({str(db)!r}), load_if_exists=True)\n")
-        start = __import__("time").time() + 4  # import optuna first, then start together
-        procs = [subprocess.Popen([sys.executable, "-c", code, str(start)], stderr=subprocess.PIPE, text=True)
-                 for _ in range(6)]
-        errors = [p.communicate(timeout=120)[1] for p in procs]
-        assert [p.returncode for p in procs] == [0] * 6, errors
-        assert [s.study_name for s in optuna.get_all_study_summaries(f"sqlite:///{db}")] == ["s"]
+    # Six tuner processes, each importing sv.tuning and optuna once (the imports are most of the cost on
+    # 2 cores); for each round the parent, once all six are idle, sends a new file and a start time 0.5 s
+    # ahead, so the six storage_for calls start together.
+    code = ("import sys, time; from sv.tuning import storage_for, _optuna\n"
+            "optuna = _optuna(); print('ready', flush=True)\n"
+            "for line in sys.stdin:\n"
+            "    db, t = line.rstrip('\\n').split('\\t'); time.sleep(max(0, float(t) - time.time()))\n"
+            "    optuna.create_study(study_name='s', storage=storage_for(db), load_if_exists=True)\n"
+            "    print('done', flush=True)\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(6)]
+
+    def errors():
+        for p in procs:
+            p.kill()
+        return [p.communicate(timeout=120)[1][-3000:] for p in procs]
+
+    try:
+        assert [p.stdout.readline() for p in procs] == ["ready\n"] * 6, errors()
+        for round_ in range(2):  # without the fix, 6 at once failed in 4 of 5 rounds on a 2-core box
+            db = tmp_path / f"tune{round_}.db"
+            start = time.time() + 0.5
+            for p in procs:
+                p.stdin.write(f"{db}\t{start!r}\n")
+                p.stdin.flush()
+            assert [p.stdout.readline() for p in procs] == ["done\n"] * 6, errors()
+            assert [s.study_name for s in optuna.get_all_study_summaries(f"sqlite:///{db}")] == ["s"]
+        outs = [p.communicate(timeout=120)[1] for p in procs]  # closes stdin: the loop ends, the process exits
+        assert [p.returncode for p in procs] == [0] * 6, outs
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert not list(tmp_path.glob(".tune*.tmp"))  # no temporary file left behind
