@@ -37,6 +37,7 @@ import pandas as pd
 from sv.errors import ConfigError
 
 from .significance import paired_verdict
+from .tables import mean_ci
 
 EXACT_FILE = "exact_sv.npz"
 RANKERS = ("net", "metric", "euclidean")  # "exact" is the truth; it is timed, not scored
@@ -229,18 +230,6 @@ class PlannerResult:
     info: dict
 
 
-def mean_ci(values) -> tuple[float, float, float]:
-    """Mean and 95 % Student-t interval of the finite values."""
-    from scipy.stats import t as student_t
-
-    v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
-    if len(v) < 2:
-        m = float(v.mean()) if len(v) else np.nan
-        return m, np.nan, np.nan
-    half = float(student_t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
-    return float(v.mean()), float(v.mean() - half), float(v.mean() + half)
-
-
 def _summary(rows: pd.DataFrame, qps: Mapping[str, float], robot: str, ks) -> list[dict]:
     out = []
     for name in list(rows["ranker"].unique()) + ["exact"]:
@@ -249,8 +238,8 @@ def _summary(rows: pd.DataFrame, qps: Mapping[str, float], robot: str, ks) -> li
         if name == "exact":
             rec.update(rho=1.0, rho_ci_low=1.0, rho_ci_high=1.0, **{f"recall@{k}": 1.0 for k in ks})
         else:
-            m, lo, hi = mean_ci(r["rho"].tolist())
-            rec.update(rho=m, rho_ci_low=lo, rho_ci_high=hi,
+            m, half = mean_ci(r["rho"].tolist())
+            rec.update(rho=m, rho_ci_low=m - half, rho_ci_high=m + half,
                        **{f"recall@{k}": float(r[f"recall@{k}"].mean()) for k in ks})
         out.append(rec)
     return out

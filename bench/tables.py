@@ -155,7 +155,8 @@ def _f(x, nd: int = 4) -> str:
     return text[1:] if text.startswith("-") and not text.strip("-0.") else text  # no "-0.0000"
 
 
-def _mean_ci(values: list[float]) -> tuple[float, float]:
+def mean_ci(values) -> tuple[float, float]:
+    """Mean of the finite values and the half-width of its Student-t 95 % interval (NaN below two values)."""
     vals = [v for v in values if v is not None and math.isfinite(v)]
     if not vals:
         return math.nan, math.nan
@@ -278,7 +279,7 @@ def compute_table2(raw: pd.DataFrame, spec: Mapping, occ: pd.DataFrame | None = 
                 for n in spec["n_sources"]:
                     cell = _match(full, sl=sl, hl=hl, n_src=n)
                     per_seed, n_ok, n_failed = _cell(cell, measure)
-                    mean, ci = _mean_ci(list(per_seed.values()))
+                    mean, ci = mean_ci(list(per_seed.values()))
                     rows.append(dict(measure=measure, sl=sl, hl=hl, n_src=n, value=mean, ci95=ci,
                                      n_seeds=len(per_seed), n_occurrences=n_ok, n_failed=n_failed,
                                      paper=PAPER_TABLE2.get((measure, sl, hl, n), math.nan)))
@@ -329,7 +330,7 @@ def compute_table3(occ: pd.DataFrame, spec: Mapping, selection: Mapping[int, tup
                 sl, hl = selection[n]
                 cell = _match(occ, datasize=size, n_src=n, sl=sl, hl=hl)
                 per_seed, n_ok, n_failed = _cell(cell, measure)
-                mean, ci = _mean_ci(list(per_seed.values()))
+                mean, ci = mean_ci(list(per_seed.values()))
                 ps = paper_size(size, spec)
                 rows.append(dict(measure=measure, datasize=size, n_src=n, sl=sl, hl=hl, value=mean, ci95=ci,
                                  n_seeds=len(per_seed), n_occurrences=n_ok, n_failed=n_failed, paper_datasize=ps,
@@ -356,14 +357,14 @@ def compute_table4(raw: pd.DataFrame, spec: Mapping, selection: Mapping[int, tup
         ps = paper_size(size, spec)
         b = _match(raw, kind="baseline", datasize=size)
         per_seed, n_ok, n_failed = _acc_cell(b)
-        mean, ci = _mean_ci(list(per_seed.values()))
+        mean, ci = mean_ci(list(per_seed.values()))
         rows.append(dict(model="baseline", n_src="", datasize=size, sl="", hl="", value=mean, ci95=ci,
                          n_seeds=len(per_seed), n_runs=n_ok, n_failed=n_failed, paper_datasize=ps,
                          paper=PAPER_TABLE4.get(("baseline", 0, ps), math.nan)))
         best = best_reference(raw, size)
         if best is not None:  # only where the grid ran references: older reports keep their Table IV
             per_seed, n_ok, n_failed = _reference_cell(raw, best, size)
-            mean, ci = _mean_ci(list(per_seed.values()))
+            mean, ci = mean_ci(list(per_seed.values()))
             rows.append(dict(model=f"reference:{best}", n_src="", datasize=size, sl="", hl="", value=mean, ci95=ci,
                              n_seeds=len(per_seed), n_runs=n_ok, n_failed=n_failed, paper_datasize=ps,
                              paper=math.nan))
@@ -373,7 +374,7 @@ def compute_table4(raw: pd.DataFrame, spec: Mapping, selection: Mapping[int, tup
             sl, hl = selection[n]
             t = _match(raw, kind="transfer", datasize=size, n_src=n, sl=sl, hl=hl)
             per_seed, n_ok, n_failed = _acc_cell(t)
-            mean, ci = _mean_ci(list(per_seed.values()))
+            mean, ci = mean_ci(list(per_seed.values()))
             rows.append(dict(model="transfer", n_src=n, datasize=size, sl=sl, hl=hl, value=mean, ci95=ci,
                              n_seeds=len(per_seed), n_runs=n_ok, n_failed=n_failed, paper_datasize=ps,
                              paper=PAPER_TABLE4.get(("transfer", n, ps), math.nan)))
@@ -494,10 +495,10 @@ def compute_references(raw: pd.DataFrame, spec: Mapping) -> pd.DataFrame:
     sizes = [*sorted(spec["small_sizes"]), spec["full_size"]]
     for size in sizes:
         best = best_reference(raw, size)
-        b_mean, b_ci = _mean_ci(list(_acc_cell(_match(raw, kind="baseline", datasize=size))[0].values()))
+        b_mean, b_ci = mean_ci(list(_acc_cell(_match(raw, kind="baseline", datasize=size))[0].values()))
         for est in sorted(set(_reference_rows(raw, size=size)["estimator"])):
             per_seed, n_ok, n_failed = _reference_cell(raw, est, size)
-            mean, ci = _mean_ci(list(per_seed.values()))
+            mean, ci = mean_ci(list(per_seed.values()))
             rows.append(dict(estimator=est, datasize=size, value=mean, ci95=ci, n_seeds=len(per_seed), n_runs=n_ok,
                              n_failed=n_failed, best=int(est == best), baseline=b_mean, baseline_ci95=b_ci))
     return pd.DataFrame(rows, columns=list(REF_COLUMNS))

@@ -19,21 +19,18 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import stats
 
 from sv.datasets.store import load
 from sv.train import TrainConfig
 from sv.train_batched import train_batched
+from sv_bench.tables import mean_ci
 
 FLOORS = {100: 82.0, 1000: 91.0, "full": 98.0}
 
 
 def ci95(values) -> tuple[float, float]:
-    v = np.asarray(values, dtype=float)
-    if len(v) < 2:
-        return float("nan"), float("nan")
-    half = stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
-    return float(v.mean() - half), float(v.mean() + half)
+    m, half = mean_ci(values)
+    return m - half, m + half
 
 
 def main(argv=None) -> int:
