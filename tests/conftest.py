@@ -84,6 +84,42 @@ def _migrated_mlflow_schema(tmp_path_factory):
     db_utils._initialize_tables = real
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _curve_fits_once():
+    """Each distinct curve is fitted once per session; a later fit of the same curve reuses the result.
+
+    ``sv.gains.fit_curve`` is a pure function of its arguments: a bounded least-squares fit started from
+    a guess computed from the data, returning a frozen ``CurveFit``. Training is seeded, so every test
+    that runs the tiny grid trains the same curves, and the stage-2 selection, ``build_report``,
+    ``recompute`` and the committed-report checks fit them again: on a busy 2-core box the slow tests
+    spent 163 s in these fits, 147 s of it on curves already fitted earlier in the session. Here, in this process, arguments equal bit for bit (shape,
+    float64 bytes, ``maxfev``) get the ``CurveFit`` computed the first time; any other arguments are
+    fitted for real. The CLI and worker subprocesses fit as before.
+    """
+    import numpy as np
+
+    import sv.gains
+    import sv.train
+    import sv.train_batched
+
+    real = sv.gains.fit_curve
+    fits = {}
+
+    def fit_curve(epochs, accuracy, maxfev: int = 10_000):
+        e, y = np.asarray(epochs, dtype=float), np.asarray(accuracy, dtype=float)
+        key = (e.shape, e.tobytes(), y.shape, y.tobytes(), maxfev)
+        if key not in fits:
+            fits[key] = real(epochs, accuracy, maxfev)
+        return fits[key]
+
+    users = [m for m in (sv.gains, sv.train, sv.train_batched) if getattr(m, "fit_curve", None) is real]
+    for module in users:
+        module.fit_curve = fit_curve
+    yield
+    for module in users:
+        module.fit_curve = real
+
+
 @pytest.fixture(autouse=True)
 def _isolated(tmp_path, monkeypatch):
     # Every test gets its own cache, data folder and tracking store.
