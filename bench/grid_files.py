@@ -30,6 +30,7 @@ import difflib
 import json
 import math
 import re
+import tomllib
 import types
 import typing
 from dataclasses import MISSING, fields
@@ -172,8 +173,9 @@ def _path(text: str, folder: Path) -> str:
     return str(path if path.is_absolute() else (folder / path).resolve())
 
 
-def _robot(spec: str, folder: Path, where: str) -> str:
-    """A catalogue name as is; a URDF spec with its path resolved and the file there (loaded later, by plan)."""
+def _robot(spec: str, folder: Path, where: str, check_files: bool = True) -> str:
+    """A catalogue name as is; a URDF spec with its path resolved and the file there (loaded later, by plan;
+    ``check_files=False``: not required, for readers of a report that never load the robots)."""
     if is_catalogue_name(spec):
         return spec
     if spec_name(spec) is None:
@@ -182,7 +184,7 @@ def _robot(spec: str, folder: Path, where: str) -> str:
     name, sep, rest = spec.partition("=") if "=" in spec else ("", "", spec)  # as catalogue._parse_spec
     urdf, root, tip = rest.rsplit(":", 2)
     path = _path(urdf, folder)
-    if not Path(path).is_file():
+    if check_files and not Path(path).is_file():
         raise ConfigError(f"{where}: data.robots: {spec!r}: no URDF file {path}")
     return f"{name}{sep}{path}:{root}:{tip}"
 
@@ -202,7 +204,7 @@ def _ranges(value, folder: Path, where: str) -> tuple[str, tuple]:
                       f"table of joints such as {{J3 = [-170, -10]}} (degrees), got {value!r}")
 
 
-def _data(table, folder: Path, where: str) -> DataConfig:
+def _data(table, folder: Path, where: str, check_files: bool = True) -> DataConfig:
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: {DATA} must be a table ([{DATA}] with robots = [...] and the dataset's keys)")
     keys, grid_keys = _keys(DataConfig), list(_keys(Grid))
@@ -216,15 +218,16 @@ def _data(table, folder: Path, where: str) -> DataConfig:
         else:
             out[key] = _convert(f"{DATA}.{key}", value, keys[key], where)
     if "robots" in out:
-        out["robots"] = tuple(_robot(r, folder, where) for r in out["robots"])
+        out["robots"] = tuple(_robot(r, folder, where, check_files) for r in out["robots"])
     try:
         return DataConfig(**out)
     except ConfigError as exc:  # what involves several keys (two robots of one name)
         raise ConfigError(f"{where}: [{DATA}]: {exc}") from None
 
 
-def parse_grid(table: dict, *, where: str, folder: Path, default_name: str) -> Grid:
-    """A grid file's parsed TOML as a Grid; ``where`` starts every error, ``folder`` resolves relative paths."""
+def parse_grid(table: dict, *, where: str, folder: Path, default_name: str, check_files: bool = True) -> Grid:
+    """A grid file's parsed TOML as a Grid; ``where`` starts every error, ``folder`` resolves relative paths;
+    ``check_files=False`` does not require robots' URDF files to exist (a report rebuilt on another host)."""
     keys = _keys(Grid)
     data_keys = list(_keys(DataConfig))
     out = {}
@@ -236,7 +239,7 @@ def parse_grid(table: dict, *, where: str, folder: Path, default_name: str) -> G
         out[key] = _convert(key, value, keys[key], where)
     if DATA not in table:
         raise ConfigError(f"{where}: missing table [{DATA}] (robots = [...] and the dataset's keys)")
-    data = _data(table[DATA], folder, where)  # first: a top-level key misplaced in [data] is named as such
+    data = _data(table[DATA], folder, where, check_files)  # first: a top-level key misplaced in [data] is named as such
     missing = [f.name for f in fields(Grid) if f.default is MISSING and f.default_factory is MISSING
                and f.name not in out and f.name not in ("name", "description", DATA)]
     if missing:
@@ -260,11 +263,27 @@ def parse_grid(table: dict, *, where: str, folder: Path, default_name: str) -> G
     return grid
 
 
-def load_grid(path: str | Path) -> Grid:
+def load_grid(path: str | Path, check_files: bool = True) -> Grid:
     """The grid of a grid file; a ConfigError (one line, naming the file and the key) for anything wrong in it."""
     file = Path(path).expanduser()
     table = read_toml(path, str(path), "grid file")
-    return parse_grid(table, where=str(path), folder=file.resolve().parent, default_name=file.stem)
+    return parse_grid(table, where=str(path), folder=file.resolve().parent, default_name=file.stem,
+                      check_files=check_files)
+
+
+def parse_grid_text(text: str, *, where: str, folder: Path, default_name: str, check_files: bool = True) -> Grid:
+    """``parse_grid`` of a grid file's text (one kept in a report's spec.json)."""
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not a grid file's TOML ({exc})") from None
+    return parse_grid(table, where=where, folder=folder, default_name=default_name, check_files=check_files)
+
+
+def is_registered(grid: Grid) -> bool:
+    """Whether ``grid`` is a built-in grid (at any precision): its name alone gives it back."""
+    builtin = GRIDS.get(grid.name)
+    return builtin is not None and builtin.variant(precision=grid.precision) == grid
 
 
 # ---------------------------------------------------------------- writing

@@ -34,7 +34,8 @@ from sv.settings import check_output_folder
 
 from .. import selection as select_step
 from ..collect import collect_runs
-from ..grids import get
+from ..grid_files import grid_toml, is_registered, load_grid, parse_grid_text
+from ..grids import GRIDS, get
 from ..session import GridSession
 from ..tables import (
     RAW_FILE,
@@ -338,6 +339,8 @@ def build_report(grid, *, seeds: int = 1, tracking_uri=None, experiment: str | N
     session = GridSession.open(grid, seeds=seeds, tracking_uri=tracking_uri, experiment=experiment,
                                robots_dir=robots_dir, data=data, tuned=tuned, tune_storage=tune_storage, create=False)
     tracker, tuning, spec = session.tracker, session.tuning, session.spec()
+    if not is_registered(grid):  # a grid file's grid: kept whole, so --rebuild needs no file but the report's
+        spec[GRID_FILE_KEY] = grid_toml(grid)
     other = None if raw_from is None else read_raw(raw_from)
     raw1, n_taken = _fill_from(collect_runs(tracker, session.stage1()), other)
     if (raw1["status"] == "missing").all():  # a wrong URI, --data or --seeds, not a report of nothing
@@ -420,6 +423,26 @@ def write_tables(folder: Path, grid, seeds: int, tracker_uri: str, experiment: s
 _ORIGIN = re.compile(r"from the MLflow runs at `(?P<uri>[^`]*)` \(experiment `(?P<exp>[^`]*)`\)")
 
 
+GRID_FILE_KEY = "grid_file"  # spec.json: the grid file's text of a grid that is not built in
+BESIDE = "grid.toml"  # a report folder of a grid file written before spec.json kept it (reports/five-arms-smoke)
+
+
+def report_grid(spec: dict, folder: Path):
+    """The grid a report's spec.json was written for: its kept grid file, a built-in grid (at the spec's
+    precision), or the grid file beside it of the same name; robots' URDF files need not exist here."""
+    if GRID_FILE_KEY in spec:
+        return parse_grid_text(spec[GRID_FILE_KEY], where=f"{folder / SPEC_FILE}: {GRID_FILE_KEY}", folder=folder,
+                               default_name=spec["grid"], check_files=False)
+    if spec["grid"] in GRIDS:
+        return get(spec["grid"]).variant(precision=spec.get("precision"))
+    if (folder / BESIDE).is_file():
+        grid = load_grid(folder / BESIDE, check_files=False)
+        if grid.name == spec["grid"]:
+            return grid
+    raise ConfigError(f"--rebuild {folder}: grid {spec['grid']!r} is not built in and neither {SPEC_FILE} "
+                      f"({GRID_FILE_KEY}) nor a {BESIDE} of that name beside it holds it; put its grid file there as {BESIDE}")
+
+
 def rebuild_report(folder) -> Path:
     """``sv-bench report --rebuild FOLDER``: the tables, figures and README of a report rewritten from its
     raw_runs.csv and spec.json alone, by this version's table code (e.g. after tables were added), without
@@ -431,7 +454,7 @@ def rebuild_report(folder) -> Path:
     spec = json.loads((folder / SPEC_FILE).read_text())
     if spec.get("tuned"):
         raise ConfigError(f"--rebuild {folder}: a --tuned report; rebuild it from its store with `sv-bench report`")
-    grid = get(spec["grid"])
+    grid = report_grid(spec, folder)
     old = (folder / "README.md").read_text() if (folder / "README.md").is_file() else ""
     m = _ORIGIN.search(old)
     check_output_folder(folder, "--rebuild")

@@ -14,6 +14,7 @@ from sv_bench.grids import GRIDS, get
 from sv.errors import ConfigError
 from sv.robots.catalogue import BUILTIN_DIR
 
+ROOT = Path(__file__).resolve().parents[2]
 BUILTIN = ("full", "smoke", "tiny", "full-modern", "smoke-modern")
 
 
@@ -152,3 +153,47 @@ def test_keys_left_out_take_the_dataclass_defaults(tmp_path):
     grid = load_grid(path)
     assert grid.name == "short" and grid.thresholds == GRIDS["full"].thresholds
     assert (grid.data.h, grid.data.ranges, grid.protocol, grid.steps_per_epoch) == (0.02, "common", "paper", None)
+
+
+# ---------------------------------------------------------------- reports of a grid file: `report --rebuild`
+def test_a_grid_files_report_keeps_the_grid_and_rebuilds_from_its_folder_alone(tiny_store, tmp_path, capsys):
+    import json
+
+    from sv_bench.tables import recompute
+
+    path = _tiny_file(tmp_path, lambda t: t.replace('name = "tiny"', 'name = "mine"'), "mine.toml")
+    out = tmp_path / "rep"
+    code, _, err = _cli(capsys, "report", "--grid", path, "--tracking-uri", tiny_store.uri, "--out", out)
+    assert code == 0, err
+    spec = json.loads((out / "spec.json").read_text())
+    assert spec["grid"] == "mine" and load_grid(path) == parse_grid(
+        __import__("tomllib").loads(spec["grid_file"]), where="s", folder=tmp_path, default_name="x")
+    moved = tmp_path / "elsewhere" / "rep"
+    shutil.copytree(out, moved)
+    path.unlink()  # the rebuild needs no file but the report's own
+    (moved / "table2.csv").write_text("stale")
+    code, _, err = _cli(capsys, "report", "--rebuild", moved)
+    assert code == 0, err
+    assert all((moved / name).read_text() == text for name, text in recompute(moved).items())
+    # A built-in grid's report names it only (the committed reports' spec.json stay as they are).
+    assert "grid_file" not in json.loads((ROOT / "reports" / "smoke" / "spec.json").read_text())
+
+
+def test_rebuild_finds_a_grid_file_beside_an_older_report_and_needs_no_urdf(tmp_path, capsys):
+    from sv_bench.reports.grid import report_grid
+    from sv_bench.tables import recompute
+
+    folder = tmp_path / "five"
+    shutil.copytree(ROOT / "reports" / "five-arms-smoke", folder)  # its spec.json predates grid_file
+    (folder / "table3.csv").write_text("stale")
+    code, _, err = _cli(capsys, "report", "--rebuild", folder)
+    assert code == 0, err
+    assert all((folder / name).read_text() == text for name, text in recompute(folder).items())
+    # A grid with a URDF arm, read back where the URDF is gone.
+    shutil.copy(BUILTIN_DIR / "kuka.urdf", _write(tmp_path / "arms" / "k2.urdf", ""))
+    grid = load_grid(_tiny_file(tmp_path, lambda t: t.replace('name = "tiny"', 'name = "mine"').replace(
+        '"wam"]', f'"k2={tmp_path}/arms/k2.urdf:iiwa_link_0:iiwa_link_ee"]'), "mine.toml"))
+    (tmp_path / "arms" / "k2.urdf").unlink()
+    assert report_grid({"grid": "mine", "grid_file": grid_toml(grid)}, tmp_path) == grid
+    (folder / "grid.toml").unlink()
+    _refused(capsys, ["report", "--rebuild", folder], r"grid 'five-arms-smoke' is not built in and neither spec\.json")
