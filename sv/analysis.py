@@ -311,8 +311,12 @@ def evaluate_claims(robots: Sequence[str], ks: Mapping[str, tuple[np.ndarray, np
 
 
 def true_sv_sequences(robots: Sequence[str], pairs: np.ndarray, *, h: float, step_fraction: float, robots_dir=None,
-                      device: str | None = "cpu", robot_info: Mapping | None = None) -> tuple[dict, list[str]]:
-    """{robot: SV litres per row of ``pairs``} from the engine, and notes (source-file mismatches)."""
+                      device: str | None = "cpu", robot_info: Mapping | None = None, specs: Mapping | None = None,
+                      geometry: str = "visual") -> tuple[dict, list[str]]:
+    """{robot: SV litres per row of ``pairs``} from the engine, and notes (source-file mismatches).
+
+    ``specs``: {robot name: the spec its dataset resolved, e.g. ``name=arm.urdf:root:tip``} (a URDF robot's
+    name alone resolves nothing); ``geometry``: the dataset's link geometry (``DataConfig.geometry``)."""
     from . import settings
     from .robots.catalogue import resolve
     from .sweep import SweepConfig, SweptVolumeEngine
@@ -320,7 +324,7 @@ def true_sv_sequences(robots: Sequence[str], pairs: np.ndarray, *, h: float, ste
     out, notes = {}, []
     cfg = SweepConfig(h=h, step_fraction=step_fraction, device=device)
     for name in robots:
-        robot = resolve(name, robots_dir=robots_dir)
+        robot = resolve((specs or {}).get(name, name), robots_dir=robots_dir, geometry=geometry)
         recorded = (robot_info or {}).get(name, {}).get("sources")
         if recorded and recorded != dict(robot.sources):
             notes.append(f"{name}: the robot files resolved now differ from the dataset's (sha256); the SV "

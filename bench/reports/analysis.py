@@ -71,16 +71,23 @@ def _dataset_info(tracker, grid, data_id: str, robots_dir) -> dict:
     """h, sampling ranges, approximate robots, dataset path/hash: from meta.json of the data run (or the grid)."""
     from sv.datasets.generate import plan
     from sv.datasets.store import read_meta
+    from sv.robots.catalogue import spec_name
 
     task = grid.data_task(data_id)
     run = tracker.find_run(task.key)
     info = {"data_key": task.key, "data_run_id": run.run_id if run else "", "source": "grid spec"}
     meta = None
-    if run is not None and run.tags.get("dataset_path"):
-        try:
-            meta = read_meta(Path(run.tags["dataset_path"]))
-        except Exception:  # noqa: BLE001 - the folder may live on another host: fall back to the grid's plan
-            meta = None
+    # A dataset folder that is not here (made on another host) falls back to the grid's plan, said in the
+    # README's "source"; one that is here with a damaged meta.json is an error (read_meta's one line), not a
+    # silent fallback to settings the dataset may not have been made with.
+    if run is not None and run.tags.get("dataset_path") and Path(run.tags["dataset_path"]).is_dir():
+        meta = read_meta(Path(run.tags["dataset_path"]))
+    elif run is not None and run.tags.get("dataset_path"):
+        info["source"] = f"grid spec (the dataset folder {run.tags['dataset_path']} is not on this host)"
+    # The robots as the dataset resolved them (a URDF robot by its spec) and with its link geometry.
+    specs = meta["config"]["robots"] if meta is not None else grid.data.robots
+    geometry = meta["config"].get("geometry", "visual") if meta is not None else grid.data.geometry
+    info.update(specs={spec_name(s) or s: s for s in specs}, geometry=geometry)
     if meta is not None:
         info.update(source=f"{run.tags['dataset_path']}/meta.json", h=float(meta["config"]["h"]),
                     step_fraction=float(meta["config"].get("step_fraction", 0.5)),
@@ -148,7 +155,8 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
                                   "delete it to recompute, or give the options it was made with")
             return {r: f[f"sv_{r}"] for r in robots}, [f"true SVs read from {path.name} (sv-bench analyze --true-sv)"]
     out, notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
-                                   robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"))
+                                   robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"),
+                                   specs=info.get("specs"), geometry=info.get("geometry", "visual"))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")

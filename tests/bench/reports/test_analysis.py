@@ -162,7 +162,7 @@ def test_analyze_end_to_end_on_fake_tiny_runs(tmp_path):
     meta_dir.mkdir()
     ranges = TABLE_I.copy()
     (meta_dir / "meta.json").write_text(json.dumps({
-        "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
+        "format": 1, "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
         "sampling_ranges_rad": ranges.tolist(), "approximate_robots": list(grid.robots), "content_hash": "abc"}))
     data = tracker.start_run({"kind": "data"}, tags={"task_key": tasks[0].key, "dataset_path": str(meta_dir),
                                                      "dataset_hash": "abc"})
@@ -245,7 +245,7 @@ def _fake_tiny_store(root, baselines: bool = True) -> str:
     meta_dir = root / "ds"
     meta_dir.mkdir()
     (meta_dir / "meta.json").write_text(json.dumps({
-        "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
+        "format": 1, "config": {"h": 0.05, "step_fraction": 0.5, "robots": list(grid.robots)},
         "sampling_ranges_rad": TABLE_I.tolist(), "approximate_robots": list(grid.robots), "content_hash": "abc"}))
     tracker.start_run({"kind": "data"}, tags={"task_key": tasks[0].key, "dataset_path": str(meta_dir),
                                               "dataset_hash": "abc"}).end()
@@ -301,6 +301,30 @@ def test_true_sv_file_is_written_then_read_instead_of_the_engine(tmp_path, monke
         assert (tmp_path / "a2" / name).read_bytes() == (tmp_path / "a1" / name).read_bytes(), name
     assert "true SVs read from true.npz" in (tmp_path / "a2" / "README.md").read_text()
     assert sv_file.stat().st_mtime_ns == stamp  # read, not rewritten
+
+
+@pytest.mark.timeout(120)
+def test_engine_only_resolves_a_grid_files_urdf_arm_by_its_spec(tmp_path, capsys):
+    """A URDF arm's name alone resolves nothing: the analysis takes the spec its dataset was made from."""
+    import shutil
+
+    from sv_bench.cli import main
+    from sv_bench.grid_files import grid_toml
+    from sv_bench.grids import get
+
+    from sv.robots.catalogue import BUILTIN_DIR
+
+    uri = _fake_tiny_store(tmp_path, baselines=False)  # a store; its data run is the tiny grid's, not this one's
+    shutil.copy(BUILTIN_DIR / "kuka.urdf", tmp_path / "k2.urdf")
+    grid_file = tmp_path / "mine.toml"
+    grid_file.write_text(grid_toml(get("tiny")).replace('name = "tiny"', 'name = "mine"').replace(
+        '"wam"]', '"k2=k2.urdf:iiwa_link_0:iiwa_link_ee"]'))
+    sv_file = tmp_path / "true.npz"
+    assert main([str(a) for a in ["analyze", "--grid", grid_file, "--tracking-uri", uri, "--engine-only",
+                                  "--increments", "1", "--true-sv", sv_file]]) == 0, capsys.readouterr().err
+    with np.load(sv_file) as f:
+        assert sorted(f["robots"]) == ["k2", "kuka", "sawyer"]
+        assert np.array_equal(f["sv_k2"], f["sv_kuka"]) and (f["sv_k2"] > 0).all()  # the same URDF, swept alike
 
 
 @pytest.mark.timeout(120)
@@ -385,3 +409,22 @@ def test_engine_only_writes_the_file_without_baselines(tmp_path, monkeypatch, ca
     # The analysis itself still needs the baselines.
     assert "no finished full-data baseline" in _one_line_error(
         capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "2", "--true-sv", sv_file])
+
+
+def test_a_damaged_meta_json_is_an_error_and_an_absent_dataset_falls_back_to_the_grid(tmp_path, capsys):
+    from sv_bench.grids import get
+    from sv_bench.reports.analysis import _dataset_info
+
+    from sv.errors import DatasetError
+    from sv.tracking import Tracker
+
+    uri = _fake_tiny_store(tmp_path, baselines=False)
+    grid, tracker = get("tiny"), Tracker(uri, create=False)
+    assert _dataset_info(tracker, grid, grid.data_id(None), None)["source"].endswith("ds/meta.json")
+    (tmp_path / "ds" / "meta.json").write_text('{"config": {}}')  # no format: not a dataset's metadata
+    with pytest.raises(DatasetError, match=r"ds/meta\.json: not an sv-bench dataset metadata file"):
+        _dataset_info(tracker, grid, grid.data_id(None), None)
+    (tmp_path / "ds" / "meta.json").unlink()
+    (tmp_path / "ds").rmdir()  # the dataset made on another host
+    info = _dataset_info(tracker, grid, grid.data_id(None), None)
+    assert info["source"].startswith("grid spec (the dataset folder") and info["h"] == grid.data.h
