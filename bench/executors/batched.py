@@ -12,6 +12,8 @@ from sv.train_batched import batched_options, group_key
 from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
 from ..tasks import TRAIN_KINDS
+
+SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
 from .base import Ledger, torch_threads
 from .procs import SpawnPool
 
@@ -47,20 +49,28 @@ class BatchedExecutor:
 
     ``cuda_graphs``: each group's training step replayed from a CUDA graph (``sv.train_batched``;
     None: on for a CUDA device; never on the CPU).
+
+    ``cpu_workers`` > 0 runs the tasks that train no net and that nothing here waits on (the reference
+    fits: CPU work) in that many spawn processes of their own, beside the groups, instead of one at a
+    time in this process ahead of the next group: on a GPU machine with spare cores the fits of a full
+    grid (about 90 s in a row) then overlap the training. Data tasks always run here, first.
     """
 
     def __init__(self, max_batch: int | None = 16, threads: int = 1, deadline: float | None = None, workers: int = 1,
-                 cuda_graphs: bool | None = None, mix_batch_sizes: bool = True):
+                 cuda_graphs: bool | None = None, mix_batch_sizes: bool = True, cpu_workers: int = 0):
         self.max_batch = max_batch
         self.threads = threads
         self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
         self.workers = workers
         self.cuda_graphs = cuda_graphs
         self.mix_batch_sizes = mix_batch_sizes
+        self.cpu_workers = cpu_workers
         self._procs = SpawnPool(workers, threads)  # for workers > 1
+        self._side = SpawnPool(cpu_workers, threads)  # for cpu_workers > 0
 
     def close(self, wait: bool = True) -> None:
         self._procs.close(wait=wait)
+        self._side.close(wait=wait)
 
     def __enter__(self):
         return self
@@ -83,14 +93,23 @@ class BatchedExecutor:
             for t, out in zip(group, outs):
                 book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
 
-        running: dict[cf.Future, tuple[list, float]] = {}
+        running: dict[cf.Future, tuple[list, float]] = {}  # training groups in worker processes
+        side: dict[cf.Future, tuple[list, float]] = {}  # reference fits in the cpu_workers processes
         options = {"cuda_graphs": self.cuda_graphs}
         try:
             with torch_threads(self.threads):
-                while book.pending or running:
+                while book.pending or running or side:
                     stopped = book.stop_if_past(self.deadline)
                     ready = [] if stopped else book.runnable()
                     single = [t for t in ready if ctx is None or t.kind not in TRAIN_KINDS]
+                    aside = [t for t in single if ctx is not None and t.kind not in SERIAL_KINDS]
+                    for t in aside[: self.cpu_workers - len(side)]:  # on their own pool, one per free process
+                        book.pending.remove(t)
+                        side[self._side.get().submit(fn, t, book.deps(t))] = ([t], time.perf_counter())
+                    if self.cpu_workers > 0:  # the rest wait for a free process; none is run here
+                        ready = [t for t in ready if t not in aside]
+                        single = [t for t in single if t not in aside]
+                    trained_here = False
                     if single:  # data tasks (and plain fns) one at a time, here
                         t = single[0]
                         book.pending.remove(t)
@@ -104,32 +123,44 @@ class BatchedExecutor:
                         if self.workers <= 1:
                             t0 = time.perf_counter()
                             finish(group, _with_options(self._train_group, options, group, book.outcomes, ctx), t0)
+                            trained_here = True
                             break  # what became ready is grouped afresh
                         deps = {k: book.outcomes[k] for t in group for k in t.needs}
                         fut = self._procs.get().submit(_with_options, self._train_group, options, group, deps, ctx)
                         running[fut] = (group, time.perf_counter())
-                    if not running:
+                    if not (running or side):
                         continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
-                    finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                    broken = False
-                    for fut in finished:
-                        group, t0 = running.pop(fut)
-                        try:
-                            outs = fut.result()
-                        except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
-                            broken = broken or isinstance(exc, cf.process.BrokenProcessPool)
-                            reason = failure_reason(exc, "worker process failed: ")
-                            outs = [Outcome(t.key, Status.FAILED, None, reason) for t in group]
-                        finish(group, outs, t0)
-                    if broken:
-                        for fut, (group, t0) in list(running.items()):  # the pool is gone: its other groups too
-                            running.pop(fut)
-                            finish(group, [Outcome(t.key, Status.FAILED, None, "worker process died") for t in group], t0)
-                        self._procs.close(wait=False)
+                    if trained_here:  # what the group made ready is looked at before anything is waited on
+                        finished = [f for f in side if f.done()]
+                    else:
+                        finished, _ = cf.wait([*running, *side], return_when=cf.FIRST_COMPLETED)
+                    for futures, pool in ((running, self._procs), (side, self._side)):
+                        self._collect([f for f in finished if f in futures], futures, pool, finish)
         except BaseException:
             self._procs.kill()
+            self._side.kill()
             raise
         return book.results
+
+    @staticmethod
+    def _collect(finished, futures: dict, pool: SpawnPool, finish) -> None:
+        """Finish the tasks of the ``finished`` futures of one pool; a dead pool fails its other tasks too."""
+        broken = False
+        for fut in finished:
+            group, t0 = futures.pop(fut)
+            try:
+                outs = fut.result()
+                outs = [outs] if isinstance(outs, Outcome) else outs  # a reference fit: fn's one Outcome
+            except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
+                broken = broken or isinstance(exc, cf.process.BrokenProcessPool)
+                reason = failure_reason(exc, "worker process failed: ")
+                outs = [Outcome(t.key, Status.FAILED, None, reason) for t in group]
+            finish(group, outs, t0)
+        if broken:
+            for fut, (group, t0) in list(futures.items()):  # the pool is gone: its other tasks too
+                futures.pop(fut)
+                finish(group, [Outcome(t.key, Status.FAILED, None, "worker process died") for t in group], t0)
+            pool.close(wait=False)
 
     @staticmethod
     def _train_group(group, outcomes, ctx):

@@ -15,9 +15,10 @@ epoch's evaluation included; median over epochs 2..) of groups shaped like the g
 
 Paths (``sv_bench.run.run_grid``, both stages, seed 0, each in a fresh SQLite store under ``--work``):
 
-* **new**: ``BatchedExecutor(workers=1, max_batch=None, cuda_graphs=True, mix_batch_sizes=True)``: groups of
-  one shape and steps per epoch whatever their batch sizes, each step replayed from a CUDA graph, at
-  ``--precision``;
+* **new**: ``BatchedExecutor(workers=1, max_batch=None, cuda_graphs=True, mix_batch_sizes=True, cpu_workers=4)``:
+  groups of one shape and steps per epoch whatever their batch sizes, each step replayed from a CUDA graph, at
+  ``--precision``, the reference fits in ``--cpu-workers`` processes beside the groups (they ran ahead of the
+  training, about 90 s of a 203 s seed, in the first H200 measurement);
 * **baseline**: today's ``sv-bench run --executor batched --max-batch 48 --workers 4`` (one batch size per
   group, eager steps), float32.
 
@@ -135,7 +136,8 @@ def part_grid(grid: Grid, epochs: int | None, precision: str) -> Grid:
 # ---------------------------------------------------------------- one path
 def executor_for(path: str, args) -> tuple[BatchedExecutor, dict]:
     if path == "new":
-        opts = {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True}
+        opts = {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
+                "cpu_workers": args.cpu_workers}
     else:
         opts = {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
     return BatchedExecutor(threads=args.threads, **opts), opts
@@ -397,6 +399,8 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=None, help="a part of the grid: every task this many epochs")
     ap.add_argument("--workers", type=int, default=1, help="new path: groups trained at once (processes)")
     ap.add_argument("--max-batch", type=int, default=None, help="new path: tasks per group (default: no cap)")
+    ap.add_argument("--cpu-workers", type=int, default=4,
+                    help="new path: processes for the reference fits beside the groups (0: ahead of them, as today)")
     ap.add_argument("--baseline-workers", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -342,3 +342,77 @@ def test_batched_workers_time_limit_lets_running_groups_finish(monkeypatch):
         ex.close()
     status = {t.target: (out[t.key].status, out[t.key].reason) for t in tasks}
     assert status == {"kuka": ("finished", None), "wam": ("finished", None), "sawyer": ("stopped", STOPPED_REASON)}
+
+
+def _wait_for(path, seconds: float) -> bool:
+    import time
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if path.exists():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _fit_beside(task, deps, ctx):
+    """A stub reference fit (module level, for spawn): marks its start, then waits for a group to start."""
+    import os
+
+    from sv_bench.outcomes import Outcome
+
+    folder = Path(os.environ["SV_TEST_SIDE_DIR"])
+    (folder / f"fit-{task.target}").write_text(str(os.getpid()))
+    return Outcome(task.key, "finished", "overlap" if _wait_for(folder / "group", 60) else "alone", None)
+
+
+class _OverlapExecutor(BatchedExecutor):
+    """Its groups mark their start, then wait for a reference fit to have started. Module level, for spawn."""
+
+    @staticmethod
+    def _train_group(group, outcomes, ctx):
+        import os
+
+        from sv_bench.outcomes import Outcome
+
+        folder = Path(os.environ["SV_TEST_SIDE_DIR"])
+        (folder / "group").write_text(str(os.getpid()))
+        seen = _wait_for(folder / "fit-kuka", 60)
+        return [Outcome(t.key, "finished", "overlap" if seen else "alone", None) for t in group]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_cpu_workers_run_the_reference_fits_beside_the_training_groups(tmp_path, monkeypatch, workers):
+    """cpu_workers=1: a ready reference fit runs in a process of its own while a group trains (each waits,
+    by an event file, for the other to have started: run one after the other, neither would see it)."""
+    import functools
+
+    from sv_bench.outcomes import Context
+    from sv_bench.tasks import reference_task
+
+    monkeypatch.setenv("SV_TEST_SIDE_DIR", str(tmp_path))
+    tasks, done, _ = _worker_inputs(("kuka", "wam"))
+    data_key = tasks[0].needs[0]
+    refs = [reference_task("ridge", r, 50, seed=0, data=_data_of(tasks[0])) for r in ("kuka", "wam")]
+    fn = functools.partial(_fit_beside, ctx=Context("sqlite:///unused.db", "e", "g", device="cpu"))
+    ex = _OverlapExecutor(max_batch=None, workers=workers, cpu_workers=1)
+    try:
+        out = ex.run([*refs, *tasks], fn, done=done)
+    finally:
+        ex.close()
+    assert all(out[t.key].status == "finished" for t in [*refs, *tasks]) and len(out) == 4 and data_key in done
+    assert out[refs[0].key].run_id == "overlap" and out[tasks[0].key].run_id == "overlap"
+    assert int((tmp_path / "fit-kuka").read_text()) != int((tmp_path / "group").read_text()) != 0
+    with pytest.raises(Exception, match=r"--cpu-workers is for --executor batched"):
+        from sv_bench.executors.base import make_executor
+        make_executor("local", cpu_workers=2)
+
+
+def _data_of(task):
+    """The data task a baseline task of ``_worker_inputs`` needs (rebuilt from the same config)."""
+    from sv.datasets.generate import DataConfig
+    from sv_bench.tasks import data_task
+
+    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
+    assert data.key == task.needs[0]
+    return data
