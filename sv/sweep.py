@@ -53,6 +53,14 @@ DEFAULT_ESTIMATOR = "count"  # datasets record the estimator only when it is not
 # hash of the pair's bytes is not); generic so the lattice does not line up with the base joint's axis.
 FIXED_PHASE = (0.381966, 0.618034, 0.236068)
 DIST_BYTES = 4  # float32 min-distance per voxel of a "fraction" grid
+# Link grid pitch h / LINK_DIVISIONS[estimator]. The fraction ramp reads the link distance within h/2 of the
+# surface, where a trilinear sample of an h/2 grid rounds edges and thin parts off (the static CAD Kuka at
+# h = 0.02: -1.7 % against h = 0.005 with h/2, -0.9 % with h/4, -0.8 % with h/8); counting centres is
+# limited by the world grid, and its datasets (data/paper) keep h/2. The sampling cost does not change.
+LINK_DIVISIONS = {"count": 2, "fraction": 4}
+# Bumped when one estimator's numbers change (part of a dataset's key for that estimator only, so the
+# default estimator's datasets keep their keys): fraction 2 = link grids at h/4.
+ESTIMATOR_REVISIONS = {"count": 1, "fraction": 2}
 CUDA_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 
@@ -127,6 +135,9 @@ class SweepConfig:
     grid_bytes: int | None = None  # trajectory grids per chunk; None: 256 MiB on CPU, 2 GiB on CUDA
     max_steps: int | None = None  # time steps per kernel launch; None: 2^18 on CPU, 2^21 on CUDA
     estimator: str = DEFAULT_ESTIMATOR  # "count" (voxel centres) or "fraction" (sub-voxel, see the module doc)
+    # Link grids at h / link_division; None: LINK_DIVISIONS[estimator], what datasets use (a benchmark's
+    # reference at a tiny h, where h/4 grids would not fit in memory, may take 2).
+    link_division: int | None = None
 
     def __post_init__(self):
         if not (_is_number(self.h) and math.isfinite(self.h) and self.h > 0):
@@ -135,7 +146,7 @@ class SweepConfig:
             raise ConfigError(f"step_fraction must be in (0, 1], got {self.step_fraction!r}")
         if self.estimator not in ESTIMATORS:
             raise ConfigError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {self.estimator!r}")
-        for name in ("grid_bytes", "max_steps"):
+        for name in ("grid_bytes", "max_steps", "link_division"):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
@@ -222,8 +233,13 @@ def footprint(robot: Robot, config: SweepConfig, device: str, shapes: dict[str, 
         return _footprint(robot, config, device, shapes, pairs_per_call, max_travel)
 
 
+def link_pitch(config) -> float:
+    """The link grids' pitch for ``config`` (a SweepConfig): h / LINK_DIVISIONS[estimator] unless it says otherwise."""
+    return config.h / (config.link_division or LINK_DIVISIONS[config.estimator])
+
+
 def _footprint(robot, config, device, shapes, pairs_per_call, max_travel) -> Footprint:
-    pitch, fp = config.h / 2, Footprint()
+    pitch, fp = link_pitch(config), Footprint()
     if shapes:
         biggest = max(shapes.values(), key=lambda s: s.voxelize_bytes(pitch))
         dims = "x".join(f"{v:.0f}" for v in biggest.grid_shape(pitch))
@@ -419,8 +435,8 @@ class SweptVolumeEngine:
         shapes = robot_shapes(robot) if shapes is None else shapes
         check_footprint(footprint(robot, config, self.device, shapes, pairs_per_call=sys.maxsize),
                         f"robot {robot.name} at h = {config.h:g} m", self.device)
-        # Link grids at h/2: fine enough that the world grid, not the link grid, limits accuracy.
-        solids = link_solids(robot, pitch=config.h / 2, cache=cache_dir, progress=solid_progress)
+        # Link grids at h/2 (count: the world grid, not the link grid, limits it) or h/4 (fraction).
+        solids = link_solids(robot, pitch=link_pitch(config), cache=cache_dir, progress=solid_progress)
         # Links with geometry but no voxel centre inside at this h: they vanish from every SV.
         self.vanished = tuple(l.name for l, s in zip(robot.links, solids) if l.geometry and s.empty)
         self.solids = [s for s in solids if not s.empty]

@@ -31,6 +31,7 @@ from sv.robots.solids import voxelize_link
 from sv.robots.urdf import Geometry, MovingLink
 from sv.sweep import (
     ESTIMATORS,
+    LINK_DIVISIONS,
     Grid,
     SweepConfig,
     SweptVolumeEngine,
@@ -94,8 +95,8 @@ def convergence(hs, n_phases, device) -> list[dict]:
     phases = np.random.default_rng(7).random((n_phases, 3))
     for h in hs:
         for name, (geom, poses, grid, want) in shapes(h).items():
-            solid = voxelize_link(MovingLink("body", 0, np.eye(4), (geom,)), h / 2)
             for est in ESTIMATORS:
+                solid = voxelize_link(MovingLink("body", 0, np.eye(4), (geom,)), h / LINK_DIVISIONS[est])  # the engine's
                 got = sweep_poses([solid], [poses[:, None]] * n_phases, grid, device=device, phases=phases * h, estimator=est)
                 e = (got - want) / want
                 rows.append({"shape": name, "h": h, "estimator": est, "want_l": want, "rms_rel": float(np.sqrt(np.mean(e**2))),
@@ -168,20 +169,35 @@ def peer(hs, device) -> list[dict]:
     return rows
 
 
-def cad(hs, robots_dir, device, n, robots, cache_dir) -> list[dict]:
+def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None) -> list[dict]:
+    """Each estimator at each h against a reference: ``ref_h`` (fraction with h/2 link grids, which fit in
+    memory at a tiny h), else the estimator itself at the smallest h. Also SV/s of each run."""
     pairs = sample_pairs(n, TABLE_I, seed=777)  # the pairs of engine_convergence
     rows = []
     for name in robots:
         robot = resolve(name, robots_dir=robots_dir)
+        ref = None
+        if ref_h is not None:
+            cfg = SweepConfig(h=ref_h, device=device, estimator="fraction", link_division=2)
+            ref = SweptVolumeEngine(robot, cfg, cache_dir).volumes(pairs)
+            print(f"{name} reference h = {ref_h}: done", file=sys.stderr, flush=True)
+            rows.append({"robot": name, "estimator": "fraction, link grids h/2 (reference)", "h": ref_h,
+                         "mean_sv_l": float(ref.mean()), "mean_rel_diff": 0.0, "max_rel_diff": 0.0, "mean_signed": 0.0})
         for est in ESTIMATORS:
-            sv = {h: SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est), cache_dir).volumes(pairs)
-                  for h in hs}
-            print(f"{name} {est}: done", file=sys.stderr, flush=True)
-            ref = sv[min(hs)]
+            sv, rate = {}, {}
             for h in hs:
-                rel = np.abs(sv[h] - ref) / ref
+                engine = SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est), cache_dir)
+                engine.volumes(pairs[:1])  # solids made, kernels compiled: the rate is the sweep's
+                t0 = time.perf_counter()
+                sv[h] = engine.volumes(pairs)
+                rate[h] = len(pairs) / (time.perf_counter() - t0)
+            print(f"{name} {est}: done", file=sys.stderr, flush=True)
+            base = ref if ref is not None else sv[min(hs)]
+            for h in hs:
+                rel = (sv[h] - base) / base
                 rows.append({"robot": name, "estimator": est, "h": h, "mean_sv_l": float(sv[h].mean()),
-                             "mean_rel_diff": float(rel.mean()), "max_rel_diff": float(rel.max())})
+                             "mean_rel_diff": float(np.abs(rel).mean()), "max_rel_diff": float(np.abs(rel).max()),
+                             "mean_signed": float(rel.mean()), "sv_per_s": rate[h]})
     return rows
 
 
@@ -217,6 +233,8 @@ def main() -> int:
     ap.add_argument("--robots", default=",".join(PAPER_ROBOTS), help="CAD arms (with $SV_BENCH_ROBOTS_DIR)")
     ap.add_argument("--cache-dir", default=None, help="link-solid cache of the CAD runs (default: none)")
     ap.add_argument("--skip-shapes", action="store_true", help="only the CAD arms")
+    ap.add_argument("--cad-reference-h", type=float, default=None,
+                    help="CAD reference: fraction at this h with h/2 link grids (default: each estimator's smallest h)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     hs = sorted((float(h) for h in args.hs.split(",")), reverse=True)
@@ -225,12 +243,15 @@ def main() -> int:
     if not args.skip_shapes:
         _shapes_part(out, hs, args, device)
     if os.environ.get("SV_BENCH_ROBOTS_DIR"):
-        out["cad"] = cad(hs, os.environ["SV_BENCH_ROBOTS_DIR"], device, args.pairs, args.robots.split(","), args.cache_dir)
-        print(f"\n| robot | estimator | h (m) | mean SV (L) | mean rel. diff vs h={min(hs)} | max rel. diff |")
-        print("|---|---|---|---|---|---|")
+        out["cad"] = cad(hs, os.environ["SV_BENCH_ROBOTS_DIR"], device, args.pairs, args.robots.split(","), args.cache_dir,
+                         args.cad_reference_h)
+        ref = f"h={args.cad_reference_h}" if args.cad_reference_h else f"h={min(hs)}"
+        print(f"\n| robot | estimator | h (m) | mean SV (L) | mean rel. diff vs {ref} | mean signed | max rel. diff | SV/s |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in out["cad"]:
+            rate = f"{r['sv_per_s']:.2f}" if "sv_per_s" in r else "–"
             print(f"| {r['robot']} | {r['estimator']} | {r['h']} | {r['mean_sv_l']:.2f} | {100 * r['mean_rel_diff']:.2f} % | "
-                  f"{100 * r['max_rel_diff']:.2f} % |")
+                  f"{100 * r['mean_signed']:+.2f} % | {100 * r['max_rel_diff']:.2f} % | {rate} |")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0

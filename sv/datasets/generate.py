@@ -42,6 +42,7 @@ from ..sweep import (
     DEFAULT_H,
     DEFAULT_STEP_FRACTION,
     ENGINE_VERSION,
+    ESTIMATOR_REVISIONS,
     Footprint,
     SweepConfig,
     SweptVolumeEngine,
@@ -307,7 +308,10 @@ def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
         "robots": {r.name: {"sources": r.sources, "approximate": r.approximate, "geometry": r.geometry_source,
                             "chain": [r.root, r.tip]} for r in robots},
         "ranges_rad": [[repr(float(v)) for v in row] for row in ranges],
-        "engine": {"version": ENGINE_VERSION, "solids": SOLID_ALGORITHM},
+        "engine": {"version": ENGINE_VERSION, "solids": SOLID_ALGORITHM,
+                   # only for another estimator than the default: count datasets keep their keys
+                   **({} if cfg.estimator == DEFAULT_ESTIMATOR else
+                      {"estimator_revision": ESTIMATOR_REVISIONS[cfg.estimator]})},
     }
     key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
     info = {
@@ -331,7 +335,7 @@ def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
 VOXEL_RULES = {
     "count": "voxel counted when its centre is inside a moving link at some time step",
     "fraction": "each voxel counts clamp(1/2 - d/h, 0, 1), d the minimum over time steps of the moving links' "
-                "signed distance at its centre; fixed grid phase",
+                "signed distance at its centre (link grids at h/4); fixed grid phase",
 }
 COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
 

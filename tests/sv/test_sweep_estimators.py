@@ -18,6 +18,7 @@ from sv.errors import ConfigError
 from sv.robots.solids import voxelize_link
 from sv.robots.urdf import Geometry, MovingLink, load_robot
 from sv.sweep import (
+    LINK_DIVISIONS,
     Grid,
     SweepConfig,
     SweptVolumeEngine,
@@ -33,9 +34,10 @@ BAR = (0.3, 0.1, 0.05)  # the issue's bar: 0.05 m thick along the joint axis (z)
 X0, THETA = 0.05, 1.0  # bar spans x in [X0, X0 + 0.3]; turned through [0, THETA] about z
 
 
-def _solid(kind, size, h, origin=None):
+def _solid(kind, size, h, estimator, origin=None):
+    """The body's link grid at the engine's pitch for ``estimator`` (h / LINK_DIVISIONS[estimator])."""
     origin = np.eye(4) if origin is None else origin
-    return voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry(kind, origin, size),)), h / 2)
+    return voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry(kind, origin, size),)), h / LINK_DIVISIONS[estimator])
 
 
 def _errors(solid, poses, grid, want, estimator):
@@ -54,11 +56,11 @@ def test_closed_form_of_the_rotating_rectangle():
     assert full == pytest.approx(math.pi * (0.35**2 + 0.05**2 - 0.05**2), rel=1e-6)
 
 
-def _rotating_bar(h, thickness=BAR[2]):
+def _rotating_bar(h, estimator, thickness=BAR[2]):
     a, b = BAR[0], BAR[1]
     origin = np.eye(4)
     origin[0, 3] = X0 + a / 2
-    solid = _solid("box", (a, b, thickness), h, origin)
+    solid = _solid("box", (a, b, thickness), h, estimator, origin)
     reach = math.hypot(X0 + a, b / 2) + h
     n = math.ceil(THETA * reach / (0.5 * h))  # the engine's step rule: <= h/2 per step
     poses = np.tile(np.eye(4), (n + 1, 1, 1))
@@ -68,9 +70,8 @@ def _rotating_bar(h, thickness=BAR[2]):
 
 
 def test_rotating_bar_within_3_percent_at_any_phase():
-    solid, poses, grid, want = _rotating_bar(0.02)
-    fraction = _errors(solid, poses, grid, want, "fraction")
-    count = _errors(solid, poses, grid, want, "count")
+    fraction = _errors(*_rotating_bar(0.02, "fraction"), "fraction")
+    count = _errors(*_rotating_bar(0.02, "count"), "count")
     assert np.abs(fraction).max() < 0.03, fraction
     assert np.abs(count).max() > 0.10, count  # what the issue reports for counting: whole layers
 
@@ -90,7 +91,7 @@ def test_static_bar_error_order():
     size = (0.3, 0.1, 0.055)
     want = math.prod(size) * 1000
     pose = np.eye(4)[None, None]
-    err = {est: [_rms(_errors(_solid("box", size, h), pose, Grid.around(np.zeros(3), 0.25, h), want, est)) for h in HS]
+    err = {est: [_rms(_errors(_solid("box", size, h, est), pose, Grid.around(np.zeros(3), 0.25, h), want, est)) for h in HS]
            for est in ("fraction", "count")}
     f, c = err["fraction"], err["count"]
     assert f[0] > f[1] > f[2] and f[0] / f[2] > 10, f  # second order: 16x for h / 4 (measured 15.6x)
@@ -99,7 +100,7 @@ def test_static_bar_error_order():
 
 
 def test_rotating_bar_error_order():
-    err = {est: [_rms(_errors(*_rotating_bar(h, 0.055), est)) for h in HS] for est in ("fraction", "count")}
+    err = {est: [_rms(_errors(*_rotating_bar(h, est, 0.055), est)) for h in HS] for est in ("fraction", "count")}
     f, c = err["fraction"], err["count"]
     assert f[0] > f[1] > f[2] and f[0] / f[2] > 10, f
     assert all(fi < ci for fi, ci in zip(f, c)), (f, c)
@@ -119,7 +120,7 @@ def test_sphere_segment_error_order():
             poses = np.tile(np.eye(4), (n + 1, 1, 1))
             poses[:, :3, 3] = np.linspace(0, L, n + 1)[:, None] * DIRECTION
             grid = Grid.around(DIRECTION * L / 2, L / 2 + r + h, h)
-            err[est].append(_rms(_errors(_solid("sphere", (r,), h), poses[:, None], grid, want, est)))
+            err[est].append(_rms(_errors(_solid("sphere", (r,), h, est), poses[:, None], grid, want, est)))
     f, c = err["fraction"], err["count"]
     assert f[0] / f[2] > 10 and f[2] < 0.001, f  # measured 0.38 / 0.11 / 0.023 %
     assert all(fi < ci for fi, ci in zip(f, c)), (f, c)
@@ -162,3 +163,25 @@ def test_estimator_option_and_memory(tmp_path):
     engine = SweptVolumeEngine(robot, SweepConfig(device="cpu", estimator="fraction", grid_bytes=64 << 20))
     assert engine.chunk == (64 << 20) // (engine.grid.cells * 4 + 8 * engine.grid.dims[0])
     assert engine.memory_bound() <= (64 << 20) + 64 * 2**20  # grids within the budget, plus steps and solids
+
+
+def test_fraction_link_grids_are_finer_and_its_dataset_keys_follow_its_revision(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from sv.datasets.generate import DataConfig, plan
+    from sv.sweep import ESTIMATOR_REVISIONS
+
+    robot = _two_link_arm(tmp_path)
+    for est, div in (("count", 2), ("fraction", 4)):
+        engine = SweptVolumeEngine(robot, SweepConfig(h=0.02, device="cpu", estimator=est))
+        assert {s.pitch for s in engine.solids} == {0.02 / div}, est
+    engine = SweptVolumeEngine(robot, SweepConfig(h=0.02, device="cpu", estimator="fraction", link_division=2))
+    assert {s.pitch for s in engine.solids} == {0.01}  # a benchmark's reference may ask for another pitch
+    with pytest.raises(ConfigError, match=r"link_division must be a positive integer, got 0"):
+        SweepConfig(link_division=0)
+    count = DataConfig(robots=("kuka", "wam"), n_train=5, n_eval=2)
+    fraction = replace(count, estimator="fraction")
+    keys = plan(count).key, plan(fraction).key
+    monkeypatch.setitem(ESTIMATOR_REVISIONS, "count", 99)  # the default estimator's keys never carry it
+    monkeypatch.setitem(ESTIMATOR_REVISIONS, "fraction", 99)
+    assert plan(count).key == keys[0] and plan(fraction).key != keys[1]
