@@ -18,7 +18,7 @@ ROWS = {"train": [0, 49_999, 99_999], "eval": [9_999]}  # first, middle and last
 @pytest.fixture(scope="module")
 def paper():
     ds = load(ROOT / "data" / "paper")
-    cfg = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in ds.meta["config"].items()})
+    cfg = DataConfig.from_record(ds.meta["config"])
     return ds, cfg
 
 
