@@ -46,9 +46,9 @@ def _migrated_mlflow_schema(tmp_path_factory):
     page for page (sqlite3 backup): the same tables, indexes, seed rows and alembic revision, which
     MLflow's schema check (``_verify_schema``) still verifies on every open. Everything of sv-bench's
     own (sv.tracking's temporary name and link into place, the default experiment, the artifact
-    folder) runs as before. Only this process is affected: the CLI subprocesses the kill, race and
-    e2e tests start still migrate for real, and a database that already has tables (a half-built one)
-    goes to MLflow's own code.
+    folder) runs as before. Only this process is affected: CLI subprocesses (the race and e2e tests) that
+    create a store migrate for real (the kill tests hand theirs a store made here), and a database that
+    already has tables (a half-built one) goes to MLflow's own code.
     """
     import sqlite3
     import threading

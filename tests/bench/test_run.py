@@ -2,7 +2,6 @@
 
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -103,46 +102,53 @@ def test_attempts_and_stale_rules(tmp_path):
     assert scan(tr, [key2])[key2].status(2) == "stale"
 
 
-def _has_runs(db) -> bool:
-    try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as con:
-            return con.execute("select count(*) from runs").fetchone()[0] > 0
-    except sqlite3.Error:
-        return False
-
-
-def _counts(tr):
-    runs = [r for r in tr.find_runs({}, status=None) if "task_key" in r.tags]
+def _counts(tr, leave_out: set[str] = frozenset()):
+    """Task runs' statuses and the task runs themselves, except those whose ids are in ``leave_out``."""
+    runs = [r for r in tr.find_runs({}, status=None) if "task_key" in r.tags and r.run_id not in leave_out]
     return Counter(r.status for r in runs), runs
 
 
 @pytest.mark.timeout(600)
-def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
+def test_kill_dash_nine_mid_grid_then_rerun(tiny_store_copy, tmp_path):
     """SIGKILL the invocation (not its workers) mid-grid: the workers die with it, the rerun marks
-    the orphaned RUNNING runs FAILED (stale) and ends with exactly one FINISHED run per task."""
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    the orphaned RUNNING runs FAILED (stale) and ends with exactly one FINISHED run per task.
+
+    Mid-grid is made from a copy of the session's tiny grid run: the runs of its last tasks (the n=10
+    baselines, the stage-1 transfers and all of stage 2) are deleted (MLflow's soft delete, which every
+    search here leaves out), so the dataset and the first tasks are done and nine tasks are left, in both
+    stages. The killed invocation must itself finish two of them before the kill."""
+    store = tiny_store_copy
+    grid = get("tiny")
+    data_id = grid.data_id(None)
+    stage1 = grid.stage1(1, data_id)
+    stage2 = grid.stage2({2: (1, 1)}, 1, data_id)
+    left = {t.key for t in stage1 if t.kind == "transfer" or (t.kind == "baseline" and t.datasize == 10)}
+    left |= {t.key for t in stage2}
+    tr = Tracker(store.uri)
+    for r in tr.find_runs({}, status=None):
+        if r.tags.get("task_key") in left:
+            tr.client.delete_run(r.run_id)
+    assert len(left) == 9 and not left & {r.tags.get("task_key") for r in tr.find_runs({}, status=None)}
+    before = {r.run_id for r in tr.find_runs({}, status=None)}  # the copy's runs, the invocation's included
+
     cmd = [sys.executable, "-m", "sv_bench.cli", "run", "--grid", "tiny", "--workers", "2", "--quiet",
-           "--tracking-uri", uri, "--data-dir", str(tmp_path / "data")]
+           "--tracking-uri", store.uri, "--data-dir", str(store.data_dir)]
     log = open(tmp_path / "run1.log", "w")
     t0 = time.time()
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=os.environ.copy())
-    tr = None
     while proc.poll() is None and time.time() - t0 < 400:  # the event, or the grid ended (asserted below)
-        time.sleep(0.3)
-        if tr is None:
-            if not _has_runs(tmp_path / "mlflow.db"):
-                continue  # open it only once its schema exists: never race the child's migration
-            tr = Tracker(uri)
-        counts, runs = _counts(tr)
-        if counts["FINISHED"] >= 2 and any(r.status == "RUNNING" and not r.tags["task_key"].startswith("data/")
-                                           for r in runs):
+        time.sleep(0.05)
+        counts, runs = _counts(tr, before)
+        if counts["FINISHED"] >= 2 and any(r.status == "RUNNING" for r in runs):
             break
     assert proc.poll() is None, f"the grid ended before it could be killed:\n{(tmp_path / 'run1.log').read_text()}"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    _, runs = _counts(tr)
+    _, runs = _counts(tr, before)
     orphaned = {r.run_id for r in runs if r.status == "RUNNING"}
     assert orphaned
+    done_by_killed = {r.tags["task_key"] for r in runs if r.status == "FINISHED"}
+    assert len(done_by_killed) >= 2 and done_by_killed <= left
     deadline = time.time() + 60
     while True:  # the spawn workers (same process group) die with their parent
         try:
@@ -155,20 +161,18 @@ def test_kill_dash_nine_mid_grid_then_rerun(tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy(), timeout=150)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "stale" in res.stdout
-    grid = get("tiny")
-    data_id = grid.data_id(None)
-    stage1 = grid.stage1(1, data_id)
-    stage2 = grid.stage2({2: (1, 1)}, 1, data_id)
+    n_done = len(stage1) + len(stage2) - len(left) + len(done_by_killed)  # what the killed one finished is kept
+    assert f"{len(left) - len(done_by_killed)} finished, {n_done} done" in res.stdout, res.stdout
     counts, runs = _counts(tr)
     finished = Counter(r.tags["task_key"] for r in runs if r.status == "FINISHED")
     assert finished == {t.key: 1 for t in (*stage1, *stage2)}
     for r in runs:
         if r.run_id in orphaned:
             assert r.status == "FAILED" and r.tags["failure_reason"] == STALE_REASON
-    parents = tr.find_runs({"sv_role": "invocation"}, status=None)
+    parents = [p for p in tr.find_runs({"sv_role": "invocation"}, status=None) if p.run_id not in before]
     assert sorted(p.status for p in parents) == ["FAILED", "FINISHED"]
     assert next(p for p in parents if p.status == "FAILED").tags["failure_reason"] == STALE_REASON
     # Once more: nothing to do, nothing new.
-    again = run_grid(grid, workers=2, tracking_uri=uri, data_dir=tmp_path / "data", progress=False)
+    again = run_grid(grid, workers=2, tracking_uri=store.uri, data_dir=store.data_dir, progress=False)
     assert again.count("done") == len(stage1) + len(stage2) and not again.stale_marked
     assert _counts(tr)[0] == counts
