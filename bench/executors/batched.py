@@ -12,10 +12,10 @@ from sv.train_batched import batched_options, group_key
 from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
 from ..tasks import TRAIN_KINDS
-
-SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
 from .base import Ledger, torch_threads
 from .procs import SpawnPool
+
+SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
 
 
 def _task_group_key(task, device: str, mix_batch_sizes: bool = True) -> tuple:

@@ -76,20 +76,20 @@ def _dataset_info(tracker, grid, data_id: str, robots_dir) -> dict:
     task = grid.data_task(data_id)
     run = tracker.find_run(task.key)
     info = {"data_key": task.key, "data_run_id": run.run_id if run else "", "source": "grid spec"}
-    meta = None
+    meta, folder = None, run.tags.get("dataset_path") if run is not None else None
     # A dataset folder that is not here (made on another host) falls back to the grid's plan, said in the
     # README's "source"; one that is here with a damaged meta.json is an error (read_meta's one line), not a
     # silent fallback to settings the dataset may not have been made with.
-    if run is not None and run.tags.get("dataset_path") and Path(run.tags["dataset_path"]).is_dir():
-        meta = read_meta(Path(run.tags["dataset_path"]))
-    elif run is not None and run.tags.get("dataset_path"):
-        info["source"] = f"grid spec (the dataset folder {run.tags['dataset_path']} is not on this host)"
+    if folder and Path(folder).is_dir():
+        meta = read_meta(Path(folder))
+    elif folder:
+        info["source"] = f"grid spec (the dataset folder {folder} is not on this host)"
     # The robots as the dataset resolved them (a URDF robot by its spec) and with its link geometry.
     specs = meta["config"]["robots"] if meta is not None else grid.data.robots
     geometry = meta["config"].get("geometry", "visual") if meta is not None else grid.data.geometry
     info.update(specs={spec_name(s) or s: s for s in specs}, geometry=geometry)
     if meta is not None:
-        info.update(source=f"{run.tags['dataset_path']}/meta.json", h=float(meta["config"]["h"]),
+        info.update(source=f"{folder}/meta.json", h=float(meta["config"]["h"]),
                     step_fraction=float(meta["config"].get("step_fraction", 0.5)),
                     ranges=np.array(meta["sampling_ranges_rad"], dtype=float),
                     robots=list(meta["config"]["robots"]), approximate=list(meta.get("approximate_robots", [])),
