@@ -40,6 +40,7 @@ from sv.analysis import (
     true_sv_sequences,
 )
 from sv.errors import ConfigError
+from sv.sweep import DEFAULT_ESTIMATOR
 from sv.runs import load_baseline_net
 from sv.settings import check_output_folder, folder_problem
 
@@ -87,7 +88,8 @@ def _dataset_info(tracker, grid, data_id: str, robots_dir) -> dict:
     # The robots as the dataset resolved them (a URDF robot by its spec) and with its link geometry.
     specs = meta["config"]["robots"] if meta is not None else grid.data.robots
     geometry = meta["config"].get("geometry", "visual") if meta is not None else grid.data.geometry
-    info.update(specs={spec_name(s) or s: s for s in specs}, geometry=geometry)
+    estimator = meta["config"].get("estimator", DEFAULT_ESTIMATOR) if meta is not None else grid.data.estimator
+    info.update(specs={spec_name(s) or s: s for s in specs}, geometry=geometry, estimator=estimator)
     if meta is not None:
         info.update(source=f"{folder}/meta.json", h=float(meta["config"]["h"]),
                     step_fraction=float(meta["config"].get("step_fraction", 0.5)),
@@ -147,20 +149,26 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
     path = Path(options.true_sv) if options.true_sv else None
     if path is not None and path.is_file():
         with np.load(path) as f:
+            # a file from before the estimator was recorded holds the default estimator's SVs
+            made_with = str(f["estimator"]) if "estimator" in f.files else DEFAULT_ESTIMATOR
             same = (f["pairs"].shape == pairs.shape and np.array_equal(f["pairs"], pairs)
-                    and float(f["h"]) == float(info["h"]) and float(f["step_fraction"]) == float(info["step_fraction"]))
+                    and float(f["h"]) == float(info["h"]) and float(f["step_fraction"]) == float(info["step_fraction"])
+                    and made_with == info.get("estimator", DEFAULT_ESTIMATOR))
             have = [str(r) for r in f["robots"]]
             if not same or any(r not in have for r in robots):
-                raise ConfigError(f"--true-sv {path}: made for other sweeps, h, step fraction or robots ({', '.join(have)}); "
+                raise ConfigError(f"--true-sv {path}: made for other sweeps, h, step fraction, estimator or robots "
+                                  f"({', '.join(have)}; {made_with}); "
                                   "delete it to recompute, or give the options it was made with")
             return {r: f[f"sv_{r}"] for r in robots}, [f"true SVs read from {path.name} (sv-bench analyze --true-sv)"]
     out, notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
                                    robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"),
-                                   specs=info.get("specs"), geometry=info.get("geometry", "visual"))
+                                   specs=info.get("specs"), geometry=info.get("geometry", "visual"),
+                                   estimator=info.get("estimator"))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, pairs=pairs, h=info["h"], step_fraction=info["step_fraction"], robots=np.array(list(out)),
+                 estimator=info.get("estimator", DEFAULT_ESTIMATOR),
                  **{f"sv_{r}": v for r, v in out.items()})
         tmp.replace(path)  # never a half-written file under the real name
     return out, notes

@@ -339,10 +339,11 @@ def test_true_sv_file_of_other_sweeps_is_refused(tmp_path, capsys):
     with np.load(sv_file) as f:
         saved = {k: f[k] for k in f.files}
     error = _one_line_error(capsys, [*base, "--increments", "2", "--out", tmp_path / "a"])  # other pairs
-    assert re.search(r"--true-sv .*true\.npz: made for other sweeps, h, step fraction or robots \(kuka, wam, sawyer\)"
-                     r"; delete it to recompute", error), error
+    assert re.search(r"--true-sv .*true\.npz: made for other sweeps, h, step fraction, estimator or robots "
+                     r"\(kuka, wam, sawyer; count\); delete it to recompute", error), error
     assert _one_line_error(capsys, [*base, "--increments", "1", "--fixed", "midpoint", "--out", tmp_path / "b"]) == error
-    for changes in ({"h": np.float64(0.02)}, {"step_fraction": np.float64(0.25)}, {"robots": np.array(["kuka", "wam"])}):
+    for changes in ({"h": np.float64(0.02)}, {"step_fraction": np.float64(0.25)}, {"robots": np.array(["kuka", "wam"])},
+                    {"estimator": np.array("fraction")}):
         other = tmp_path / "other.npz"
         np.savez(other, **{**saved, **changes})
         error = _one_line_error(capsys, [*base[:-1], other, "--increments", "1", "--out", tmp_path / "c"])
@@ -409,6 +410,26 @@ def test_engine_only_writes_the_file_without_baselines(tmp_path, monkeypatch, ca
     # The analysis itself still needs the baselines.
     assert "no finished full-data baseline" in _one_line_error(
         capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "2", "--true-sv", sv_file])
+
+
+@pytest.mark.timeout(120)
+def test_true_svs_use_the_datasets_estimator(tmp_path, capsys):
+    """A dataset made with the fraction estimator is analysed against fraction SVs, not the default's counts."""
+    from sv_bench.cli import main
+
+    uri = _fake_tiny_store(tmp_path, baselines=False)
+    files = {}
+    for estimator in ("count", "fraction"):
+        meta = json.loads((tmp_path / "ds" / "meta.json").read_text())
+        meta["config"]["estimator"] = estimator
+        (tmp_path / "ds" / "meta.json").write_text(json.dumps(meta))
+        files[estimator] = tmp_path / f"{estimator}.npz"
+        assert main([str(a) for a in ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--engine-only",
+                                      "--increments", "1", "--true-sv", files[estimator]]]) == 0, capsys.readouterr().err
+    with np.load(files["count"]) as c, np.load(files["fraction"]) as f:
+        assert str(c["estimator"]) == "count" and str(f["estimator"]) == "fraction"
+        assert np.array_equal(c["pairs"], f["pairs"])
+        assert not np.allclose(c["sv_kuka"], f["sv_kuka"], rtol=1e-3)  # the estimators differ at h = 0.05
 
 
 def test_a_damaged_meta_json_is_an_error_and_an_absent_dataset_falls_back_to_the_grid(tmp_path, capsys):
