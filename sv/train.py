@@ -401,7 +401,18 @@ def _optimiser(cfg: TrainConfig, model: nn.Module) -> torch.optim.Optimizer:
     if proto.optimiser == "adamw":
         return torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=ADAMW_BETAS, eps=ADAMW_EPS,
                                  weight_decay=proto.weight_decay)
-    return torch.optim.Adagrad(model.parameters(), lr=cfg.lr, initial_accumulator_value=cfg.adagrad_init)
+    # An SVNet on a CPU: torch's fused kernel, one pass over the weights instead of several (about twice the
+    # speed of a small-batch run). Its accumulator update is a fused multiply-add, an ulp from the unfused one.
+    return torch.optim.Adagrad(model.parameters(), lr=cfg.lr, initial_accumulator_value=cfg.adagrad_init,
+                               fused=fused_adagrad(next(model.parameters()).device, cfg.kind))
+
+
+def fused_adagrad(device: torch.device, kind: str) -> bool:
+    """Whether Adagrad runs torch's fused kernel (sv.train and sv.train_batched alike): SVNets on the CPU.
+    CUDA has no fused Adagrad. MT-Nets keep the unfused update: GradNorm turns ulp differences into
+    different runs within two epochs (seen here: 1.8 % of the loss), so the fused kernel would part the
+    stacked and the one-at-a-time MT-Net, which agree with the unfused one."""
+    return device.type == "cpu" and kind != "mt"
 
 
 @dataclass

@@ -81,6 +81,7 @@ from .train import (
     divergence,
     eval_acc_key,
     eval_loss_key,
+    fused_adagrad,
     gradnorm_key,
     input_map,
     label_normaliser,
@@ -449,6 +450,11 @@ class _Optimiser:
         else:
             self.accum = [torch.empty_like(p).copy_(per_task([t.cfg.adagrad_init for t in live], j).expand_as(p))
                           for j, p in enumerate(stack.params)]
+        # torch's fused CPU kernel, as sv.train's optimiser there; elementwise, so a stacked step gives each task
+        # the numbers of its own net. It takes one lr: applied to runs of consecutive tasks that share one.
+        self.fused = not self.adamw and fused_adagrad(device, "mt" if is_mt else "svnet")
+        self.lrs = [float(t.cfg.lr) for t in live]
+        self.steps = [torch.ones((), device=device) for _ in stack.params]  # lr_decay 0: the step count is unused
         # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA.
         self.neg_lr = [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
                        for j, p in enumerate(stack.params)]
@@ -478,6 +484,8 @@ class _Optimiser:
             self.grads = grads = [p.grad for p in params]
             if self.adamw:
                 self._adamw(params, grads)
+            elif self.fused:
+                self._fused_adagrad(params, grads)
             else:
                 torch._foreach_addcmul_(self.accum, grads, grads, value=1)
                 self.std = std = torch._foreach_sqrt(self.accum)
@@ -486,6 +494,19 @@ class _Optimiser:
                 torch._foreach_addcdiv_(params, grads, std)
             if self.gn is not None:
                 self.gn.step()
+
+    def _fused_adagrad(self, params, grads) -> None:
+        per, lrs = self.stack.per_task, self.lrs
+        lo = 0
+        while lo < len(lrs):
+            hi = lo + 1
+            while hi < len(lrs) and lrs[hi] == lrs[lo]:
+                hi += 1
+            rows = [slice(lo * r, hi * r) for r in per]  # tasks lo..hi-1: contiguous leading rows of every param
+            torch._fused_adagrad_([p[s] for p, s in zip(params, rows)], [g[s] for g, s in zip(grads, rows)],
+                                  [a[s] for a, s in zip(self.accum, rows)], self.steps, lr=lrs[lo], lr_decay=0.0,
+                                  weight_decay=0.0, eps=ADAGRAD_EPS, maximize=False)
+            lo = hi
 
     def _adamw(self, params, grads) -> None:
         """torch.optim.AdamW's update in its order, with per-task lr times the warm-up/cosine factor."""
@@ -518,6 +539,7 @@ class _Optimiser:
             self.neg_lr[j] = self.neg_lr[j][r].clone()
         if self.adamw:
             self.total = self.total[tasks].clone()
+        self.lrs = [self.lrs[i] for i in tasks.tolist()]
         if self.gn is not None:
             self.gn.keep_models(tasks, stack.last_shared_weight())
             if self.in_place and tasks.device.type == "cuda":

@@ -80,6 +80,27 @@ def test_baselines_and_transfer_match_one_at_a_time(ds, mt_source):
     assert not torch.equal(got[2].model.hidden[1].weight, mt_source.shared[1].weight)
 
 
+def test_fused_cpu_adagrad_takes_each_tasks_own_lr(ds, monkeypatch):
+    """On a CPU SVNets step with torch's fused Adagrad (one lr per call), applied to runs of tasks that share an
+    lr: lrs 0.1, 0.05, 0.05, 0.1 still give each task the numbers of its own net, trained alone."""
+    import sv.train_batched as tb
+
+    calls = []
+    real = torch._fused_adagrad_
+    monkeypatch.setattr(torch, "_fused_adagrad_", lambda *a, **k: (calls.append(k["lr"]), real(*a, **k))[1])
+    cfgs = [TrainConfig("baseline", target=r, seed=i, lr=lr, **FAST)
+            for i, (r, lr) in enumerate([("kuka", 0.1), ("wam", 0.05), ("sawyer", 0.05), ("baxter", 0.1)])]
+    got = tb.train_batched(cfgs, ds)
+    assert calls[:3] == [0.1, 0.05, 0.1]  # one call per run of equal lrs, every step
+    calls.clear()
+    for cfg, res in zip(cfgs, got):
+        assert_same(train(cfg, ds), res)
+    assert calls and set(calls) <= {0.1, 0.05}  # sv.train's optimiser is the fused one too
+    monkeypatch.setattr(tb, "fused_adagrad", lambda device, kind: False)  # the unfused update: other numbers
+    other = tb.train_batched(cfgs[:1], ds)[0]
+    assert other.curves["train_loss"] != got[0].curves["train_loss"]
+
+
 def test_mt_nets_with_gradnorm_match(ds):
     # Two epochs: GradNorm amplifies kernel rounding (bmm vs addmm) to ~1e-3 by epoch 3 on some CPUs.
     two = {**FAST, "epochs": 2}
