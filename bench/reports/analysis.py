@@ -40,9 +40,9 @@ from sv.analysis import (
     true_sv_sequences,
 )
 from sv.errors import ConfigError
-from sv.sweep import DEFAULT_ESTIMATOR
 from sv.runs import load_baseline_net
 from sv.settings import check_output_folder, folder_problem
+from sv.sweep import DEFAULT_ESTIMATOR
 
 from ..session import GridSession
 from ..tuned import tuned_cli, tuned_tag
