@@ -24,18 +24,7 @@ python -m sv_bench.cli run --grid "$grid" --seeds "$seeds" --precision "$prec" $
 rc=${PIPESTATUS[0]}
 t1=$(date +%s.%N)
 echo "$(date +%T) run exit $rc after $(python -c "print(round($t1 - $t0, 1))") s" >>"$log"
-python - "$uri" "$out/$grid-run_times.csv" <<'EOF'
-import sys, mlflow
-client = mlflow.tracking.MlflowClient(sys.argv[1])
-rows = []
-for exp in client.search_experiments():
-    for r in client.search_runs([exp.experiment_id], max_results=50000):
-        if "task_key" in r.data.tags:
-            rows.append((r.data.tags["task_key"], r.info.status, r.info.start_time, r.info.end_time or ""))
-with open(sys.argv[2], "w") as f:
-    f.write("task_key,status,start_ms,end_ms\n")
-    f.writelines(f"{k},{s},{a},{b}\n" for k, s, a, b in sorted(rows, key=lambda r: r[2]))
-EOF
+python -m sv_bench.perf.run_times "$uri" "$out/$grid-run_times.csv" >>"$log" 2>&1
 # A run cut off by LIMIT (exit 3) is still reported: its README counts the tasks with no run as missing.
 [ "$rc" -eq 0 ] || [ "$rc" -eq 3 ] || exit "$rc"
 rep=$HOME/svreports/$grid

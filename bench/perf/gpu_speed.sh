@@ -21,21 +21,7 @@ timeout "$grid_limit" python -m sv_bench.perf.grid_gpu --device cuda --only new 
 rc=$?
 echo "grid end $SECONDS rc $rc" >>"$log"
 if [ "$rc" -ne 0 ]; then  # cut off: what finished, from the store
-  python - "sqlite:///$HOME/sv-grid-gpu/new/mlflow.db" "$out/perf/cut_run_times.csv" >>"$log" 2>&1 <<'PY'
-import sys
-import mlflow
-client = mlflow.tracking.MlflowClient(sys.argv[1])
-rows = []
-for exp in client.search_experiments():
-    for r in client.search_runs([exp.experiment_id], max_results=50000):
-        if "task_key" in r.data.tags:
-            end = r.info.end_time
-            rows.append((r.data.tags["task_key"], r.info.status, r.info.start_time, end or "",
-                         "" if end is None else (end - r.info.start_time) / 1000))
-with open(sys.argv[2], "w") as f:
-    f.write("task_key,status,start_ms,end_ms,seconds\n")
-    f.writelines(",".join(map(str, row)) + "\n" for row in sorted(rows, key=lambda r: r[2]))
-PY
+  python -m sv_bench.perf.run_times "sqlite:///$HOME/sv-grid-gpu/new/mlflow.db" "$out/perf/cut_run_times.csv" >>"$log" 2>&1
 fi
 left=$((budget - SECONDS))
 echo "floors start $SECONDS (left $left s)" >>"$log"

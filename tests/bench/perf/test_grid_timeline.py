@@ -57,3 +57,24 @@ def test_until_keeps_the_first_invocation(capsys):
     # the counts line covers exactly the runs of the first 400 s
     n = sum(int(x) for x in re.findall(r"FINISHED (\d+)", out.splitlines()[-1]))
     assert n == len(first)
+
+
+def test_run_times_reads_every_task_run_of_a_store_for_the_timeline(tmp_path, capsys):
+    """``python -m sv_bench.perf.run_times``: the GPU scripts' run times (a run still RUNNING has no end)."""
+    from sv.tracking import Tracker
+    from sv_bench.perf.run_times import main
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    tracker = Tracker(uri)
+    tracker.start_run({"kind": "baseline"}, tags={"task_key": "baseline/tgt=kuka/n=10/ep=2/seed=0/data=x"}).end()
+    tracker.start_run({"kind": "baseline"}, tags={"task_key": "baseline/tgt=wam/n=10/ep=2/seed=0/data=x"})  # left open
+    tracker.start_run({"kind": "analysis"})  # no task key: not a task run
+    out = tmp_path / "times.csv"
+    assert main([uri, str(out)]) == 0
+    df = pd.read_csv(out)
+    assert list(df.columns) == ["task_key", "status", "start_ms", "end_ms", "seconds"]
+    assert sorted(df["status"]) == ["FINISHED", "RUNNING"] and df["start_ms"].is_monotonic_increasing
+    assert df.loc[df["status"] == "RUNNING", "seconds"].isna().all() and (df["seconds"].dropna() >= 0).all()
+    assert _module().timeline(df)["runs"].sum() == 2
+    assert main([f"sqlite:///{tmp_path}/none.db", str(tmp_path / "x.csv")]) == 2  # no store: one line, no file
+    assert "no MLflow store" in capsys.readouterr().err and not (tmp_path / "x.csv").exists()
