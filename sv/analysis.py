@@ -320,11 +320,10 @@ def true_sv_sequences(robots: Sequence[str], pairs: np.ndarray, *, h: float, ste
     ``estimator``: the dataset's SV estimator (None: the default), so true and learned SVs measure alike."""
     from . import settings
     from .robots.catalogue import resolve
-    from .sweep import SweepConfig, SweptVolumeEngine
+    from .sweep import DEFAULT_ESTIMATOR, SweepConfig, SweptVolumeEngine
 
     out, notes = {}, []
-    cfg = SweepConfig(h=h, step_fraction=step_fraction, device=device,
-                      **({} if estimator is None else {"estimator": estimator}))
+    cfg = SweepConfig(h=h, step_fraction=step_fraction, device=device, estimator=estimator or DEFAULT_ESTIMATOR)
     for name in robots:
         robot = resolve((specs or {}).get(name, name), robots_dir=robots_dir, geometry=geometry)
         recorded = (robot_info or {}).get(name, {}).get("sources")

@@ -454,10 +454,12 @@ class _Optimiser:
         # the numbers of its own net. It takes one lr: applied to runs of consecutive tasks that share one.
         self.fused = not self.adamw and fused_adagrad(device, "mt" if is_mt else "svnet")
         self.lrs = [float(t.cfg.lr) for t in live]
+        self.lr_runs = _lr_runs(self.lrs)
         self.steps = [torch.ones((), device=device) for _ in stack.params]  # lr_decay 0: the step count is unused
-        # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA.
-        self.neg_lr = [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
-                       for j, p in enumerate(stack.params)]
+        # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA (not needed by
+        # the fused kernel, which takes the lr as a number).
+        self.neg_lr = [] if self.fused else [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
+                                             for j, p in enumerate(stack.params)]
         # gradnorm_lr is part of the group key: one for all tasks.
         self.gn = GradNorm(stack.n_robots, stack.last_shared_weight(), lr=live[0].cfg.gradnorm_lr,
                            n_models=len(live)) if is_mt else None
@@ -496,17 +498,11 @@ class _Optimiser:
                 self.gn.step()
 
     def _fused_adagrad(self, params, grads) -> None:
-        per, lrs = self.stack.per_task, self.lrs
-        lo = 0
-        while lo < len(lrs):
-            hi = lo + 1
-            while hi < len(lrs) and lrs[hi] == lrs[lo]:
-                hi += 1
-            rows = [slice(lo * r, hi * r) for r in per]  # tasks lo..hi-1: contiguous leading rows of every param
+        for lo, hi, lr in self.lr_runs:
+            rows = [slice(lo * r, hi * r) for r in self.stack.per_task]  # tasks lo..hi-1: leading rows of each param
             torch._fused_adagrad_([p[s] for p, s in zip(params, rows)], [g[s] for g, s in zip(grads, rows)],
-                                  [a[s] for a, s in zip(self.accum, rows)], self.steps, lr=lrs[lo], lr_decay=0.0,
+                                  [a[s] for a, s in zip(self.accum, rows)], self.steps, lr=lr, lr_decay=0.0,
                                   weight_decay=0.0, eps=ADAGRAD_EPS, maximize=False)
-            lo = hi
 
     def _adamw(self, params, grads) -> None:
         """torch.optim.AdamW's update in its order, with per-task lr times the warm-up/cosine factor."""
@@ -536,14 +532,27 @@ class _Optimiser:
                 self.m[j], self.v[j] = self.m[j][r].clone(), self.v[j][r].clone()
             else:
                 self.accum[j] = self.accum[j][r].clone()
-            self.neg_lr[j] = self.neg_lr[j][r].clone()
+            if self.neg_lr:
+                self.neg_lr[j] = self.neg_lr[j][r].clone()
         if self.adamw:
             self.total = self.total[tasks].clone()
         self.lrs = [self.lrs[i] for i in tasks.tolist()]
+        self.lr_runs = _lr_runs(self.lrs)
         if self.gn is not None:
             self.gn.keep_models(tasks, stack.last_shared_weight())
             if self.in_place and tasks.device.type == "cuda":
                 _capturable(self.gn)
+
+
+def _lr_runs(lrs: list[float]) -> list[tuple[int, int, float]]:
+    """(first task, one past the last, lr) of each run of consecutive tasks that share an lr."""
+    runs: list[tuple[int, int, float]] = []
+    for i, lr in enumerate(lrs):
+        if runs and runs[-1][2] == lr:
+            runs[-1] = (runs[-1][0], i + 1, lr)
+        else:
+            runs.append((i, i + 1, lr))
+    return runs
 
 
 def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _Optimiser) -> None:

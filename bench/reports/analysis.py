@@ -153,7 +153,7 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
             made_with = str(f["estimator"]) if "estimator" in f.files else DEFAULT_ESTIMATOR
             same = (f["pairs"].shape == pairs.shape and np.array_equal(f["pairs"], pairs)
                     and float(f["h"]) == float(info["h"]) and float(f["step_fraction"]) == float(info["step_fraction"])
-                    and made_with == info.get("estimator", DEFAULT_ESTIMATOR))
+                    and made_with == info["estimator"])
             have = [str(r) for r in f["robots"]]
             if not same or any(r not in have for r in robots):
                 raise ConfigError(f"--true-sv {path}: made for other sweeps, h, step fraction, estimator or robots "
@@ -163,12 +163,12 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
     out, notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
                                    robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"),
                                    specs=info.get("specs"), geometry=info.get("geometry", "visual"),
-                                   estimator=info.get("estimator"))
+                                   estimator=info["estimator"])
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, pairs=pairs, h=info["h"], step_fraction=info["step_fraction"], robots=np.array(list(out)),
-                 estimator=info.get("estimator", DEFAULT_ESTIMATOR),
+                 estimator=info["estimator"],
                  **{f"sv_{r}": v for r, v in out.items()})
         tmp.replace(path)  # never a half-written file under the real name
     return out, notes
