@@ -307,6 +307,40 @@ def evaluate_claims(robots: Sequence[str], ks: Mapping[str, tuple[np.ndarray, np
     return rows
 
 
+def claims_from_frames(table5, proxy, neuron) -> list[dict]:
+    """``evaluate_claims`` on the analysis folder's own tables, with ``seeds_holding`` (the seeds on which each
+    claim holds alone): the one way the claims are computed, so claims.csv can be recomputed from
+    table5.csv, distance_proxy.csv and neuron_proxy.csv (pandas frames of those files' columns).
+
+    The claims use the seed-averaged KS matrices and top-rank summaries; the Eq. 5 proxy is on the true SVs
+    (seed-independent)."""
+    robots = robot_order(sorted(set(table5["robot_a"]) | set(table5["robot_b"])))
+    idx = {r: i for i, r in enumerate(robots)}
+    seeds = sorted(int(s) for s in table5["seed"].unique())
+    ks = {}  # seed -> layer -> (p, D), diagonal 1 and 0 as ks_matrix gives
+    for (s, layer), part in table5.groupby(["seed", "layer"]):
+        p, d = np.eye(len(robots)), np.zeros((len(robots), len(robots)))
+        for a, b, pv, dv in part[["robot_a", "robot_b", "p_value", "ks_statistic"]].itertuples(index=False):
+            p[idx[a], idx[b]] = p[idx[b], idx[a]] = pv
+            d[idx[a], idx[b]] = d[idx[b], idx[a]] = dv
+        ks.setdefault(int(s), {})[layer] = (p, d)
+    mean_ks = {l: (np.mean([ks[s][l][0] for s in seeds], axis=0), np.mean([ks[s][l][1] for s in seeds], axis=0))
+               for l in HIDDEN_LAYERS if all(l in ks[s] for s in seeds)}
+    proxy_true = {str(r): float(v) for r, v in zip(proxy["robot"], proxy["proxy_true_litres"])} if len(proxy) else {}
+    tops = {}  # seed -> layer -> robot -> top-rank summary, ranks in order
+    for (s, layer, r), part in neuron.groupby(["seed", "layer", "robot"]):
+        tops.setdefault(int(s), {}).setdefault(layer, {})[r] = top_summary(part.sort_values("rank")["distance"])
+    tops = {s: {l: {r: t[r] for r in robots if r in t} for l, t in per.items()} for s, per in tops.items()}  # K, B, W, S
+    top = ({l: {r: float(np.mean([tops[s][l][r] for s in seeds])) for r in robots if r in tops[seeds[0]][l]}
+            for l in sorted(tops[seeds[0]])} if tops else {})
+    claims = evaluate_claims(robots, mean_ks, proxy_true, top)
+    alone = {s: {c["claim"]: c["verdict"] for c in evaluate_claims(robots, ks[s], proxy_true, tops.get(s, {}))}
+             for s in seeds}
+    for c in claims:
+        c["seeds_holding"] = f"{sum(alone[s].get(c['claim']) == 'holds' for s in seeds)}/{len(seeds)}"
+    return claims
+
+
 # ====================================================================== figures
 
 

@@ -26,7 +26,7 @@ from sv.analysis import (
     TOP_FRACTION,
     cumulative_activations,
     distance_proxy,
-    evaluate_claims,
+    claims_from_frames,
     fixed_configuration,
     ks_matrix,
     layer_weights,
@@ -328,8 +328,8 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
         (folder / "sv_sequences.csv").write_text(_csv(seq))
         nrows = [{"seed": s, "layer": l, "robot": r, "rank": k + 1, "distance": float(v)}
                  for s in neuron for l, per in neuron[s].items() for r, d in per.items() for k, v in enumerate(d)]
-        (folder / "neuron_proxy.csv").write_text(_csv(pd.DataFrame(nrows, columns=["seed", "layer", "robot", "rank",
-                                                                                   "distance"])))
+        neuron_df = pd.DataFrame(nrows, columns=["seed", "layer", "robot", "rank", "distance"])
+        (folder / "neuron_proxy.csv").write_text(_csv(neuron_df))
         top = {l: {r: float(np.mean([top_summary(neuron[s][l][r]) for s in seeds_used])) for r in neuron[seeds_used[0]][l]}
                for l in neuron[seeds_used[0]]} if neuron else {}
         total = {l: {r: float(np.mean([distance_proxy(neuron[s][l][r], 0 * neuron[s][l][r]) for s in seeds_used]))
@@ -337,12 +337,7 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
 
         mean_ks = {l: (np.mean([ks[s][l][0] for s in seeds_used], axis=0),
                        np.mean([ks[s][l][1] for s in seeds_used], axis=0)) for l in HIDDEN_LAYERS}
-        claims = evaluate_claims(robots, mean_ks, proxy_true, top)
-        per_seed_claims = {s: {c["claim"]: c["verdict"] for c in evaluate_claims(robots, ks[s], proxy_true,
-                               {l: {r: top_summary(neuron[s][l][r]) for r in neuron[s][l]} for l in neuron[s]}
-                               if neuron else {})} for s in seeds_used}
-        for c in claims:
-            c["seeds_holding"] = f"{sum(per_seed_claims[s].get(c['claim']) == 'holds' for s in seeds_used)}/{len(seeds_used)}"
+        claims = claims_from_frames(t5, prox, neuron_df)  # from the tables as written: tests recompute claims.csv
         (folder / "claims.csv").write_text(_csv(pd.DataFrame(claims, columns=["claim", "verdict", "evidence", "rule",
                                                                               "paper", "seeds_holding"])))
 
@@ -468,8 +463,8 @@ def _markdown(grid, seeds, seeds_used, tracker, run_id, robots, found, missing, 
                             [[l.replace("Phi", "Φ")] + [f"{top[l][r]:.3g} / {total[l][r]:.3g}" for r in top[l]]
                              for l in top]), ""]
     lines += ["## The paper's observations on these numbers", "",
-              "Computed by `sv.analysis.evaluate_claims` on the seed-averaged KS matrices and proxies "
-              "([`claims.csv`](claims.csv)); `seeds` counts the seeds on which the claim holds alone.", "",
+              "Computed by `sv.analysis.claims_from_frames` from table5.csv, distance_proxy.csv and neuron_proxy.csv "
+              "(seed-averaged KS matrices and top-rank summaries; [`claims.csv`](claims.csv)); `seeds` counts the seeds on which the claim holds alone.", "",
               table(["claim", "verdict", "our numbers", "rule", "paper", "seeds"],
                         [[c["claim"], f"**{c['verdict']}**", c["evidence"], c["rule"], c["paper"], c["seeds_holding"]]
                          for c in claims]) if claims else "No claim applies to these robots.", ""]
