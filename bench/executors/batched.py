@@ -13,7 +13,7 @@ from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
 from ..tasks import TRAIN_KINDS
 from .base import Ledger, torch_threads
-from .procs import SpawnPool
+from .procs import SpawnPool, collect
 
 SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
 
@@ -93,6 +93,12 @@ class BatchedExecutor:
             for t, out in zip(group, outs):
                 book.finish(t, Outcome(out.key, out.status, out.run_id, out.reason, time.perf_counter() - t0))
 
+        def done(item, outs):  # a pool's result for (group, t0); a reference fit returns fn's one Outcome
+            finish(item[0], [outs] if isinstance(outs, Outcome) else outs, item[1])
+
+        def failed(item, reason):
+            finish(item[0], [Outcome(t.key, Status.FAILED, None, reason) for t in item[0]], item[1])
+
         running: dict[cf.Future, tuple[list, float]] = {}  # training groups in worker processes
         side: dict[cf.Future, tuple[list, float]] = {}  # reference fits in the cpu_workers processes
         options = {"cuda_graphs": self.cuda_graphs}
@@ -135,32 +141,12 @@ class BatchedExecutor:
                     else:
                         finished, _ = cf.wait([*running, *side], return_when=cf.FIRST_COMPLETED)
                     for futures, pool in ((running, self._procs), (side, self._side)):
-                        self._collect([f for f in finished if f in futures], futures, pool, finish)
+                        collect([f for f in finished if f in futures], futures, pool, done, failed)
         except BaseException:
             self._procs.kill()
             self._side.kill()
             raise
         return book.results
-
-    @staticmethod
-    def _collect(finished, futures: dict, pool: SpawnPool, finish) -> None:
-        """Finish the tasks of the ``finished`` futures of one pool; a dead pool fails its other tasks too."""
-        broken = False
-        for fut in finished:
-            group, t0 = futures.pop(fut)
-            try:
-                outs = fut.result()
-                outs = [outs] if isinstance(outs, Outcome) else outs  # a reference fit: fn's one Outcome
-            except Exception as exc:  # noqa: BLE001 - a dead worker (BrokenProcessPool) or pickling
-                broken = broken or isinstance(exc, cf.process.BrokenProcessPool)
-                reason = failure_reason(exc, "worker process failed: ")
-                outs = [Outcome(t.key, Status.FAILED, None, reason) for t in group]
-            finish(group, outs, t0)
-        if broken:
-            for fut, (group, t0) in list(futures.items()):  # the pool is gone: its other tasks too
-                futures.pop(fut)
-                finish(group, [Outcome(t.key, Status.FAILED, None, "worker process died") for t in group], t0)
-            pool.close(wait=False)
 
     @staticmethod
     def _train_group(group, outcomes, ctx):

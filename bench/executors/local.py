@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-
-from sv.errors import failure_reason
 
 from ..outcomes import Outcome, Status
 from ..tasks import Task
 from .base import Ledger, torch_threads
-from .procs import SpawnPool
+from .procs import SpawnPool, collect
 
 
 @dataclass
@@ -65,23 +62,9 @@ class LocalExecutor:
                 if not running:
                     continue
                 finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-                broken = False
-                for fut in finished:
-                    task = running.pop(fut)
-                    try:
-                        out = fut.result()
-                    except BrokenProcessPool as exc:
-                        broken = True
-                        out = Outcome(task.key, Status.FAILED, reason=f"worker process died: {exc}")
-                    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable result
-                        out = Outcome(task.key, Status.FAILED, reason=failure_reason(exc))
-                    book.finish(task, out)
-                if broken:
-                    for fut, task in list(running.items()):  # the pool is gone: its other tasks too
-                        running.pop(fut)
-                        book.finish(task, Outcome(task.key, Status.FAILED, reason="worker process died"))
-                    self.close(wait=False)
-                    pool = self._procs.get()
+                collect(finished, running, self._procs, book.finish,
+                        lambda task, reason: book.finish(task, Outcome(task.key, Status.FAILED, reason=reason)))
+                pool = self._procs.get()  # the same pool, or a fresh one when a worker died
         except BaseException:
             self.kill()
             raise

@@ -9,8 +9,11 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable, Iterable
 
 import torch
+
+from sv.errors import failure_reason
 
 
 def _die_with_parent(parent_pid: int) -> None:
@@ -65,3 +68,26 @@ class SpawnPool:
                 with contextlib.suppress(Exception):
                     proc.terminate()
             self.close(wait=False)
+
+
+def collect(finished: Iterable[cf.Future], running: dict, pool: SpawnPool, done: Callable, failed: Callable) -> None:
+    """Hand the ``finished`` futures of one pool to ``done(item, result)`` (``running``: future -> item, popped);
+    a future that raised goes to ``failed(item, reason)``. A dead worker (``BrokenProcessPool``) takes the whole
+    pool: its other running items fail too and the pool is closed (``get`` starts a fresh one)."""
+    broken = False
+    for fut in finished:
+        item = running.pop(fut)
+        try:
+            result = fut.result()
+        except cf.process.BrokenProcessPool as exc:
+            broken = True
+            failed(item, failure_reason(exc, "worker process died: "))
+        except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument or result
+            failed(item, failure_reason(exc, "worker process failed: "))
+        else:
+            done(item, result)
+    if broken:
+        for fut, item in list(running.items()):
+            running.pop(fut)
+            failed(item, "worker process died")
+        pool.close(wait=False)
