@@ -52,8 +52,9 @@ def min_distance_sweep(
 
     base = link_base[l]
     cell0 = b * cells
-    # Voxel-centre box of the link grid: it lies 1.5 link pitches (0.75 h) outside the geometry,
-    # so every centre within h/2 of the surface is inside it and clipping loses no fraction.
+    # Voxel-centre box of the link grid (every sample in it has its eight neighbours): the link grid's
+    # margin (sv.sweep.link_margin) puts it more than h/2 outside the geometry, so every centre within
+    # h/2 of the surface is inside it and clipping loses no fraction.
     box_lo = lo_l + wp.vec3(0.5, 0.5, 0.5) * pitch
     box_hi = lo_l + ext - wp.vec3(0.5, 0.5, 0.5) * pitch
     dz = wp.transform_vector(Tinv, wp.vec3(0.0, 0.0, h))  # link-frame step along a grid column

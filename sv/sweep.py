@@ -34,7 +34,7 @@ import numpy as np
 
 from . import settings
 from .errors import ConfigError
-from .robots.solids import LinkShape, LinkSolid, link_shape, link_solids
+from .robots.solids import MARGIN, LinkShape, LinkSolid, link_shape, link_solids
 from .robots.urdf import Robot
 from .trajectories import reach_bounds, step_counts, step_schedule
 
@@ -59,8 +59,9 @@ DIST_BYTES = 4  # float32 min-distance per voxel of a "fraction" grid
 # limited by the world grid, and its datasets (data/paper) keep h/2. The sampling cost does not change.
 LINK_DIVISIONS = {"count": 2, "fraction": 4}
 # Bumped when one estimator's numbers change (part of a dataset's key for that estimator only, so the
-# default estimator's datasets keep their keys): fraction 2 = link grids at h/4.
-ESTIMATOR_REVISIONS = {"count": 1, "fraction": 2}
+# default estimator's datasets keep their keys): fraction 2 = link grids at h/4; 3 = their margin reaches
+# past h/2 (``link_margin``; with 2 pitches the ramp was cut off 3h/8 outside faces on the link grid's box).
+ESTIMATOR_REVISIONS = {"count": 1, "fraction": 3}
 CUDA_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 
@@ -238,14 +239,24 @@ def link_pitch(config) -> float:
     return config.h / (config.link_division or LINK_DIVISIONS[config.estimator])
 
 
+def link_margin(config) -> int:
+    """Empty link-grid voxels around each link's geometry for ``config``: the fraction ramp reads distances up to
+    h/2 outside the surface, and the sweep samples a link grid only inside its voxel-centre box (half a pitch in
+    from its faces, where every trilinear sample has its eight neighbours), so that box must reach more than
+    h/2 = division/2 pitches out: division // 2 + 1 pitches (count: only the inside matters, the default 2)."""
+    if config.estimator == "count":
+        return MARGIN
+    return max(MARGIN, (config.link_division or LINK_DIVISIONS[config.estimator]) // 2 + 1)
+
+
 def _footprint(robot, config, device, shapes, pairs_per_call, max_travel) -> Footprint:
-    pitch, fp = link_pitch(config), Footprint()
+    pitch, margin, fp = link_pitch(config), link_margin(config), Footprint()
     if shapes:
-        biggest = max(shapes.values(), key=lambda s: s.voxelize_bytes(pitch))
-        dims = "x".join(f"{v:.0f}" for v in biggest.grid_shape(pitch))
+        biggest = max(shapes.values(), key=lambda s: s.voxelize_bytes(pitch, margin))
+        dims = "x".join(f"{v:.0f}" for v in biggest.grid_shape(pitch, margin))
         fp.phases.append([(f"voxelising {robot.name} link {biggest.name} ({dims} voxels at pitch {pitch:g} m)",
-                           biggest.voxelize_bytes(pitch))])
-        solids = sum(float(np.prod(s.grid_shape(pitch))) * 4 for s in shapes.values())
+                           biggest.voxelize_bytes(pitch, margin))])
+        solids = sum(float(np.prod(s.grid_shape(pitch, margin))) * 4 for s in shapes.values())
         fp.held.append((f"{robot.name} link solids", 2 * solids))  # the solids and their flat copy
         fp.device_held.append((f"{robot.name} staged link solids", solids))
     n = grid_size(robot, shapes, config.h)
@@ -436,7 +447,8 @@ class SweptVolumeEngine:
         check_footprint(footprint(robot, config, self.device, shapes, pairs_per_call=sys.maxsize),
                         f"robot {robot.name} at h = {config.h:g} m", self.device)
         # Link grids at h/2 (count: the world grid, not the link grid, limits it) or h/4 (fraction).
-        solids = link_solids(robot, pitch=link_pitch(config), cache=cache_dir, progress=solid_progress)
+        solids = link_solids(robot, pitch=link_pitch(config), cache=cache_dir, progress=solid_progress,
+                             margin=link_margin(config))
         # Links with geometry but no voxel centre inside at this h: they vanish from every SV.
         self.vanished = tuple(l.name for l, s in zip(robot.links, solids) if l.geometry and s.empty)
         self.solids = [s for s in solids if not s.empty]

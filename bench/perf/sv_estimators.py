@@ -35,6 +35,7 @@ from sv.sweep import (
     Grid,
     SweepConfig,
     SweptVolumeEngine,
+    link_margin,
     resolve_device,
     sweep_poses,
     warp_runtime,
@@ -96,7 +97,8 @@ def convergence(hs, n_phases, device) -> list[dict]:
     for h in hs:
         for name, (geom, poses, grid, want) in shapes(h).items():
             for est in ESTIMATORS:
-                solid = voxelize_link(MovingLink("body", 0, np.eye(4), (geom,)), h / LINK_DIVISIONS[est])  # the engine's
+                solid = voxelize_link(MovingLink("body", 0, np.eye(4), (geom,)), h / LINK_DIVISIONS[est],
+                                      link_margin(SweepConfig(h=h, estimator=est)))  # the engine's grid
                 got = sweep_poses([solid], [poses[:, None]] * n_phases, grid, device=device, phases=phases * h, estimator=est)
                 e = (got - want) / want
                 rows.append({"shape": name, "h": h, "estimator": est, "want_l": want, "rms_rel": float(np.sqrt(np.mean(e**2))),

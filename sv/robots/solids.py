@@ -44,6 +44,7 @@ from .urdf import Geometry, MovingLink, Robot
 SUB = 4  # fine voxels per coarse voxel edge
 VISIBLE_MIN = 20  # of 26 lattice directions; chosen on the CAD arms (tube bores fill, concavities don't)
 ALGORITHM = "surface-close1-fill6-vis20-sdf-v1"  # bump when the rule changes: invalidates caches
+MARGIN = 2  # empty link-grid voxels around the geometry's box (voxelize_link)
 DIRECTIONS = [d for d in itertools.product((-1, 0, 1), repeat=3) if d != (0, 0, 0)]
 
 
@@ -195,8 +196,10 @@ def _mesh_sdf(meshes, origin: np.ndarray, shape: np.ndarray, pitch: float) -> np
     return out / 8
 
 
-def voxelize_link(link: MovingLink, pitch: float) -> LinkSolid:
-    """Signed-distance grid of one link's geometry (see the module docstring for the rule)."""
+def voxelize_link(link: MovingLink, pitch: float, margin: int = MARGIN) -> LinkSolid:
+    """Signed-distance grid of one link's geometry (see the module docstring for the rule), with ``margin``
+    empty voxels around the geometry's box (a reader that needs distances up to D outside the surface needs
+    margin > D / pitch + 1: the sweep's, ``sv.sweep.link_margin``)."""
     if not (pitch > 0 and np.isfinite(pitch)):
         raise RobotError(f"voxel pitch must be > 0, got {pitch}")
     meshes = [_load_mesh(g) for g in link.geometry if g.kind == "mesh"]
@@ -206,10 +209,10 @@ def voxelize_link(link: MovingLink, pitch: float) -> LinkSolid:
     bounds = [m.bounds for m in meshes] + [_primitive_bounds(g) for g in prims]
     lo = np.min([b[0] for b in bounds], axis=0)
     hi = np.max([b[1] for b in bounds], axis=0)
-    # Two empty voxels of margin on each side: the exterior surrounds the solid and
+    # Empty voxels of margin on each side: the exterior surrounds the solid and
     # trilinear samples near the box edge see outside values.
-    origin = np.floor(lo / pitch) * pitch - 2 * pitch
-    shape = np.ceil((hi - origin) / pitch).astype(int) + 2
+    origin = np.floor(lo / pitch) * pitch - margin * pitch
+    shape = np.ceil((hi - origin) / pitch).astype(int) + margin
     sdf = np.full(shape, np.inf, np.float32)
     if prims:
         axes = [origin[d] + (np.arange(shape[d]) + 0.5) * pitch for d in range(3)]
@@ -249,14 +252,14 @@ class LinkShape:
         far = np.maximum(np.abs(self.lo), np.abs(self.hi))
         return float(np.sqrt((far**2).sum()))
 
-    def grid_shape(self, pitch: float) -> np.ndarray:
+    def grid_shape(self, pitch: float, margin: int = MARGIN) -> np.ndarray:
         """Link-grid shape voxelize_link makes at ``pitch`` (float: it may be astronomically large)."""
-        origin = np.floor(self.lo / pitch) * pitch - 2 * pitch
-        return np.ceil((self.hi - origin) / pitch) + 2
+        origin = np.floor(self.lo / pitch) * pitch - margin * pitch
+        return np.ceil((self.hi - origin) / pitch) + margin
 
-    def voxelize_bytes(self, pitch: float) -> float:
+    def voxelize_bytes(self, pitch: float, margin: int = MARGIN) -> float:
         """Peak memory of voxelize_link at ``pitch``."""
-        n = float(np.prod(self.grid_shape(pitch)))
+        n = float(np.prod(self.grid_shape(pitch, margin)))
         if not self.has_mesh:
             return n * PRIMITIVE_BYTES
         points = max((_surface_point_count(e, pitch / SUB / 2) for e in self.mesh_edges), default=0.0)
@@ -284,9 +287,12 @@ def link_shape(link: MovingLink) -> LinkShape | None:
 
 
 # ------------------------------------------------------------------ cache
-def _geometry_key(link: MovingLink, pitch: float) -> str:
+def _geometry_key(link: MovingLink, pitch: float, margin: int = MARGIN) -> str:
     h = hashlib.sha256()
-    h.update(json.dumps({"alg": ALGORITHM, "sub": SUB, "pitch": repr(float(pitch))}).encode())
+    key = {"alg": ALGORITHM, "sub": SUB, "pitch": repr(float(pitch))}
+    if margin != MARGIN:  # the default's entries keep their names
+        key["margin"] = margin
+    h.update(json.dumps(key).encode())
     for g in link.geometry:
         h.update(g.kind.encode())
         h.update(np.asarray(g.origin, np.float64).tobytes())
@@ -296,27 +302,28 @@ def _geometry_key(link: MovingLink, pitch: float) -> str:
     return h.hexdigest()[:32]
 
 
-def link_solids(robot: Robot, pitch: float, cache: Path | None = None, progress=None) -> list[LinkSolid]:
-    """Solids of every moving link, cached on disk by geometry content and pitch; ``progress(1)`` after each."""
+def link_solids(robot: Robot, pitch: float, cache: Path | None = None, progress=None,
+                margin: int = MARGIN) -> list[LinkSolid]:
+    """Solids of every moving link, cached on disk by geometry content, pitch and margin; ``progress(1)`` after each."""
     out = []
     for link in robot.links:
-        out.append(_cached_solid(link, pitch, cache))
+        out.append(_cached_solid(link, pitch, cache, margin))
         if progress is not None:
             progress(1)
     return out
 
 
-def _cached_solid(link: MovingLink, pitch: float, cache: Path | None) -> LinkSolid:
+def _cached_solid(link: MovingLink, pitch: float, cache: Path | None, margin: int = MARGIN) -> LinkSolid:
     path = None
     if cache is not None:
-        path = Path(cache) / "solids" / f"{_geometry_key(link, pitch)}.npz"
+        path = Path(cache) / "solids" / f"{_geometry_key(link, pitch, margin)}.npz"
         if path.is_file():
             try:
                 with np.load(path) as z:
                     return LinkSolid(link.name, z["origin"], float(z["pitch"]), z["sdf"])
             except (OSError, ValueError, KeyError):
                 pass  # a damaged cache entry is rebuilt below
-    solid = voxelize_link(link, pitch)
+    solid = voxelize_link(link, pitch, margin)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")

@@ -23,6 +23,7 @@ from sv.sweep import (
     SweepConfig,
     SweptVolumeEngine,
     footprint,
+    link_margin,
     robot_shapes,
     sweep_poses,
 )
@@ -34,10 +35,12 @@ BAR = (0.3, 0.1, 0.05)  # the issue's bar: 0.05 m thick along the joint axis (z)
 X0, THETA = 0.05, 1.0  # bar spans x in [X0, X0 + 0.3]; turned through [0, THETA] about z
 
 
-def _solid(kind, size, h, estimator, origin=None):
-    """The body's link grid at the engine's pitch for ``estimator`` (h / LINK_DIVISIONS[estimator])."""
+def _solid(kind, size, h, estimator, origin=None, margin=None):
+    """The body's link grid at the engine's pitch and margin for ``estimator`` (h / LINK_DIVISIONS[estimator])."""
     origin = np.eye(4) if origin is None else origin
-    return voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry(kind, origin, size),)), h / LINK_DIVISIONS[estimator])
+    margin = link_margin(SweepConfig(h=h, estimator=estimator)) if margin is None else margin
+    return voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry(kind, origin, size),)), h / LINK_DIVISIONS[estimator],
+                         margin)
 
 
 def _errors(solid, poses, grid, want, estimator):
@@ -74,6 +77,26 @@ def test_rotating_bar_within_3_percent_at_any_phase():
     count = _errors(*_rotating_bar(0.02, "count"), "count")
     assert np.abs(fraction).max() < 0.03, fraction
     assert np.abs(count).max() > 0.10, count  # what the issue reports for counting: whole layers
+
+
+@pytest.mark.parametrize("division", [4, 8])
+def test_fraction_does_not_depend_on_the_link_grids_margin(division):
+    """The ramp reads distances up to h/2 outside a face, so the link grid must reach that far: with the
+    engine's margin (``link_margin``) a wider one changes nothing; with 2 pitches (what h/2 grids need) the
+    ramp was cut off 3h/8 (h/4 grids) or 3h/16 (h/8) outside the faces on the grid's box."""
+    h, size = 0.02, (0.3, 0.1, 0.055)
+    grid = Grid.around(np.zeros(3), 0.25, h)
+    poses = np.eye(4)[None, None]
+    cfg = SweepConfig(h=h, estimator="fraction", link_division=division)
+
+    def sv(margin):
+        body = MovingLink("body", 0, np.eye(4), (Geometry("box", np.eye(4), size),))
+        solid = voxelize_link(body, h / division, margin)
+        return sweep_poses([solid], [poses] * len(PHASES), grid, device="cpu", phases=PHASES * h, estimator="fraction")
+
+    engine, wider, two = sv(link_margin(cfg)), sv(link_margin(cfg) + 3), sv(2)
+    np.testing.assert_allclose(engine, wider, rtol=1e-6)  # float32 samples of the same lattice
+    assert np.abs(two - engine).max() / engine.mean() > 2e-3  # the cut-off the margin removes
 
 
 def test_rotating_bar_through_the_engine(tmp_path):
