@@ -4,7 +4,9 @@
 trajectory's grid, the minimum over time steps and links of the link's signed distance at the
 voxel centre, clamped to [-h/2, h/2] (only that band changes a fraction). ``fraction_volume``
 (one thread per trajectory x grid slab) then sums the smoothed-Heaviside fraction
-clamp(1/2 - d/h, 0, 1) of each voxel. The ramp integrates to the step over a voxel width, so a
+clamp(1/2 - d/h, 0, 1) of each voxel, or 1 for a voxel that was swept through with its six neighbours
+(the minimum over time of a thin part's distance stays above minus half its thickness, so the ramp alone
+would count the inside of a thin part's sweep as partly empty). The ramp integrates to the step over a voxel width, so a
 flat face contributes its exact volume wherever it cuts the lattice (exactly so for faces along
 the grid axes): the error is O(h^2) per unit of surface where counting centres is O(h), and the
 volume varies continuously with the poses (no whole layers appear at once).
@@ -77,6 +79,15 @@ def min_distance_sweep(
                     wp.atomic_min(dist, idx, wp.max(d, -half))
 
 
+@wp.func
+def swept_through(dist: wp.array(dtype=wp.float32), start: int, i: int, j: int, k: int, dims: wp.vec3i) -> bool:
+    """Whether voxel (i, j, k) of the trajectory grid at ``start`` had its centre inside a link at some step
+    (its minimum distance <= 0); a voxel outside the grid had not."""
+    if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+        return False
+    return dist[start + (i * dims[1] + j) * dims[2] + k] <= 0.0
+
+
 @wp.kernel
 def fraction_volume(
     dist: wp.array(dtype=wp.float32),  # (B * cells,) min signed distance per voxel (m), from min_distance_sweep
@@ -88,8 +99,20 @@ def fraction_volume(
     b, i = wp.tid()
     # One slab per thread, summed in float64 in a fixed order: reproducible on every device.
     total = wp.float64(0.0)
-    start = b * cells + i * dims[1] * dims[2]
-    for m in range(dims[1] * dims[2]):
-        f = wp.clamp(0.5 - dist[start + m] / h, 0.0, 1.0)
-        total += wp.float64(f)
+    start = b * cells
+    for j in range(dims[1]):
+        for k in range(dims[2]):
+            d = dist[start + (i * dims[1] + j) * dims[2] + k]
+            f = wp.clamp(0.5 - d / h, 0.0, 1.0)
+            # The minimum over time of a part's distance never goes below minus half its thickness, so the
+            # ramp alone counts the inside of a thin part's sweep as 1/2 + t / 2h. A voxel whose centre and
+            # six neighbours' centres were all inside some link at some step lies inside the swept solid: 1.
+            # (For a thick part's face the outward neighbour is >= h / sqrt(3) farther out, so this only
+            # touches voxels whose ramp is already 1.)
+            if f < 1.0 and d <= 0.0:
+                if (swept_through(dist, start, i - 1, j, k, dims) and swept_through(dist, start, i + 1, j, k, dims)
+                        and swept_through(dist, start, i, j - 1, k, dims) and swept_through(dist, start, i, j + 1, k, dims)
+                        and swept_through(dist, start, i, j, k - 1, dims) and swept_through(dist, start, i, j, k + 1, dims)):
+                    f = 1.0
+            total += wp.float64(f)
     partial[b, i] = total

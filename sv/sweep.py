@@ -60,8 +60,9 @@ DIST_BYTES = 4  # float32 min-distance per voxel of a "fraction" grid
 LINK_DIVISIONS = {"count": 2, "fraction": 4}
 # Bumped when one estimator's numbers change (part of a dataset's key for that estimator only, so the
 # default estimator's datasets keep their keys): fraction 2 = link grids at h/4; 3 = their margin reaches
-# past h/2 (``link_margin``; with 2 pitches the ramp was cut off 3h/8 outside faces on the link grid's box).
-ESTIMATOR_REVISIONS = {"count": 1, "fraction": 3}
+# past h/2 (``link_margin``; with 2 pitches the ramp was cut off 3h/8 outside faces on the link grid's box);
+# 4 = voxels swept through with their six neighbours count whole (kernels/fraction.py: thin parts' sweeps).
+ESTIMATOR_REVISIONS = {"count": 1, "fraction": 4}
 CUDA_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 
