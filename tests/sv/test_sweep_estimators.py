@@ -2,9 +2,10 @@
 
 A bar a few voxels thick is where counting voxel centres fails: its volume jumps by whole
 layers with the grid phase. Errors are RMS over a fixed set of random grid phases.
-Measured (CPU, these phases; bench/perf/sv_estimators.py): static bar 0.055 m thick, fraction
-9.6 / 2.2 / 0.36 % at h = 0.04 / 0.02 / 0.01, count 43 / 11 / 9.1 %; the bar of the issue turned
-1 rad about a joint at h = 0.02: fraction within 0.39 % at every phase, count off by up to 22 %.
+Measured (CPU, these phases, estimator revision 4: h/4 link grids with the margin the ramp needs): static bar
+0.055 m thick, fraction RMS 12.6 / 3.3 / 0.66 % at h = 0.04 / 0.02 / 0.01 (its lattice-aligned edges: the
+worst case), count 43 / 11 / 9.1 %; the bar of the issue turned 1 rad about a joint at h = 0.02: fraction
+within 1.8 % at every phase, count off by up to 22 %.
 """
 
 import math
