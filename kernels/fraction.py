@@ -6,8 +6,8 @@ voxel centre, clamped to [-h/2, h/2] (only that band changes a fraction). ``frac
 (one thread per trajectory x grid slab) then sums the smoothed-Heaviside fraction
 clamp(1/2 - d/h, 0, 1) of each voxel, or 1 for a voxel that was swept through with its six neighbours
 (the minimum over time of a thin part's distance stays above minus half its thickness, so the ramp alone
-would count the inside of a thin part's sweep as partly empty). The ramp integrates to the step over a voxel width, so a
-flat face contributes its exact volume wherever it cuts the lattice (exactly so for faces along
+would count the inside of a thin part's sweep as partly empty). The ramp integrates to the step over a
+voxel width, so a flat face contributes its exact volume wherever it cuts the lattice (exactly so for faces along
 the grid axes): the error is O(h^2) per unit of surface where counting centres is O(h), and the
 volume varies continuously with the poses (no whole layers appear at once).
 """
