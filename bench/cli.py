@@ -10,8 +10,7 @@ import sys
 
 from sv import __version__
 from sv.errors import ConfigError, SVBenchError
-from sv.protocols import PROTOCOLS
-from sv.train import PRECISIONS
+from sv.protocols import PRECISIONS, PROTOCOLS
 
 PROG = "sv-bench"
 

@@ -39,13 +39,12 @@ from pathlib import Path
 from sv import __version__
 from sv.datasets.generate import DataConfig
 from sv.errors import ConfigError
-from sv.protocols import PROTOCOLS
+from sv.protocols import PRECISIONS, PROTOCOLS
 from sv.references import REFERENCES
 from sv.robots.catalogue import NAMES, is_catalogue_name, spec_name
 from sv.robots.limits import RANGE_KEYS, ranges_from_table, read_ranges_file
 from sv.robots.urdf import GEOMETRY_CHOICES
 from sv.settings import read_toml
-from sv.train import PRECISIONS
 
 from .grids import GRIDS, Grid, get
 

@@ -40,8 +40,8 @@ from sv.datasets.generate import DataConfig
 from sv.datasets.store import validation_size
 from sv.errors import ConfigError
 from sv.gains import THRESHOLDS
+from sv.protocols import PRECISIONS
 from sv.protocols import get as get_protocol
-from sv.train import PRECISIONS
 from sv.references import REFERENCES
 from sv.robots.catalogue import PAPER_ROBOTS, spec_name
 
@@ -72,7 +72,7 @@ class Grid:
     # Reference estimators (sv.references) fitted for every robot, data size and seed: what the nets must beat.
     references: tuple[str, ...] = ()
     protocol: str = "paper"  # sv.protocols, for every training task
-    precision: str = "fp32"  # sv.train.PRECISIONS, for every training task
+    precision: str = "fp32"  # sv.protocols.PRECISIONS, for every training task
     # Robots that are only ever transfer targets, in no MT-Net's source set (a new arm beside the paper's four:
     # transfer to it is then always from unseen arms, and the source sets stay the paper's).
     targets: tuple[str, ...] = ()

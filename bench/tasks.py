@@ -17,7 +17,7 @@ task. Source robots are sorted, so ``kuka+wam`` and ``wam+kuka`` are one task.
 A baseline with tuned hyperparameters (``sv-bench run --tuned``) has them in its key,
 ``baseline/tgt=kuka/n=100/ep=12/bs=8/lr=0.0312/ai=0.0047/seed=0/data=3fa2c1d0e9``
 (``repr`` of the floats), and the tag ``sv_tuned_study``; untuned keys have neither.
-A task trained at another precision than float32 (``sv.train.PRECISIONS``) has it in its key,
+A task trained at another precision than float32 (``sv.protocols.PRECISIONS``) has it in its key,
 ``.../ep=100/prec=tf32/seed=0/...``; float32 (the default) keys have none, so they are unchanged.
 Likewise a task of another training protocol than the paper's (``sv.protocols``): ``.../ep=100/proto=modern.2/seed=0/...`` (``Protocol.key_name``: the name and, from revision 2, the revision).
 

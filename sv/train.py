@@ -51,12 +51,11 @@ from .errors import ConfigError, DatasetError
 from .gains import CurveFit, fit_curve
 from .gradnorm import GradNorm
 from .models import N_HIDDEN, InputMap, MTNet, SVNet, transfer_init
-from .protocols import ADAMW_BETAS, ADAMW_EPS, PROTOCOLS, lr_factor
+from .protocols import ADAMW_BETAS, ADAMW_EPS, PRECISIONS, PROTOCOLS, lr_factor
 from .protocols import get as get_protocol
 from .references import best_constant
 
 KINDS = ("baseline", "mt", "transfer")
-PRECISIONS = ("fp32", "tf32")
 STEPS_PER_EPOCH = 100
 NORMALISER_ROBOT = "kuka"
 

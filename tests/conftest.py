@@ -1,6 +1,8 @@
 import contextlib
 import dataclasses
+import fcntl
 import os
+import pickle
 import shutil
 import sqlite3
 import time
@@ -15,6 +17,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def shared_robots_dir() -> Path | None:
     value = os.environ.get("SV_BENCH_ROBOTS_DIR")
     return Path(value) if value and Path(value).is_dir() else None
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``-n N --dist loadgroup`` (tox's default run) a file's tests share one worker, so module fixtures
+    (e.g. tests/bench/test_predict.py's trained nets) are built once; tests that name a group of their own
+    (``xdist_group``, e.g. the served tiny grid of the tracking-server and UI tests) share it across files.
+    xdist reads the marks once collection has finished, after every such hook."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
 
 
 @pytest.fixture
@@ -172,11 +184,31 @@ def tiny_store(tmp_path_factory, _one_torch_thread, _migrated_mlflow_schema) -> 
     the shared store or its dataset changed.
     """
     from sv_bench.grids import get
+
+    grid = get("tiny")
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # Under pytest-xdist the workers of one run share one store: the first to need it builds it (beside
+        # the workers' own temp folders), the others wait on the lock and read what it left.
+        shared = tmp_path_factory.getbasetemp().parent
+        with open(shared / "tiny-store.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            built = shared / "tiny-store.pickle"
+            if not built.exists():
+                built.write_bytes(pickle.dumps(dataclasses.replace(_build_tiny_store(shared / "tiny-store", grid),
+                                                                   grid=None)))  # the grid is rebuilt below
+            store = dataclasses.replace(pickle.loads(built.read_bytes()), grid=grid)
+    else:
+        store = _build_tiny_store(tmp_path_factory.mktemp("tiny-store"), grid)
+    before = _store_fingerprint(store)
+    yield store
+    assert _store_fingerprint(store) == before, "a test wrote into the shared tiny_store: give it tiny_store_copy"
+
+
+def _build_tiny_store(root: Path, grid) -> TinyStore:
     from sv_bench.run import run_grid
     from sv.tracking import Tracker
 
-    root = tmp_path_factory.mktemp("tiny-store")
-    grid = get("tiny")
+    root.mkdir(parents=True, exist_ok=True)
     uri = f"sqlite:///{root}/mlflow.db"
     # _isolated is per test: for the length of this run the env points at the store's own folders.
     with pytest.MonkeyPatch.context() as mp:
@@ -189,10 +221,7 @@ def tiny_store(tmp_path_factory, _one_torch_thread, _migrated_mlflow_schema) -> 
         seconds = time.perf_counter() - t0
         data_run = Tracker(uri).find_run(grid.data_task(grid.data_id()).key)
     assert res.count("finished") == len(res.outcomes), {k: (o.status, o.reason) for k, o in res.outcomes.items()}
-    store = TinyStore(root, uri, root / "data", Path(data_run.tags["dataset_path"]), grid, res, seconds)
-    before = _store_fingerprint(store)
-    yield store
-    assert _store_fingerprint(store) == before, "a test wrote into the shared tiny_store: give it tiny_store_copy"
+    return TinyStore(root, uri, root / "data", Path(data_run.tags["dataset_path"]), grid, res, seconds)
 
 
 def copy_tiny_store(store: TinyStore, dest: Path) -> TinyStore:

@@ -66,35 +66,44 @@ def test_run_with_data_needs_no_generation(tiny_store, tmp_path):
     assert data_run.tags["dataset_path"] == str(made.resolve())
 
 
-def test_time_limit_stops_then_resumes_to_the_same_runs(tmp_path):
+def test_time_limit_stops_then_resumes_to_the_same_runs(tiny_store, tmp_path):
     grid = get("tiny")
     uri = f"sqlite:///{tmp_path}/m.db"
     data_dir = tmp_path / "data"
+    # The session's tiny dataset, pinned (--data): the limit is on training tasks, and generation is not what
+    # is tested here (test_sigkills_in_every_phase_lose_nothing kills and resumes it).
+    data = _generated(tiny_store, tmp_path)
     # A limit already past: nothing starts, stage 2 is not attempted, the parent run says why.
     with make_executor("batched", time_limit=1e-6) as ex:
-        first = run_grid(grid, tracking_uri=uri, data_dir=data_dir, progress=False, executor=ex)
+        first = run_grid(grid, tracking_uri=uri, data_dir=data_dir, data=data, progress=False, executor=ex)
     assert first.count("stopped") == len(first.outcomes) == len(grid.stage1(1, grid.data_id()))
     assert not _finished_keys(uri)
     parent = Tracker(uri).get_run(first.parent_run_id)
     assert parent.status == "KILLED" and "--time-limit" in parent.tags["failure_reason"]
     # The rerun does everything, once.
     with make_executor("batched") as ex:
-        second = run_grid(grid, tracking_uri=uri, data_dir=data_dir, progress=False, executor=ex)
+        second = run_grid(grid, tracking_uri=uri, data_dir=data_dir, data=data, progress=False, executor=ex)
     assert second.count("failed", "blocked", "stopped") == 0
     keys = _finished_keys(uri)
     assert set(keys.values()) == {1} and len(keys) == len(second.outcomes)
 
 
-def test_time_limit_cli_exit_status_and_bad_values(tmp_path):
+def test_time_limit_cli_exit_status_and_bad_values(tmp_path, capsys):
+    # The exit status as a shell sees it: a real process.
     out = _cli("run", "--grid", "tiny", "--time-limit", "0.000001", "--quiet",
                "--tracking-uri", f"sqlite:///{tmp_path}/m.db", cwd=tmp_path)
     assert out.returncode == 3, out.stderr
     assert "--time-limit reached" in out.stderr and "Traceback" not in out.stderr
+    # The refusals are main()'s return value and stderr (the console script returns main()): in-process, without
+    # a process start of its own (~5 s of imports each on 2 cores).
+    from sv_bench.cli import main
+
     for args, msg in ((["--time-limit", "0"], "--time-limit must be > 0"),
                       (["--max-batch", "4"], "--max-batch is for --executor batched"),
                       (["--executor", "ray", "--time-limit", "5"], "--time-limit is for --executor local or batched")):
-        bad = _cli("run", "--grid", "tiny", *args, "--tracking-uri", f"sqlite:///{tmp_path}/b.db", cwd=tmp_path)
-        assert bad.returncode == 2 and msg in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        rc = main(["run", "--grid", "tiny", *args, "--tracking-uri", f"sqlite:///{tmp_path}/b.db"])
+        err = capsys.readouterr().err
+        assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1, err
         assert not (tmp_path / "b.db").exists()
 
 

@@ -410,3 +410,13 @@ def test_python_dash_m_sv_bench_is_the_cli():
     proc = subprocess.run([sys.executable, "-m", "sv_bench", "--version"], capture_output=True, text=True, timeout=120,
                           check=False)
     assert proc.returncode == 0 and proc.stdout.strip() == f"sv-bench {__version__}", proc.stderr
+
+
+def test_help_version_and_argument_errors_need_no_torch():
+    """`sv-bench --version`, `--help` and a refused argument answer without importing torch, pandas or mlflow
+    (they took 5 s of imports on 2 cores when the parser read sv.train.PRECISIONS)."""
+    code = ("import sys\nfrom sv_bench.cli import main\n"
+            "codes = [main(['--version']), main(['run', '--help']), main(['run', '--grid', 'tiny', '--workers', '0'])]\n"
+            "print(codes, sorted(m for m in ('torch', 'pandas', 'mlflow', 'warp') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert proc.returncode == 0 and proc.stdout.strip().splitlines()[-1] == "[0, 0, 2] []", proc.stdout + proc.stderr

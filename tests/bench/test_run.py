@@ -108,6 +108,7 @@ def _counts(tr, leave_out: set[str] = frozenset()):
     return Counter(r.status for r in runs), runs
 
 
+@pytest.mark.faults
 @pytest.mark.timeout(600)
 def test_kill_dash_nine_mid_grid_then_rerun(tiny_store_copy, tmp_path):
     """SIGKILL the invocation (not its workers) mid-grid: the workers die with it, the rerun marks

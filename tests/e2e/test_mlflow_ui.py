@@ -81,6 +81,7 @@ def _close_assistant(driver) -> None:
             pass
 
 
+@pytest.mark.xdist_group("served-tiny-grid")  # one server and grid run for both files
 @pytest.mark.timeout(300)
 def test_mlflow_ui_lists_grid_and_compares_baseline_with_transfer(served_ui, browser, tmp_path):
     from selenium.common.exceptions import TimeoutException

@@ -107,11 +107,13 @@ def served(tmp_path_factory):
     yield shared
 
 
+@pytest.mark.xdist_group("served-tiny-grid")  # one server and grid run for both files
 @pytest.mark.timeout(300)
 def test_tiny_grid_logs_everything_to_one_tracking_server(served):
     grid, res, url = served.grid, served.result, served.server.url
     n_tasks = len(grid.stage1(1, "x")) + len(grid.stage2({2: (1, 1)}, 1, "x"))
-    assert res.count("finished") == n_tasks, {k: (o.status, o.reason) for k, o in res.outcomes.items()}
+    assert res.count("finished") == n_tasks, {k: (o.status, o.reason) for k, o in res.outcomes.items()
+                                              if o.status != "finished"}
     tracker = Tracker(url)
     assert tracker.uri == url
     parent = tracker.get_run(res.parent_run_id)

@@ -315,6 +315,7 @@ class _DyingExecutor(BatchedExecutor):
         return [Outcome(t.key, "finished", f"run-{t.target}", None) for t in group]
 
 
+@pytest.mark.faults
 def test_batched_workers_survive_a_dead_worker_process():
     """A worker killed mid-group fails its group with a reason, and the executor goes on with a fresh
     pool (a grid's two stages share one executor)."""

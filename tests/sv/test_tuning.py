@@ -166,6 +166,7 @@ def test_a_study_that_selected_on_the_eval_split_is_not_continued(small):
     assert len(load_study("old", small["storage"]).trials) == 1  # nothing ran
 
 
+@pytest.mark.faults
 def test_tuners_creating_one_new_storage_at_once_all_succeed(tmp_path):
     """Optuna builds a new SQLite schema in steps; two tuners starting together on a new file used to
     crash one of them. The storage is now built aside and linked into place."""
