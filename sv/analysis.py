@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -307,13 +308,21 @@ def evaluate_claims(robots: Sequence[str], ks: Mapping[str, tuple[np.ndarray, np
     return rows
 
 
-def claims_from_frames(table5, proxy, neuron) -> list[dict]:
-    """``evaluate_claims`` on the analysis folder's own tables, with ``seeds_holding`` (the seeds on which each
-    claim holds alone): the one way the claims are computed, so claims.csv can be recomputed from
-    table5.csv, distance_proxy.csv and neuron_proxy.csv (pandas frames of those files' columns).
+@dataclass(frozen=True)
+class FrameSummaries:
+    """What the claims (and the report's tables) read from table5.csv and neuron_proxy.csv, per seed and averaged."""
 
-    The claims use the seed-averaged KS matrices and top-rank summaries; the Eq. 5 proxy is on the true SVs
-    (seed-independent)."""
+    robots: list[str]  # K, B, W, S order (robot_order)
+    seeds: list[int]
+    ks: dict  # seed -> layer -> (p, D) matrices over robots, diagonal 1 and 0 as ks_matrix gives
+    mean_ks: dict  # layer -> (p, D), the mean over seeds (layers every seed has)
+    tops: dict  # seed -> layer -> robot -> top-rank summary (top_summary of the neuron-wise proxy)
+    top: dict  # layer -> robot -> the mean over seeds of tops
+
+
+def summaries_from_frames(table5, neuron) -> FrameSummaries:
+    """The seed-wise and seed-averaged KS matrices and top-rank summaries, from the analysis folder's own tables
+    (pandas frames of table5.csv's and neuron_proxy.csv's columns): the one place they are computed."""
     robots = robot_order(sorted(set(table5["robot_a"]) | set(table5["robot_b"])))
     idx = {r: i for i, r in enumerate(robots)}
     seeds = sorted(int(s) for s in table5["seed"].unique())
@@ -326,15 +335,27 @@ def claims_from_frames(table5, proxy, neuron) -> list[dict]:
         ks.setdefault(int(s), {})[layer] = (p, d)
     mean_ks = {l: (np.mean([ks[s][l][0] for s in seeds], axis=0), np.mean([ks[s][l][1] for s in seeds], axis=0))
                for l in HIDDEN_LAYERS if all(l in ks[s] for s in seeds)}
-    proxy_true = {str(r): float(v) for r, v in zip(proxy["robot"], proxy["proxy_true_litres"])} if len(proxy) else {}
     tops = {}  # seed -> layer -> robot -> top-rank summary, ranks in order
     for (s, layer, r), part in neuron.groupby(["seed", "layer", "robot"]):
         tops.setdefault(int(s), {}).setdefault(layer, {})[r] = top_summary(part.sort_values("rank")["distance"])
     tops = {s: {l: {r: t[r] for r in robots if r in t} for l, t in per.items()} for s, per in tops.items()}  # K, B, W, S
     top = ({l: {r: float(np.mean([tops[s][l][r] for s in seeds])) for r in robots if r in tops[seeds[0]][l]}
             for l in sorted(tops[seeds[0]])} if tops else {})
-    claims = evaluate_claims(robots, mean_ks, proxy_true, top)
-    alone = {s: {c["claim"]: c["verdict"] for c in evaluate_claims(robots, ks[s], proxy_true, tops.get(s, {}))}
+    return FrameSummaries(robots, seeds, ks, mean_ks, tops, top)
+
+
+def claims_from_frames(table5, proxy, neuron) -> list[dict]:
+    """``evaluate_claims`` on the analysis folder's own tables, with ``seeds_holding`` (the seeds on which each
+    claim holds alone): the one way the claims are computed, so claims.csv can be recomputed from
+    table5.csv, distance_proxy.csv and neuron_proxy.csv (pandas frames of those files' columns).
+
+    The claims use the seed-averaged KS matrices and top-rank summaries; the Eq. 5 proxy is on the true SVs
+    (seed-independent)."""
+    sm = summaries_from_frames(table5, neuron)
+    robots, seeds = sm.robots, sm.seeds
+    proxy_true = {str(r): float(v) for r, v in zip(proxy["robot"], proxy["proxy_true_litres"])} if len(proxy) else {}
+    claims = evaluate_claims(robots, sm.mean_ks, proxy_true, sm.top)
+    alone = {s: {c["claim"]: c["verdict"] for c in evaluate_claims(robots, sm.ks[s], proxy_true, sm.tops.get(s, {}))}
              for s in seeds}
     for c in claims:
         c["seeds_holding"] = f"{sum(alone[s].get(c['claim']) == 'holds' for s in seeds)}/{len(seeds)}"

@@ -35,8 +35,8 @@ from sv.analysis import (
     offdiag_mean,
     paper_p,
     robot_order,
+    summaries_from_frames,
     sweep_pairs,
-    top_summary,
     true_sv_sequences,
 )
 from sv.errors import ConfigError
@@ -330,13 +330,11 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
                  for s in neuron for l, per in neuron[s].items() for r, d in per.items() for k, v in enumerate(d)]
         neuron_df = pd.DataFrame(nrows, columns=["seed", "layer", "robot", "rank", "distance"])
         (folder / "neuron_proxy.csv").write_text(_csv(neuron_df))
-        top = {l: {r: float(np.mean([top_summary(neuron[s][l][r]) for s in seeds_used])) for r in neuron[seeds_used[0]][l]}
-               for l in neuron[seeds_used[0]]} if neuron else {}
+        summaries = summaries_from_frames(t5, neuron_df)  # the seed-averaged KS matrices and top ranks, as the claims
+        top = summaries.top
         total = {l: {r: float(np.mean([distance_proxy(neuron[s][l][r], 0 * neuron[s][l][r]) for s in seeds_used]))
                      for r in neuron[seeds_used[0]][l]} for l in neuron[seeds_used[0]]} if neuron else {}
 
-        mean_ks = {l: (np.mean([ks[s][l][0] for s in seeds_used], axis=0),
-                       np.mean([ks[s][l][1] for s in seeds_used], axis=0)) for l in HIDDEN_LAYERS}
         claims = claims_from_frames(t5, prox, neuron_df)  # from the tables as written: tests recompute claims.csv
         (folder / "claims.csv").write_text(_csv(pd.DataFrame(claims, columns=["claim", "verdict", "evidence", "rule",
                                                                               "paper", "seeds_holding"])))
@@ -361,7 +359,7 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
         if run is not None:
             with run:
                 metrics = {f"proxy_true_{r}": v for r, v in proxy_true.items() if r != REFERENCE}
-                metrics.update({f"mean_offdiag_p_{l}": offdiag_mean(mean_ks[l][0]) for l in HIDDEN_LAYERS})
+                metrics.update({f"mean_offdiag_p_{l}": offdiag_mean(p) for l, (p, _) in summaries.mean_ks.items()})
                 run.log_metrics(0, metrics)
                 run.set_tags({f"claim_{c['claim'][1:c['claim'].index(')')]}": c["verdict"] for c in claims})
                 for f in sorted(folder.iterdir()):
