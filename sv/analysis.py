@@ -351,7 +351,11 @@ def claims_from_frames(table5, proxy, neuron) -> list[dict]:
 
     The claims use the seed-averaged KS matrices and top-rank summaries; the Eq. 5 proxy is on the true SVs
     (seed-independent)."""
-    sm = summaries_from_frames(table5, neuron)
+    return claims_from_summaries(summaries_from_frames(table5, neuron), proxy)
+
+
+def claims_from_summaries(sm: FrameSummaries, proxy) -> list[dict]:
+    """``claims_from_frames`` for summaries already computed (``summaries_from_frames``)."""
     robots, seeds = sm.robots, sm.seeds
     proxy_true = {str(r): float(v) for r, v in zip(proxy["robot"], proxy["proxy_true_litres"])} if len(proxy) else {}
     claims = evaluate_claims(robots, sm.mean_ks, proxy_true, sm.top)

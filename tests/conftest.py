@@ -194,9 +194,8 @@ def tiny_store(tmp_path_factory, _one_torch_thread, _migrated_mlflow_schema) -> 
             fcntl.flock(lock, fcntl.LOCK_EX)
             built = shared / "tiny-store.pickle"
             if not built.exists():
-                built.write_bytes(pickle.dumps(dataclasses.replace(_build_tiny_store(shared / "tiny-store", grid),
-                                                                   grid=None)))  # the grid is rebuilt below
-            store = dataclasses.replace(pickle.loads(built.read_bytes()), grid=grid)
+                built.write_bytes(pickle.dumps(_build_tiny_store(shared / "tiny-store", grid)))
+            store = pickle.loads(built.read_bytes())
     else:
         store = _build_tiny_store(tmp_path_factory.mktemp("tiny-store"), grid)
     before = _store_fingerprint(store)

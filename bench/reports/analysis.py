@@ -24,7 +24,7 @@ from sv.analysis import (
     REFERENCE,
     SEQUENCES,
     TOP_FRACTION,
-    claims_from_frames,
+    claims_from_summaries,
     cumulative_activations,
     distance_proxy,
     fixed_configuration,
@@ -335,7 +335,7 @@ def run_analysis(session: GridSession, options: AnalysisOptions = AnalysisOption
         total = {l: {r: float(np.mean([distance_proxy(neuron[s][l][r], 0 * neuron[s][l][r]) for s in seeds_used]))
                      for r in neuron[seeds_used[0]][l]} for l in neuron[seeds_used[0]]} if neuron else {}
 
-        claims = claims_from_frames(t5, prox, neuron_df)  # from the tables as written: tests recompute claims.csv
+        claims = claims_from_summaries(summaries, prox)  # from the tables as written: tests recompute claims.csv
         (folder / "claims.csv").write_text(_csv(pd.DataFrame(claims, columns=["claim", "verdict", "evidence", "rule",
                                                                               "paper", "seeds_holding"])))
 
