@@ -2,11 +2,12 @@
 
 ``min_distance_sweep`` (one thread per time step x moving link) keeps, for each voxel of each
 trajectory's grid, the minimum over time steps and links of the link's signed distance at the
-voxel centre, clamped to [-h/2, h/2] (only that band changes a fraction). ``fraction_volume``
-(one thread per trajectory x grid slab) then sums the smoothed-Heaviside fraction
-clamp(1/2 - d/h, 0, 1) of each voxel, or 1 for a voxel that was swept through with its six neighbours
-(the minimum over time of a thin part's distance stays above minus half its thickness, so the ramp alone
-would count the inside of a thin part's sweep as partly empty). The ramp integrates to the step over a
+voxel centre, clamped to [-h/2, h) (the ramp reads [-h/2, h/2]; the depth fit reads outside neighbours
+up to h away). ``fraction_volume`` (one thread per trajectory x grid slab) then sums the smoothed-Heaviside
+fraction clamp(1/2 - d/h, 0, 1) of each voxel, or 1 for a voxel that was swept through with its six
+neighbours, or the ramp of a depth fitted from its outside neighbours where that is clearly deeper (the
+minimum over time of a thin part's distance stays above minus half its thickness, so the ramp alone would
+count the inside and the boundary layer of a thin part's sweep as partly empty). The ramp integrates to the step over a
 voxel width, so a flat face contributes its exact volume wherever it cuts the lattice (exactly so for faces along
 the grid axes): the error is O(h^2) per unit of surface where counting centres is O(h), and the
 volume varies continuously with the poses (no whole layers appear at once).
@@ -30,7 +31,7 @@ def min_distance_sweep(
     h: float,  # voxel size
     dims: wp.vec3i,  # occupancy grid shape
     cells: int,  # voxels per trajectory grid (dims product)
-    dist: wp.array(dtype=wp.float32),  # (B * cells,) in/out: min signed distance (m), starts at h/2
+    dist: wp.array(dtype=wp.float32),  # (B * cells,) in/out: min signed distance (m), starts at h
 ):
     s, l = wp.tid()
     b = step_traj[s]
@@ -55,8 +56,8 @@ def min_distance_sweep(
     base = link_base[l]
     cell0 = b * cells
     # Voxel-centre box of the link grid (every sample in it has its eight neighbours): the link grid's
-    # margin (sv.sweep.link_margin) puts it more than h/2 outside the geometry, so every centre within
-    # h/2 of the surface is inside it and clipping loses no fraction.
+    # margin (sv.sweep.link_margin) puts it more than h outside the geometry, so every centre within
+    # h of the surface is inside it and clipping loses nothing that is read.
     box_lo = lo_l + wp.vec3(0.5, 0.5, 0.5) * pitch
     box_hi = lo_l + ext - wp.vec3(0.5, 0.5, 0.5) * pitch
     dz = wp.transform_vector(Tinv, wp.vec3(0.0, 0.0, h))  # link-frame step along a grid column
@@ -75,17 +76,49 @@ def min_distance_sweep(
                 p = a + dz * float(k)
                 u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
                 d = sample_trilinear(sdf, base, n, u)
-                if d < half:
+                if d < h:
                     wp.atomic_min(dist, idx, wp.max(d, -half))
 
 
 @wp.func
-def swept_through(dist: wp.array(dtype=wp.float32), start: int, i: int, j: int, k: int, dims: wp.vec3i) -> bool:
-    """Whether voxel (i, j, k) of the trajectory grid at ``start`` had its centre inside a link at some step
-    (its minimum distance <= 0); a voxel outside the grid had not."""
+def distance_at(dist: wp.array(dtype=wp.float32), start: int, i: int, j: int, k: int, dims: wp.vec3i, h: float) -> float:
+    """Voxel (i, j, k)'s minimum distance; h (beyond the band) outside the grid."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
-        return False
-    return dist[start + (i * dims[1] + j) * dims[2] + k] <= 0.0
+        return h
+    return dist[start + (i * dims[1] + j) * dims[2] + k]
+
+
+@wp.func
+def _outward(acc: wp.vec4, D: float, h: float) -> wp.vec4:
+    """acc = (sum D, sum D^2, axes, beyond-band flag) over the outward distances D > 0 seen so far."""
+    if D <= 0.0:
+        return acc
+    far = acc[3]
+    if D >= 0.999 * h:
+        far = 1.0
+    return wp.vec4(acc[0] + D, acc[1] + D * D, acc[2] + 1.0, far)
+
+
+@wp.func
+def plane_depth(dx: float, dy: float, dz: float, h: float) -> float:
+    """Signed distance at a voxel centre of the plane seen by its outward neighbours along x, y and z (the
+    larger of each axis' two neighbours' distances), or h where none can be fitted. Outside the swept solid
+    the minimum over time is its exact distance; for a plane with unit normal n the outward neighbour along
+    axis a reads phi + h |n_a|, so sum_a ((D_a - phi) / h)^2 = 1 (axes whose neighbours are both inside
+    count as n_a = 0). Used only for voxels inside, where the stored minimum may be too shallow."""
+    acc = _outward(_outward(_outward(wp.vec4(0.0), dx, h), dy, h), dz, h)
+    if acc[3] > 0.0 or acc[2] == 0.0:
+        return h  # a neighbour beyond the band (its distance is unknown), or none outside
+    disc = acc[0] * acc[0] - acc[2] * (acc[1] - h * h)
+    if disc < 0.0:
+        return h
+    return (acc[0] - wp.sqrt(disc)) / acc[2]
+
+
+# The fitted depth replaces the stored minimum only where it is deeper by more than this (in h): a thin part's
+# minimum is pinned at minus half its thickness, while near concave creases and narrow gaps the plane model
+# itself is too deep by less (measured in reports/performance.md, 2026-12-21).
+FIT_GAP = wp.constant(0.2)
 
 
 @wp.kernel
@@ -108,11 +141,20 @@ def fraction_volume(
             # ramp alone counts the inside of a thin part's sweep as 1/2 + t / 2h. A voxel whose centre and
             # six neighbours' centres were all inside some link at some step lies inside the swept solid: 1.
             # (For a thick part's face the outward neighbour is >= h / sqrt(3) farther out, so this only
-            # touches voxels whose ramp is already 1.)
+            # touches voxels whose ramp is already 1.) At the sweep's boundary, the depth the outside
+            # neighbours see (plane_depth) where it is clearly deeper than the stored minimum.
             if f < 1.0 and d <= 0.0:
-                if (swept_through(dist, start, i - 1, j, k, dims) and swept_through(dist, start, i + 1, j, k, dims)
-                        and swept_through(dist, start, i, j - 1, k, dims) and swept_through(dist, start, i, j + 1, k, dims)
-                        and swept_through(dist, start, i, j, k - 1, dims) and swept_through(dist, start, i, j, k + 1, dims)):
+                xm = distance_at(dist, start, i - 1, j, k, dims, h)
+                xp = distance_at(dist, start, i + 1, j, k, dims, h)
+                ym = distance_at(dist, start, i, j - 1, k, dims, h)
+                yp = distance_at(dist, start, i, j + 1, k, dims, h)
+                zm = distance_at(dist, start, i, j, k - 1, dims, h)
+                zp = distance_at(dist, start, i, j, k + 1, dims, h)
+                if xm <= 0.0 and xp <= 0.0 and ym <= 0.0 and yp <= 0.0 and zm <= 0.0 and zp <= 0.0:
                     f = 1.0
+                else:
+                    phi = plane_depth(wp.max(xm, xp), wp.max(ym, yp), wp.max(zm, zp), h)
+                    if phi < d - FIT_GAP * h:
+                        f = wp.clamp(0.5 - phi / h, 0.0, 1.0)
             total += wp.float64(f)
     partial[b, i] = total

@@ -61,8 +61,9 @@ LINK_DIVISIONS = {"count": 2, "fraction": 4}
 # Bumped when one estimator's numbers change (part of a dataset's key for that estimator only, so the
 # default estimator's datasets keep their keys): fraction 2 = link grids at h/4; 3 = their margin reaches
 # past h/2 (``link_margin``; with 2 pitches the ramp was cut off 3h/8 outside faces on the link grid's box);
-# 4 = voxels swept through with their six neighbours count whole (kernels/fraction.py: thin parts' sweeps).
-ESTIMATOR_REVISIONS = {"count": 1, "fraction": 4}
+# 4 = voxels swept through with their six neighbours count whole (kernels/fraction.py: thin parts' sweeps);
+# 5 = the boundary of a thin part's sweep takes the depth its outside neighbours see (distances kept to h out).
+ESTIMATOR_REVISIONS = {"count": 1, "fraction": 5}
 CUDA_DRIVER_NOTICE = b"Could not find or load the NVIDIA CUDA driver"
 
 
@@ -241,13 +242,14 @@ def link_pitch(config) -> float:
 
 
 def link_margin(config) -> int:
-    """Empty link-grid voxels around each link's geometry for ``config``: the fraction ramp reads distances up to
-    h/2 outside the surface, and the sweep samples a link grid only inside its voxel-centre box (half a pitch in
-    from its faces, where every trilinear sample has its eight neighbours), so that box must reach more than
-    h/2 = division/2 pitches out: division // 2 + 1 pitches (count: only the inside matters, the default 2)."""
+    """Empty link-grid voxels around each link's geometry for ``config``: the fraction estimator reads distances
+    up to h outside the surface (the ramp h/2, the depth fit its neighbours' h), and the sweep samples a link grid
+    only inside its voxel-centre box (half a pitch in from its faces, where every trilinear sample has its eight
+    neighbours), so that box must reach more than h = division pitches out: division + 1 pitches (count: only
+    the inside matters, the default 2)."""
     if config.estimator == "count":
         return MARGIN
-    return max(MARGIN, (config.link_division or LINK_DIVISIONS[config.estimator]) // 2 + 1)
+    return max(MARGIN, (config.link_division or LINK_DIVISIONS[config.estimator]) + 1)
 
 
 def _footprint(robot, config, device, shapes, pairs_per_call, max_travel) -> Footprint:
@@ -418,7 +420,7 @@ def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, de
     flat = np.concatenate([matrices_to_transforms(p) for p in poses])
     if estimator == "fraction":
         phases = np.zeros((len(poses), 3), np.float32) if phases is None else np.asarray(phases, np.float32)
-        dist = wp.full(len(poses) * grid.cells, 0.5 * grid.h, dtype=wp.float32, device=device)
+        dist = wp.full(len(poses) * grid.cells, grid.h, dtype=wp.float32, device=device)
         _min_distance(staged, grid, wp.array(flat, dtype=wp.transformd, device=device),
                       wp.array(traj, dtype=wp.int32, device=device), wp.array(phases, dtype=wp.vec3, device=device),
                       dist, device)
@@ -523,7 +525,7 @@ class SweptVolumeEngine:
         c2 = wp.array(expand(pairs[:, dof:]), dtype=wp.float64, device=d)
         fraction = self.config.estimator == "fraction"
         if fraction:
-            dist = wp.full(len(pairs) * self.grid.cells, 0.5 * self.grid.h, dtype=wp.float32, device=d)
+            dist = wp.full(len(pairs) * self.grid.cells, self.grid.h, dtype=wp.float32, device=d)
             phase = wp.array(fixed_phases(len(pairs), self.grid.h), dtype=wp.vec3, device=d)
         else:
             bits = wp.zeros(len(pairs) * self.grid.words, dtype=wp.uint32, device=d)

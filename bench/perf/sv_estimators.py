@@ -7,7 +7,8 @@
 3. The peer, ``warp.geometry.swept_volume_field`` / ``swept_volume_mesh`` (warp-lang 1.19), on the same
    poses: its exact-mesh signed distance at our voxel centres (counted, and as fractions) and its
    marching-cubes mesh's volume.
-4. With $SV_BENCH_ROBOTS_DIR: the CAD arms, each h against h = min(hs), both estimators.
+4. With $SV_BENCH_ROBOTS_DIR: the CAD arms, each h against h = min(hs) (or --cad-reference-h), both
+   estimators, and the accuracy-per-speed curve over the arms (table; --plot draws it).
 Prints Markdown tables.
 """
 
@@ -30,6 +31,7 @@ from sv.robots.limits import TABLE_I
 from sv.robots.solids import voxelize_link
 from sv.robots.urdf import Geometry, MovingLink
 from sv.sweep import (
+    ESTIMATOR_REVISIONS,
     ESTIMATORS,
     LINK_DIVISIONS,
     Grid,
@@ -68,7 +70,7 @@ def _steps(travel: float, h: float) -> int:
 
 
 def shapes(h: float) -> dict:
-    """name -> (geometry, poses (S, 4, 4), grid, closed-form litres)."""
+    """name -> (geometry or a tuple of them (one rigid body), poses (S, 4, 4), grid, closed-form litres)."""
     out = {}
     size = (0.3, 0.1, 0.055)
     out["static bar 0.3x0.1x0.055"] = (Geometry("box", np.eye(4), size), np.eye(4)[None],
@@ -88,7 +90,21 @@ def shapes(h: float) -> dict:
     poses[:, :3, 3] = np.linspace(0, L, n + 1)[:, None] * DIRECTION
     out["sphere r=0.1 along 0.3"] = (Geometry("sphere", np.eye(4), (r,)), poses, Grid.around(DIRECTION * L / 2, L / 2 + r + h, h),
                                      (4 / 3 * math.pi * r**3 + math.pi * r**2 * L) * 1000)
+    # Concave creases and a narrow gap, where a plane fitted to outside distances is too deep (the depth fit's
+    # worst case): an L of two bars and a block 0.0275 m above its foot, static, tilted off the grid axes.
+    boxes = (((0.15, 0, 0.0275), (0.3, 0.1, 0.055)), ((0.0275, 0, 0.155), (0.055, 0.1, 0.2)), ((0.2, 0, 0.105), (0.03, 0.1, 0.045)))
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler("xyz", [0.3, 0.5, 0.7]).as_matrix()
+    out["L bracket + block, tilted"] = (tuple(Geometry("box", _at(xyz), size) for xyz, size in boxes), tilt[None],
+                                        Grid.around(tilt[:3, :3] @ np.array([0.15, 0, 0.13]), 0.35, h),
+                                        sum(math.prod(size) for _, size in boxes) * 1000)
     return out
+
+
+def _at(xyz) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = xyz
+    return m
 
 
 def convergence(hs, n_phases, device) -> list[dict]:
@@ -97,7 +113,8 @@ def convergence(hs, n_phases, device) -> list[dict]:
     for h in hs:
         for name, (geom, poses, grid, want) in shapes(h).items():
             for est in ESTIMATORS:
-                solid = voxelize_link(MovingLink("body", 0, np.eye(4), (geom,)), h / LINK_DIVISIONS[est],
+                parts = geom if isinstance(geom, tuple) else (geom,)
+                solid = voxelize_link(MovingLink("body", 0, np.eye(4), parts), h / LINK_DIVISIONS[est],
                                       link_margin(SweepConfig(h=h, estimator=est)))  # the engine's grid
                 got = sweep_poses([solid], [poses[:, None]] * n_phases, grid, device=device, phases=phases * h, estimator=est)
                 e = (got - want) / want
@@ -121,9 +138,11 @@ def throughput(device: str, n: int, h: float) -> list[dict]:
     return rows
 
 
-def _mesh(geom: Geometry):
+def _mesh(geom):
     import trimesh
 
+    if isinstance(geom, tuple):  # one body of several parts: their meshes together (winding numbers add up)
+        return trimesh.util.concatenate([_mesh(g) for g in geom])
     if geom.kind == "box":
         m = trimesh.creation.box(extents=geom.size)
     else:
@@ -171,17 +190,32 @@ def peer(hs, device) -> list[dict]:
     return rows
 
 
-def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None) -> list[dict]:
+def _reference(name, robot, pairs, ref_h, device, cache_dir, ref_cache: Path | None) -> np.ndarray:
+    """Per-pair SVs of the CAD reference (fraction at ``ref_h`` with h/2 link grids), read from or added to
+    ``ref_cache`` (JSON): the reference takes minutes per arm and does not change between runs of this script."""
+    key = f"{name} h={ref_h} pairs={len(pairs)} seed=777 fraction-revision={ESTIMATOR_REVISIONS['fraction']}"
+    cached = json.loads(ref_cache.read_text()) if ref_cache is not None and ref_cache.exists() else {}
+    if key in cached:
+        return np.array(cached[key])
+    cfg = SweepConfig(h=ref_h, device=device, estimator="fraction", link_division=2)
+    ref = SweptVolumeEngine(robot, cfg, cache_dir).volumes(pairs)
+    if ref_cache is not None:
+        cached[key] = ref.tolist()
+        ref_cache.write_text(json.dumps(cached, indent=1))
+    return ref
+
+
+def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None, ref_cache=None, repeats=1) -> list[dict]:
     """Each estimator at each h against a reference: ``ref_h`` (fraction with h/2 link grids, which fit in
-    memory at a tiny h), else the estimator itself at the smallest h. Also SV/s of each run."""
+    memory at a tiny h), else the estimator itself at the smallest h. Also SV/s of each run (the median of
+    ``repeats`` timed passes over the pairs, after one warm-up pair)."""
     pairs = sample_pairs(n, TABLE_I, seed=777)  # the pairs of engine_convergence
     rows = []
     for name in robots:
         robot = resolve(name, robots_dir=robots_dir)
         ref = None
         if ref_h is not None:
-            cfg = SweepConfig(h=ref_h, device=device, estimator="fraction", link_division=2)
-            ref = SweptVolumeEngine(robot, cfg, cache_dir).volumes(pairs)
+            ref = _reference(name, robot, pairs, ref_h, device, cache_dir, ref_cache)
             print(f"{name} reference h = {ref_h}: done", file=sys.stderr, flush=True)
             rows.append({"robot": name, "estimator": "fraction, link grids h/2 (reference)", "h": ref_h,
                          "mean_sv_l": float(ref.mean()), "mean_rel_diff": 0.0, "max_rel_diff": 0.0, "mean_signed": 0.0})
@@ -190,9 +224,12 @@ def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None) -> list[dict]:
             for h in hs:
                 engine = SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est), cache_dir)
                 engine.volumes(pairs[:1])  # solids made, kernels compiled: the rate is the sweep's
-                t0 = time.perf_counter()
-                sv[h] = engine.volumes(pairs)
-                rate[h] = len(pairs) / (time.perf_counter() - t0)
+                times = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    sv[h] = engine.volumes(pairs)
+                    times.append(time.perf_counter() - t0)
+                rate[h] = len(pairs) / float(np.median(times))
             print(f"{name} {est}: done", file=sys.stderr, flush=True)
             base = ref if ref is not None else sv[min(hs)]
             for h in hs:
@@ -201,6 +238,48 @@ def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None) -> list[dict]:
                              "mean_rel_diff": float(np.abs(rel).mean()), "max_rel_diff": float(np.abs(rel).max()),
                              "mean_signed": float(rel.mean()), "sv_per_s": rate[h]})
     return rows
+
+
+def curve(rows: list[dict]) -> list[dict]:
+    """Accuracy per speed over the arms: for each estimator and h, the arms' mean absolute error against the
+    reference and their SV/s (pairs over total seconds: the arms' harmonic mean)."""
+    out = []
+    timed = [r for r in rows if "sv_per_s" in r]
+    for est in ESTIMATORS:
+        for h in sorted({r["h"] for r in timed if r["estimator"] == est}, reverse=True):
+            sel = [r for r in timed if r["estimator"] == est and r["h"] == h]
+            out.append({"estimator": est, "h": h, "arms": len(sel),
+                        "mean_abs_err": float(np.mean([r["mean_rel_diff"] for r in sel])),
+                        "max_arm_err": float(max(r["mean_rel_diff"] for r in sel)),
+                        "sv_per_s": float(len(sel) / sum(1.0 / r["sv_per_s"] for r in sel))})
+    return out
+
+
+def plot_curve(rows: list[dict], points: list[dict], path: Path, title: str) -> None:
+    """Error against SV/s, log-log: one panel per arm and one for their mean, a line per estimator, h labelled."""
+    from matplotlib.figure import Figure
+
+    arms = list(dict.fromkeys(r["robot"] for r in rows if "sv_per_s" in r))
+    fig = Figure(figsize=(3.2 * (len(arms) + 1), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(arms) + 1, sharey=True, squeeze=False)[0]
+    panels = [(a, [r for r in rows if r["robot"] == a and "sv_per_s" in r], "mean_rel_diff") for a in arms]
+    panels.append(("mean of the arms", points, "mean_abs_err"))
+    for ax, (label, sel, key) in zip(axes, panels):
+        for i, est in enumerate(ESTIMATORS):
+            pts = sorted((r for r in sel if r["estimator"] == est), key=lambda r: r["sv_per_s"])
+            if not pts:
+                continue
+            x, y = [r["sv_per_s"] for r in pts], [100 * max(r[key], 1e-4) for r in pts]
+            ax.loglog(x, y, "o-", color=f"C{i}", label=est)
+            for r, xi, yi in zip(pts, x, y):
+                ax.annotate(f"{r['h']:g}", (xi, yi), textcoords="offset points", xytext=(3, 3), fontsize=7)
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel("SV/s")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("mean |SV error| vs reference (%)")
+    axes[-1].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.savefig(path, dpi=110)
 
 
 def _shapes_part(out: dict, hs, args, device) -> None:
@@ -224,6 +303,55 @@ def _shapes_part(out: dict, hs, args, device) -> None:
                 print(f"| {r['shape']} | {r['h']} | {r['estimator']} | {100 * r['rel']:+.2f} % | {r['field_seconds']:.2f} |")
 
 
+def limits(rows: list[dict]) -> list[dict]:
+    """Each arm's SV extrapolated to h = 0 from an estimator's two smallest h when they differ by 2x: count's
+    first-order (2 V(h) - V(2h)), fraction's second-order ((4 V(h) - V(2h)) / 3) Richardson limit; beside the
+    reference, a check on it that does not use it (count's error order is the weaker assumption)."""
+    order = {"count": 1, "fraction": 2}
+    out = []
+    for arm in dict.fromkeys(r["robot"] for r in rows):
+        ref = [r["mean_sv_l"] for r in rows if r["robot"] == arm and "sv_per_s" not in r]
+        for est in ESTIMATORS:
+            by_h = {r["h"]: r["mean_sv_l"] for r in rows if r["robot"] == arm and r["estimator"] == est}
+            small = min(by_h, default=None)
+            coarse = next((h for h in by_h if math.isclose(h, 2 * small)), None) if small else None
+            if coarse is None:
+                continue
+            k = 2 ** order[est]
+            lim = (k * by_h[small] - by_h[coarse]) / (k - 1)
+            out.append({"robot": arm, "estimator": est, "from_h": [small, coarse], "order": order[est], "limit_l": lim,
+                        "vs_reference": (lim - ref[0]) / ref[0] if ref else None})
+    return out
+
+
+def _cad_tables(out: dict, plot: Path | None) -> None:
+    """Print the CAD rows, the accuracy-per-speed curve and the h = 0 limits of ``out`` (adding the last two)."""
+    rows, meta = out["cad"], out["cad_meta"]
+    ref, device = meta["reference"], meta["device"]
+    print(f"\n| robot | estimator | h (m) | mean SV (L) | mean rel. diff vs {ref} | mean signed | max rel. diff | SV/s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        rate = f"{r['sv_per_s']:.2f}" if "sv_per_s" in r else "–"
+        print(f"| {r['robot']} | {r['estimator']} | {r['h']} | {r['mean_sv_l']:.2f} | {100 * r['mean_rel_diff']:.2f} % | "
+              f"{100 * r['mean_signed']:+.2f} % | {100 * r['max_rel_diff']:.2f} % | {rate} |")
+    out["curve"] = curve(rows)
+    print(f"\n| estimator | h (m) | arms | mean abs. error vs {ref} | worst arm | SV/s ({device}) |")
+    print("|---|---|---|---|---|---|")
+    for r in out["curve"]:
+        print(f"| {r['estimator']} | {r['h']} | {r['arms']} | {100 * r['mean_abs_err']:.2f} % | "
+              f"{100 * r['max_arm_err']:.2f} % | {r['sv_per_s']:.2f} |")
+    out["limits"] = limits(rows)
+    if out["limits"]:
+        print(f"\n| robot | estimator | h = 0 limit from h (m) | order | limit (L) | vs reference {ref} |")
+        print("|---|---|---|---|---|---|")
+        for r in out["limits"]:
+            vs = "–" if r["vs_reference"] is None else f"{100 * r['vs_reference']:+.2f} %"
+            print(f"| {r['robot']} | {r['estimator']} | {r['from_h'][0]}, {r['from_h'][1]} | {r['order']} | "
+                  f"{r['limit_l']:.2f} | {vs} |")
+    if plot:
+        plot_curve(rows, out["curve"], plot, f"CAD arms, {meta['pairs']} pairs, {device}, against {ref}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hs", default="0.04,0.02,0.01")
@@ -237,8 +365,20 @@ def main() -> int:
     ap.add_argument("--skip-shapes", action="store_true", help="only the CAD arms")
     ap.add_argument("--cad-reference-h", type=float, default=None,
                     help="CAD reference: fraction at this h with h/2 link grids (default: each estimator's smallest h)")
+    ap.add_argument("--cad-reference-cache", type=Path, default=None,
+                    help="JSON of the reference's per-pair SVs, read if it has them, else added to (minutes per arm)")
+    ap.add_argument("--repeats", type=int, default=1, help="CAD SV/s: median of this many timed passes")
+    ap.add_argument("--plot", type=Path, default=None, help="CAD: the error against SV/s curve (PNG)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--summarise", type=Path, default=None,
+                    help="print the CAD tables and curve of an earlier --json (with --plot: draw it) without running")
     args = ap.parse_args()
+    if args.summarise is not None:
+        out = json.loads(args.summarise.read_text())
+        _cad_tables(out, args.plot)
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=2))
+        return 0
     hs = sorted((float(h) for h in args.hs.split(",")), reverse=True)
     device = resolve_device(args.device)
     out = {}
@@ -246,14 +386,10 @@ def main() -> int:
         _shapes_part(out, hs, args, device)
     if os.environ.get("SV_BENCH_ROBOTS_DIR"):
         out["cad"] = cad(hs, os.environ["SV_BENCH_ROBOTS_DIR"], device, args.pairs, args.robots.split(","), args.cache_dir,
-                         args.cad_reference_h)
-        ref = f"h={args.cad_reference_h}" if args.cad_reference_h else f"h={min(hs)}"
-        print(f"\n| robot | estimator | h (m) | mean SV (L) | mean rel. diff vs {ref} | mean signed | max rel. diff | SV/s |")
-        print("|---|---|---|---|---|---|---|---|")
-        for r in out["cad"]:
-            rate = f"{r['sv_per_s']:.2f}" if "sv_per_s" in r else "–"
-            print(f"| {r['robot']} | {r['estimator']} | {r['h']} | {r['mean_sv_l']:.2f} | {100 * r['mean_rel_diff']:.2f} % | "
-                  f"{100 * r['mean_signed']:+.2f} % | {100 * r['max_rel_diff']:.2f} % | {rate} |")
+                         args.cad_reference_h, args.cad_reference_cache, args.repeats)
+        out["cad_meta"] = {"reference": f"h={args.cad_reference_h}" if args.cad_reference_h else f"h={min(hs)}",
+                           "device": device, "pairs": args.pairs}
+        _cad_tables(out, args.plot)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
     return 0

@@ -80,19 +80,21 @@ def test_rotating_bar_within_3_percent_at_any_phase():
     assert np.abs(count).max() > 0.10, count  # what the issue reports for counting: whole layers
 
 
-def test_a_plate_as_thick_as_a_voxel_swept_through_itself():
+@pytest.mark.parametrize("t, worst", [(0.02, 0.015), (0.01, 0.03)])
+def test_a_plate_as_thin_as_a_voxel_or_half_swept_through_itself(t, worst):
     """The minimum over time of a part's signed distance never goes below minus half its thickness, so the ramp
     alone counted the inside of a thin part's sweep as 1/2 + t / 2h per voxel: a plate h thick moved 0.2 m along
-    its normal came out 13.5 % short (phase mean). Voxels whose centre and six neighbours were swept through count
-    whole; what is left is the sweep's boundary layer (-4.1 % measured)."""
-    h, t, travel = 0.02, 0.02, 0.2
+    its normal came out 13.5 % short (phase mean), h/2 thick 36 %. Voxels whose centre and six neighbours were
+    swept through count whole (revision 4: -4.1 % and -14.2 % left, the sweep's boundary layer); there the depth
+    the outside neighbours see replaces the pinned minimum (revision 5: -0.70 % and -1.68 % measured)."""
+    h, travel = 0.02, 0.2
     solid = _solid("box", (0.2, 0.2, t), h, "fraction")
     n = math.ceil(travel / (0.5 * h))  # the engine's step rule
     poses = np.tile(np.eye(4), (n + 1, 1, 1))
     poses[:, 2, 3] = np.linspace(0, travel, n + 1)
     grid = Grid.around(np.array([0.0, 0.0, travel / 2]), 0.2, h)
     e = _errors(solid, poses[:, None], grid, 0.2 * 0.2 * (travel + t) * 1000, "fraction")
-    assert -0.06 < e.mean() < 0.0, e
+    assert abs(e.mean()) < worst, e
 
 
 @pytest.mark.parametrize("division", [4, 8])
