@@ -12,7 +12,14 @@ batch size. For every batch size B of ``--sizes`` the forward pass is timed unde
 warm-up pass first), median of ``--repeats``:
 
 * ``resident``: inputs already on the device, predictions left there (one sync at the end);
-* ``from host`` (CUDA only): a numpy batch copied to the GPU and the predictions copied back, per call.
+* ``from host`` (CUDA only): a numpy batch copied to the GPU and the predictions copied back, per call;
+* ``resident, graph`` (CUDA, ``--graph``): the resident forward captured once as a CUDA graph and replayed
+  (no per-layer launches from Python).
+
+``--precisions fp32,tf32,bf16`` times each: ``fp32`` IEEE float32, ``tf32`` float32 tensors with TF32 tensor-core
+matmuls (CUDA; CPU kernels ignore it), ``bf16`` a bfloat16 copy of the net fed bfloat16 inputs. Each precision's
+eval accuracy is printed beside fp32's (the net is the same; only the arithmetic differs), so the speed-up is
+seen with what it costs.
 
 The engine rate is SV/s for the same robot at the dataset's h on the same device: measured
 here (``--robots-dir``, with warp-lang; same method as ``python -m sv_bench.perf.engine_throughput``, on
@@ -24,6 +31,7 @@ The last column is predictions/s divided by that rate.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import statistics
 import time
@@ -33,7 +41,9 @@ import numpy as np
 import torch
 
 from sv.datasets import load
-from sv.train import TrainConfig, pick_device, train
+from sv.train import TrainConfig, pick_device, precision_mode, train
+
+PRECISIONS = ("fp32", "tf32", "bf16")
 
 
 def sync(device: str) -> None:
@@ -55,24 +65,61 @@ def time_calls(fn, calls: int, device: str, repeats: int) -> float:
     return statistics.median(times)
 
 
-def time_batch(net, host: np.ndarray, calls: int, device: str, repeats: int) -> list[dict]:
-    """The timing rows of one batch size: ``resident`` and, on CUDA, ``from host``.
+def graphed(net, x_dev: torch.Tensor):
+    """The forward on ``x_dev`` captured as a CUDA graph: a call replays it (same input buffer, same output)."""
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):  # warm-up off the default stream, as capture requires
+        for _ in range(2):
+            net(x_dev)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        net(x_dev)
+    return graph.replay
+
+
+def time_batch(net, host: np.ndarray, calls: int, device: str, repeats: int, dtype=torch.float32,
+               graph: bool = False) -> list[dict]:
+    """The timing rows of one batch size: ``resident``, and on CUDA ``from host`` (and ``resident, graph``).
 
     The device copy of the batch is local here, so it is freed on return, before the next
     (larger) batch is allocated, and no closure outlives the tensor it reads.
     """
     B = len(host)
-    x_dev = torch.from_numpy(host).to(device)
+    x_dev = torch.from_numpy(host).to(device, dtype)
     modes = [("resident", lambda: net(x_dev))]
-    if device.startswith("cuda"):
-        modes.append(("from host", lambda: net(torch.from_numpy(host).to(device)).cpu()))
     rows = []
     with torch.inference_mode():
+        if device.startswith("cuda"):
+            modes.append(("from host", lambda: net(torch.from_numpy(host).to(device, dtype)).float().cpu()))
         for mode, fn in modes:
             t = time_calls(fn, calls, device, repeats)
             rows.append({"B": B, "mode": mode, "calls": calls, "seconds": t, "per_s": B * calls / t,
                          "us_per_call": 1e6 * t / calls})
+    if graph and device.startswith("cuda"):
+        with torch.inference_mode():
+            t = time_calls(graphed(net, x_dev), calls, device, repeats)
+        rows.append({"B": B, "mode": "resident, graph", "calls": calls, "seconds": t, "per_s": B * calls / t,
+                     "us_per_call": 1e6 * t / calls})
     return rows
+
+
+def at_precision(net, precision: str):
+    """(net, input dtype) that computes at ``precision``: bf16 is a bfloat16 copy, fp32/tf32 the net itself
+    (tf32 is a matmul flag, set around the timing by ``sv.train.precision_mode``)."""
+    if precision not in PRECISIONS:
+        raise SystemExit(f"--precisions: {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision == "bf16":
+        return copy.deepcopy(net).to(torch.bfloat16), torch.bfloat16
+    return net, torch.float32
+
+
+def eval_accuracy(net, dtype, x: np.ndarray, y_litres: np.ndarray, scale: float, device: str) -> float:
+    """Eval accuracy (percent, sv.train's definition) of ``net`` fed ``dtype`` inputs."""
+    with torch.inference_mode():
+        pred = net(torch.from_numpy(x).to(device, dtype)).float().cpu().numpy().astype(np.float64) * scale
+    return float(100.0 * (1.0 - np.mean(np.abs(pred - y_litres) / y_litres)))
 
 
 def engine_rate(args, robot: str, h: float, device: str) -> tuple[float | None, str]:
@@ -120,8 +167,14 @@ def main() -> int:
     ap.add_argument("--robots-dir", default=None, help="CAD robots, to time the engine here (needs warp-lang)")
     ap.add_argument("--engine-pairs", type=int, default=100)
     ap.add_argument("--engine-json", default=None, help="engine rates from sv_bench.perf.engine_throughput --json")
+    ap.add_argument("--precisions", default="fp32", help=f"comma-separated, of {', '.join(PRECISIONS)}")
+    ap.add_argument("--graph", action="store_true", help="CUDA: also time the resident forward as a CUDA graph")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    precisions = args.precisions.split(",")
+    for p in precisions:
+        if p not in PRECISIONS:
+            ap.error(f"--precisions: {p!r} is not one of {', '.join(PRECISIONS)}")
     device = pick_device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -134,11 +187,17 @@ def main() -> int:
     x_eval = ds.inputs("eval", None).astype(np.float32)
     h = float(ds.meta["config"]["h"]) if "config" in ds.meta else None
 
-    rows = []
-    for B in (int(s) for s in args.sizes.split(",")):
-        host = np.resize(x_eval, (B, x_eval.shape[1]))  # the eval pairs, tiled
-        calls = max(1, min(args.max_calls, -(-args.min_rows // B)))
-        rows += time_batch(net, host, calls, device, args.repeats)
+    y_eval = ds.labels("eval", args.robot, None).astype(np.float64)
+    rows, accuracy = [], {}
+    for precision in precisions:
+        model, dtype = at_precision(net, precision)
+        with precision_mode("tf32" if precision == "tf32" else "fp32"):
+            accuracy[precision] = eval_accuracy(model, dtype, x_eval, y_eval, res.normaliser_litres, device)
+            for B in (int(s) for s in args.sizes.split(",")):
+                host = np.resize(x_eval, (B, x_eval.shape[1]))  # the eval pairs, tiled
+                calls = max(1, min(args.max_calls, -(-args.min_rows // B)))
+                rows += [{"precision": precision, **r}
+                         for r in time_batch(model, host, calls, device, args.repeats, dtype, args.graph)]
 
     rate, source = engine_rate(args, args.robot, h, device)
     dev = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
@@ -147,16 +206,20 @@ def main() -> int:
           f"eval accuracy {res.accuracy:.2f} %; median of {args.repeats}")
     print(f"engine ({args.robot}, h = {h}, {device}): "
           + (f"{rate:.1f} SV/s, {source}" if rate else source) + "\n")
-    print("| batch B | mode | calls timed | predictions/s | us per call | x engine |")
-    print("| ---: | --- | ---: | ---: | ---: | ---: |")
+    for p in precisions:
+        print(f"eval accuracy at {p}: {accuracy[p]:.4f} % ({accuracy[p] - accuracy[precisions[0]]:+.4f} points "
+              f"against {precisions[0]})")
+    print("\n| precision | batch B | mode | calls timed | predictions/s | us per call | x engine |")
+    print("| --- | ---: | --- | ---: | ---: | ---: | ---: |")
     for r in rows:
         r["x_engine"] = r["per_s"] / rate if rate else None
         ratio = "-" if rate is None else f"{r['x_engine']:.3g}"
-        print(f"| {r['B']} | {r['mode']} | {r['calls']} | {r['per_s']:.4g} | {r['us_per_call']:.4g} | {ratio} |")
+        print(f"| {r['precision']} | {r['B']} | {r['mode']} | {r['calls']} | {r['per_s']:.4g} | {r['us_per_call']:.4g} "
+              f"| {ratio} |")
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "device_name": dev, "accuracy": res.accuracy,
                                                "train_s": train_s, "engine_sv_per_s": rate, "engine_source": source,
-                                               "rows": rows}, indent=2))
+                                               "accuracy_by_precision": accuracy, "rows": rows}, indent=2))
     return 0
 
 

@@ -1,0 +1,38 @@
+"""bench/perf/predict_throughput.py's precision modes (the timing itself is a benchmark, not a test)."""
+
+import importlib
+
+import numpy as np
+import torch
+
+from sv.models import SVNet
+
+
+def _module():
+    return importlib.import_module("sv_bench.perf.predict_throughput")
+
+
+def test_bf16_is_a_copy_and_fp32_tf32_are_the_net_itself():
+    m = _module()
+    net = SVNet()
+    copy, dtype = m.at_precision(net, "bf16")
+    assert dtype is torch.bfloat16 and copy is not net
+    assert all(p.dtype == torch.bfloat16 for p in copy.parameters())
+    assert all(p.dtype == torch.float32 for p in net.parameters())  # the timed fp32 net is untouched
+    assert m.at_precision(net, "tf32") == (net, torch.float32) and m.at_precision(net, "fp32") == (net, torch.float32)
+
+
+def test_eval_accuracy_is_sv_trains_definition_and_sees_the_precision():
+    m = _module()
+    torch.manual_seed(0)
+    net = SVNet().eval()
+    x = np.random.default_rng(0).uniform(-2, 2, (256, 14)).astype(np.float32)
+    with torch.inference_mode():
+        pred = net(torch.from_numpy(x)).numpy().astype(np.float64)
+    scale = 300.0
+    y = np.abs(pred) * scale + 50.0  # labels in litres, away from zero
+    want = 100 * (1 - np.mean(np.abs(pred * scale - y) / y))
+    assert abs(m.eval_accuracy(net, torch.float32, x, y, scale, "cpu") - want) < 1e-4
+    bf16, dtype = m.at_precision(net, "bf16")
+    got = m.eval_accuracy(bf16, dtype, x, y, scale, "cpu")
+    assert got != want and abs(got - want) < 5.0  # rounded arithmetic, the same predictor
