@@ -24,6 +24,7 @@ import sv.sweep as sweep
 from sv.robots.catalogue import PAPER_ROBOTS, resolve
 from sv.robots.limits import TABLE_I
 from sv.trajectories import sample_pairs
+from sv_bench.perf.sv_estimators import PAIRS_SEED
 
 
 def _neighbours(d: np.ndarray, h: float) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -119,7 +120,7 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     hs = sorted((float(h) for h in args.hs.split(",")), reverse=True)
-    pairs = sample_pairs(args.pairs, TABLE_I, seed=777)  # the pairs of sv_estimators' CAD part
+    pairs = sample_pairs(args.pairs, TABLE_I, seed=PAIRS_SEED)  # the pairs of sv_estimators' CAD part
     out: dict = {}
     for name in args.robots.split(","):
         robot = resolve(name, robots_dir=os.environ.get("SV_BENCH_ROBOTS_DIR"))

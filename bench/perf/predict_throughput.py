@@ -93,23 +93,18 @@ def time_batch(net, host: np.ndarray, calls: int, device: str, repeats: int, dty
     with torch.inference_mode():
         if device.startswith("cuda"):
             modes.append(("from host", lambda: net(torch.from_numpy(host).to(device, dtype)).float().cpu()))
+            if graph:
+                modes.append(("resident, graph", graphed(net, x_dev)))
         for mode, fn in modes:
             t = time_calls(fn, calls, device, repeats)
             rows.append({"B": B, "mode": mode, "calls": calls, "seconds": t, "per_s": B * calls / t,
                          "us_per_call": 1e6 * t / calls})
-    if graph and device.startswith("cuda"):
-        with torch.inference_mode():
-            t = time_calls(graphed(net, x_dev), calls, device, repeats)
-        rows.append({"B": B, "mode": "resident, graph", "calls": calls, "seconds": t, "per_s": B * calls / t,
-                     "us_per_call": 1e6 * t / calls})
     return rows
 
 
 def at_precision(net, precision: str):
     """(net, input dtype) that computes at ``precision``: bf16 is a bfloat16 copy, fp32/tf32 the net itself
     (tf32 is a matmul flag, set around the timing by ``sv.train.precision_mode``)."""
-    if precision not in PRECISIONS:
-        raise SystemExit(f"--precisions: {precision!r} is not one of {', '.join(PRECISIONS)}")
     if precision == "bf16":
         return copy.deepcopy(net).to(torch.bfloat16), torch.bfloat16
     return net, torch.float32

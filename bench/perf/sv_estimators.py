@@ -44,6 +44,8 @@ from sv.sweep import (
 )
 from sv.trajectories import sample_pairs
 
+# The Table I pairs of the throughput and CAD runs (engine_convergence draws the same ones).
+PAIRS_SEED = 777
 DIRECTION = np.array([1.0, 0.37, 0.23]) / np.linalg.norm([1.0, 0.37, 0.23])
 
 
@@ -125,7 +127,7 @@ def convergence(hs, n_phases, device) -> list[dict]:
 
 def throughput(device: str, n: int, h: float) -> list[dict]:
     robot = resolve("kuka")  # built-in primitive approximation: no CAD needed
-    pairs = sample_pairs(n, TABLE_I, seed=777)
+    pairs = sample_pairs(n, TABLE_I, seed=PAIRS_SEED)
     rows = []
     for est in ESTIMATORS:
         engine = SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est))
@@ -193,7 +195,7 @@ def peer(hs, device) -> list[dict]:
 def _reference(name, robot, pairs, ref_h, device, cache_dir, ref_cache: Path | None) -> np.ndarray:
     """Per-pair SVs of the CAD reference (fraction at ``ref_h`` with h/2 link grids), read from or added to
     ``ref_cache`` (JSON): the reference takes minutes per arm and does not change between runs of this script."""
-    key = f"{name} h={ref_h} pairs={len(pairs)} seed=777 fraction-revision={ESTIMATOR_REVISIONS['fraction']}"
+    key = f"{name} h={ref_h} pairs={len(pairs)} seed={PAIRS_SEED} fraction-revision={ESTIMATOR_REVISIONS['fraction']}"
     cached = json.loads(ref_cache.read_text()) if ref_cache is not None and ref_cache.exists() else {}
     if key in cached:
         return np.array(cached[key])
@@ -209,7 +211,7 @@ def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None, ref_cache=None
     """Each estimator at each h against a reference: ``ref_h`` (fraction with h/2 link grids, which fit in
     memory at a tiny h), else the estimator itself at the smallest h. Also SV/s of each run (the median of
     ``repeats`` timed passes over the pairs, after one warm-up pair)."""
-    pairs = sample_pairs(n, TABLE_I, seed=777)  # the pairs of engine_convergence
+    pairs = sample_pairs(n, TABLE_I, seed=PAIRS_SEED)
     rows = []
     for name in robots:
         robot = resolve(name, robots_dir=robots_dir)
