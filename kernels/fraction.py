@@ -14,7 +14,7 @@ volume varies continuously with the poses (no whole layers appear at once).
 """
 
 import warp as wp
-from sv_kernels.occupancy import column_span, link_transform, sample_trilinear, voxel_range
+from sv_kernels.occupancy import column_span, column_start, link_window, sample_trilinear
 
 
 @wp.kernel
@@ -36,35 +36,20 @@ def min_distance_sweep(
     s, l = wp.tid()
     b = step_traj[s]
     origin = grid_origin + phase[b]
-    T = link_transform(poses[s, l])
-    Tinv = wp.transform_inverse(T)
     n = link_dims[l]
     lo_l = link_origin[l]
     pitch = link_pitch[l]
-    ext = wp.vec3(float(n[0]), float(n[1]), float(n[2])) * pitch
     half = 0.5 * h
-
-    first = voxel_range(T, lo_l, ext, origin, h, dims, 0)  # the voxels the link grid's world AABB covers
-    last = voxel_range(T, lo_l, ext, origin, h, dims, 1)
-    i0 = first[0]
-    j0 = first[1]
-    k0 = first[2]
-    i1 = last[0]
-    j1 = last[1]
-    k1 = last[2]
-
+    # Clipping columns to the link grid's voxel-centre box loses nothing that is read: the grid's margin
+    # (sv.sweep.link_margin) puts that box more than h outside the geometry, so every centre within h of the
+    # surface is inside it.
+    w = link_window(poses[s, l], n, lo_l, pitch, origin, h, dims)
     base = link_base[l]
     cell0 = b * cells
-    # Voxel-centre box of the link grid (every sample in it has its eight neighbours): the link grid's
-    # margin (sv.sweep.link_margin) puts it more than h outside the geometry, so every centre within
-    # h of the surface is inside it and clipping loses nothing that is read.
-    box_lo = lo_l + wp.vec3(0.5, 0.5, 0.5) * pitch
-    box_hi = lo_l + ext - wp.vec3(0.5, 0.5, 0.5) * pitch
-    dz = wp.transform_vector(Tinv, wp.vec3(0.0, 0.0, h))  # link-frame step along a grid column
-    for i in range(i0, i1 + 1):
-        for j in range(j0, j1 + 1):
-            a = wp.transform_point(Tinv, origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, 0.5 * h))
-            span = column_span(a, dz, box_lo, box_hi, k0, k1)
+    for i in range(w.first[0], w.last[0] + 1):
+        for j in range(w.first[1], w.last[1] + 1):
+            a = column_start(w, origin, h, i, j)
+            span = column_span(a, w.dz, w.box_lo, w.box_hi, w.first[2], w.last[2])
             t0 = span[0]
             t1 = span[1]
             if t0 > t1:
@@ -73,7 +58,7 @@ def min_distance_sweep(
                 idx = cell0 + (i * dims[1] + j) * dims[2] + k
                 if dist[idx] <= -half:
                     continue  # already wholly inside: its fraction cannot grow
-                p = a + dz * float(k)
+                p = a + w.dz * float(k)
                 u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
                 d = sample_trilinear(sdf, base, n, u)
                 if d < h:

@@ -85,6 +85,40 @@ def column_span(a: wp.vec3, dz: wp.vec3, box_lo: wp.vec3, box_hi: wp.vec3, k0: i
     return wp.vec2(t0, t1)
 
 
+@wp.struct
+class LinkWindow:
+    """One link at one time step, as the world grid's column walk sees it (both sweep kernels walk it)."""
+
+    Tinv: wp.transform  # world -> link frame
+    first: wp.vec3i  # first voxel (i, j, k) the link grid's world AABB covers, clipped to the grid
+    last: wp.vec3i  # last voxel, likewise
+    box_lo: wp.vec3  # the link grid's voxel-centre box (link frame): every sample in it has its 8 neighbours
+    box_hi: wp.vec3
+    dz: wp.vec3  # link-frame step along a world grid column
+
+
+@wp.func
+def link_window(Td: wp.transformd, n: wp.vec3i, lo_l: wp.vec3, pitch: float, origin: wp.vec3, h: float,
+                dims: wp.vec3i) -> LinkWindow:
+    """The window of a link (frame Td, grid n x pitch from lo_l, link frame) on the grid (origin, h, dims)."""
+    T = link_transform(Td)
+    ext = wp.vec3(float(n[0]), float(n[1]), float(n[2])) * pitch
+    w = LinkWindow()
+    w.Tinv = wp.transform_inverse(T)
+    w.first = voxel_range(T, lo_l, ext, origin, h, dims, 0)
+    w.last = voxel_range(T, lo_l, ext, origin, h, dims, 1)
+    w.box_lo = lo_l + wp.vec3(0.5, 0.5, 0.5) * pitch
+    w.box_hi = lo_l + ext - wp.vec3(0.5, 0.5, 0.5) * pitch
+    w.dz = wp.transform_vector(w.Tinv, wp.vec3(0.0, 0.0, h))
+    return w
+
+
+@wp.func
+def column_start(w: LinkWindow, origin: wp.vec3, h: float, i: int, j: int) -> wp.vec3:
+    """Link-frame centre of voxel (i, j, 0): column (i, j) is column_start + k * w.dz."""
+    return wp.transform_point(w.Tinv, origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, 0.5 * h))
+
+
 @wp.kernel
 def mark_sweep(
     poses: wp.array2d(dtype=wp.transformd),  # (S, L) link frames in the world (root) frame
@@ -105,32 +139,17 @@ def mark_sweep(
     s, l = wp.tid()
     b = step_traj[s]
     origin = grid_origin + phase[b]
-    T = link_transform(poses[s, l])
-    Tinv = wp.transform_inverse(T)
     n = link_dims[l]
     lo_l = link_origin[l]
     pitch = link_pitch[l]
-    ext = wp.vec3(float(n[0]), float(n[1]), float(n[2])) * pitch
-
-    first = voxel_range(T, lo_l, ext, origin, h, dims, 0)  # the voxels the link grid's world AABB covers
-    last = voxel_range(T, lo_l, ext, origin, h, dims, 1)
-    i0 = first[0]
-    j0 = first[1]
-    k0 = first[2]
-    i1 = last[0]
-    j1 = last[1]
-    k1 = last[2]
-
+    # Outside the link grid's voxel-centre box the distance is positive anyway.
+    w = link_window(poses[s, l], n, lo_l, pitch, origin, h, dims)
     base = link_base[l]
     word0 = b * words
-    # Voxel-centre box of the link grid (outside it the distance is positive anyway).
-    box_lo = lo_l + wp.vec3(0.5, 0.5, 0.5) * pitch
-    box_hi = lo_l + ext - wp.vec3(0.5, 0.5, 0.5) * pitch
-    dz = wp.transform_vector(Tinv, wp.vec3(0.0, 0.0, h))  # link-frame step along a grid column
-    for i in range(i0, i1 + 1):
-        for j in range(j0, j1 + 1):
-            a = wp.transform_point(Tinv, origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, 0.5 * h))
-            span = column_span(a, dz, box_lo, box_hi, k0, k1)
+    for i in range(w.first[0], w.last[0] + 1):
+        for j in range(w.first[1], w.last[1] + 1):
+            a = column_start(w, origin, h, i, j)
+            span = column_span(a, w.dz, w.box_lo, w.box_hi, w.first[2], w.last[2])
             t0 = span[0]
             t1 = span[1]
             if t0 > t1:
@@ -141,7 +160,7 @@ def mark_sweep(
                 bit = wp.uint32(1) << wp.uint32(idx & 31)
                 if (bits[word] & bit) != wp.uint32(0):
                     continue  # set by an earlier step: a load is cheaper than 8 samples
-                p = a + dz * float(k)
+                p = a + w.dz * float(k)
                 u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
                 if sample_trilinear(sdf, base, n, u) <= 0.0:
                     old = wp.atomic_or(bits, word, bit)
