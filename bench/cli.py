@@ -99,6 +99,11 @@ def _check_out(path, what: str = "--out") -> None:
 
 
 # ---------------------------------------------------------------- data (engine)
+_STEP_HELP = ("time steps: no point of a moving link moves more than F x h between two steps (default 0.5, in (0, 1]; "
+              "recorded in the dataset key). A part thinner than F x h that moves across its thickness leaves "
+              "voxels between steps: use a smaller F (e.g. 0.25: twice the steps)")
+
+
 def _add_data(sub) -> None:
     p = sub.add_parser("data", help="generate (or reuse) an SV dataset with the Warp engine")
     p.add_argument("--robots", type=_robots_list, default=["kuka", "baxter", "sawyer", "wam"],
@@ -112,6 +117,7 @@ def _add_data(sub) -> None:
     p.add_argument("--estimator", choices=["count", "fraction"], default="count",
                    help="SV estimator: count (voxel centres inside, default) or fraction (sub-voxel, from the "
                         "min signed distance; O(h^2), continuous in the pair; recorded in the dataset key)")
+    p.add_argument("--step-fraction", type=float, default=None, metavar="F", help=_STEP_HELP)
     p.add_argument("--ranges", type=_ranges_value, default="common",
                    help="common: Table I narrowed to the robots' URDF limits (reported); strict: Table I or an error; "
                         "urdf: the robots' own limits; FILE.toml: ranges in degrees (J3 = [min, max]; others: urdf)")
@@ -333,6 +339,8 @@ def _add_sv(sub) -> None:
                    help="URDF geometry to voxelise: visual (default) or collision")
     p.add_argument("--estimator", choices=["count", "fraction"], default="count",
                    help="SV estimator, as `sv-bench data --estimator`: count (default) or fraction (sub-voxel)")
+    p.add_argument("--step-fraction", type=positive_float, default=None, metavar="F",
+                   help="as `sv-bench data --step-fraction` (default 0.5); a dataset's labels reproduce at its own")
     p.add_argument("--robots-dir", type=text, default=None,
                    help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
     p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
@@ -359,7 +367,8 @@ def _cmd_sv(args) -> int:
                disable=True if args.quiet else None)
     try:
         values = exact_sv(robot, x, h=args.h, device=device, robots_dir=args.robots_dir, geometry=args.geometry,
-                          progress=bar.update, estimator=args.estimator)
+                          progress=bar.update, estimator=args.estimator,
+                          step_fraction=args.step_fraction)
     finally:
         bar.close()
     _emit(table(x, {robot.name: values}), args.out)

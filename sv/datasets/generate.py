@@ -132,6 +132,7 @@ class DataConfig:
         return cls(
             robots=tuple(args.robots), n_train=args.train, n_eval=args.eval,
             h=DEFAULT_H if args.h is None else args.h, seed=args.seed, geometry=args.geometry,
+            step_fraction=DEFAULT_STEP_FRACTION if getattr(args, "step_fraction", None) is None else args.step_fraction,
             ranges=ranges, joint_ranges_deg=joints, estimator=getattr(args, "estimator", DEFAULT_ESTIMATOR),
         )
 

@@ -107,6 +107,8 @@ CASES = [  # (edit of the tiny grid file, the one-line error it must give)
     (lambda t: t.replace("small_sizes = [10]", "small_sizes = [10, 10]"), r"grid\.toml: small_sizes has 10 twice"),
     (lambda t: t.replace("sls = [1]", "sls = [4]"), r"grid\.toml: sls must be shared-layer counts in 1\.\.3, got 4"),
     (lambda t: t.replace("h = 0.05", "hh = 0.05"), r"grid\.toml: unknown key 'data\.hh' \(did you mean 'data\.h'\?\)"),
+    (lambda t: t.replace("step_fraction = 0.5", "step_fraction = 2.0"),
+     r"grid\.toml: data\.step_fraction must be in \(0, 1\], got 2\.0"),
     (lambda t: t.replace('ranges = "common"', 'ranges = "common"\nepochs = 8').replace("epochs = 8\n", "", 1),
      r"grid\.toml: unknown key 'data\.epochs' \('epochs' is a top-level key: put it above \[data\]\)"),
     (lambda t: t.replace('ranges = "common"', 'ranges = "wide"'),

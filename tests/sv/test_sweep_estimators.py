@@ -97,6 +97,22 @@ def test_a_plate_as_thin_as_a_voxel_or_half_swept_through_itself(t, worst):
     assert abs(e.mean()) < worst, e
 
 
+def test_a_plate_thinner_than_the_step_needs_a_smaller_step_fraction():
+    """A plate h/4 thick moved along its normal in steps of h/2 (the default step rule) leaves voxel centres between
+    two steps that no step comes near: -43.6 % (phase mean) measured. Half of that is the steps (-22.7 % at h/4,
+    -17.6 % at h/8: what `--step-fraction` buys), the rest its link grid's pitch, h/4, as thick as the plate."""
+    h, travel, t = 0.02, 0.2, 0.005
+    solid = _solid("box", (0.2, 0.2, t), h, "fraction")
+    grid = Grid.around(np.array([0.0, 0.0, travel / 2]), 0.2, h)
+    err = {}
+    for fraction in (0.5, 0.25):
+        n = math.ceil(travel / (fraction * h))
+        poses = np.tile(np.eye(4), (n + 1, 1, 1))
+        poses[:, 2, 3] = np.linspace(0, travel, n + 1)
+        err[fraction] = _errors(solid, poses[:, None], grid, 0.2 * 0.2 * (travel + t) * 1000, "fraction").mean()
+    assert err[0.5] < -0.30 and err[0.25] > -0.30 and err[0.25] - err[0.5] > 0.15, err
+
+
 @pytest.mark.parametrize("division", [4, 8])
 def test_fraction_does_not_depend_on_the_link_grids_margin(division):
     """The ramp reads distances up to h/2 outside a face, so the link grid must reach that far: with the
