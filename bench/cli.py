@@ -102,6 +102,9 @@ def _check_out(path, what: str = "--out") -> None:
 _STEP_HELP = ("time steps: no point of a moving link moves more than F x h between two steps (default 0.5, in (0, 1]; "
               "recorded in the dataset key). A part thinner than F x h that moves across its thickness leaves "
               "voxels between steps: use a smaller F (e.g. 0.25: twice the steps)")
+_DIVISION_HELP = ("link grids at h / N (default: the estimator's, count 2, fraction 4; recorded in the dataset key): "
+                  "parts thinner than h/4 need finer ones (e.g. 8, with a step fraction below their thickness / h; "
+                  "N^3 times the link grids' memory)")
 
 
 def _add_data(sub) -> None:
@@ -118,6 +121,7 @@ def _add_data(sub) -> None:
                    help="SV estimator: count (voxel centres inside, default) or fraction (sub-voxel, from the "
                         "min signed distance; O(h^2), continuous in the pair; recorded in the dataset key)")
     p.add_argument("--step-fraction", type=float, default=None, metavar="F", help=_STEP_HELP)
+    p.add_argument("--link-division", type=int, default=None, metavar="N", help=_DIVISION_HELP)
     p.add_argument("--ranges", type=_ranges_value, default="common",
                    help="common: Table I narrowed to the robots' URDF limits (reported); strict: Table I or an error; "
                         "urdf: the robots' own limits; FILE.toml: ranges in degrees (J3 = [min, max]; others: urdf)")
@@ -341,6 +345,8 @@ def _add_sv(sub) -> None:
                    help="SV estimator, as `sv-bench data --estimator`: count (default) or fraction (sub-voxel)")
     p.add_argument("--step-fraction", type=positive_float, default=None, metavar="F",
                    help="as `sv-bench data --step-fraction` (default 0.5); a dataset's labels reproduce at its own")
+    p.add_argument("--link-division", type=positive_int, default=None, metavar="N",
+                   help="as `sv-bench data --link-division` (default: the estimator's)")
     p.add_argument("--robots-dir", type=text, default=None,
                    help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
     p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
@@ -368,7 +374,7 @@ def _cmd_sv(args) -> int:
     try:
         values = exact_sv(robot, x, h=args.h, device=device, robots_dir=args.robots_dir, geometry=args.geometry,
                           progress=bar.update, estimator=args.estimator,
-                          step_fraction=args.step_fraction)
+                          step_fraction=args.step_fraction, link_division=args.link_division)
     finally:
         bar.close()
     _emit(table(x, {robot.name: values}), args.out)

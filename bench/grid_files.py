@@ -70,6 +70,7 @@ CHECKS: dict[str, tuple[typing.Callable[[object], bool], str]] = {
     "data.n_eval": (lambda v: v >= 1, ">= 1"),
     "data.h": (lambda v: v > 0, "> 0 (metres)"),
     "data.step_fraction": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "data.link_division": (lambda v: v >= 1, ">= 1 (link grids at h / link_division)"),
     "data.seed": (lambda v: 0 <= v <= 2**63 - 1, "in 0..2**63 - 1"),
     "data.geometry": (lambda v: v in GEOMETRY_CHOICES, f"one of {', '.join(GEOMETRY_CHOICES)}"),
 }

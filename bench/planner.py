@@ -282,8 +282,7 @@ def run(dataset_dir, models: Mapping[str, str], out, cfg: PlannerConfig = Planne
     queries, candidates = roadmap(p.ranges, cfg)
     pairs = motion_pairs(queries, candidates)
     pairs_of = [pairs[i * cfg.candidates:(i + 1) * cfg.candidates] for i in range(cfg.queries)]
-    sweep_cfg = SweepConfig(h=data_cfg.h, step_fraction=data_cfg.step_fraction, device=resolve_device(engine_device),
-                            estimator=data_cfg.estimator)
+    sweep_cfg = data_cfg.sweep_config(resolve_device(engine_device))
     x_train = ds.inputs("train").astype(np.float64)
     rows, summary, verdicts, curves = [], [], [], {}
     k_curve = range(1, min(cfg.candidates, 20) + 1)

@@ -371,18 +371,21 @@ def claims_from_summaries(sm: FrameSummaries, proxy) -> list[dict]:
 
 def true_sv_sequences(robots: Sequence[str], pairs: np.ndarray, *, h: float, step_fraction: float, robots_dir=None,
                       device: str | None = "cpu", robot_info: Mapping | None = None, specs: Mapping | None = None,
-                      geometry: str = "visual", estimator: str | None = None) -> tuple[dict, list[str]]:
+                      geometry: str = "visual", estimator: str | None = None,
+                      link_division: int | None = None) -> tuple[dict, list[str]]:
     """{robot: SV litres per row of ``pairs``} from the engine, and notes (source-file mismatches).
 
     ``specs``: {robot name: the spec its dataset resolved, e.g. ``name=arm.urdf:root:tip``} (a URDF robot's
     name alone resolves nothing); ``geometry``: the dataset's link geometry (``DataConfig.geometry``);
-    ``estimator``: the dataset's SV estimator (None: the default), so true and learned SVs measure alike."""
+    ``estimator``, ``link_division``: the dataset's SV estimator and link grids (None: the defaults), so true and
+    learned SVs measure alike."""
     from . import settings
     from .robots.catalogue import resolve
     from .sweep import DEFAULT_ESTIMATOR, SweepConfig, SweptVolumeEngine
 
     out, notes = {}, []
-    cfg = SweepConfig(h=h, step_fraction=step_fraction, device=device, estimator=estimator or DEFAULT_ESTIMATOR)
+    cfg = SweepConfig(h=h, step_fraction=step_fraction, device=device, estimator=estimator or DEFAULT_ESTIMATOR,
+                      link_division=link_division)
     for name in robots:
         robot = resolve((specs or {}).get(name, name), robots_dir=robots_dir, geometry=geometry)
         recorded = (robot_info or {}).get(name, {}).get("sources")

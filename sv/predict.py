@@ -359,11 +359,12 @@ def check_model_name(name: str) -> None:
 # ------------------------------------------------------------------ exact SVs
 def exact_sv(robot, pairs: np.ndarray, h: float | None = None, device: str | None = None,
              robots_dir=None, geometry: str = "visual", cache_dir=None, progress=None,
-             estimator: str | None = None, step_fraction: float | None = None) -> np.ndarray:
+             estimator: str | None = None, step_fraction: float | None = None,
+             link_division: int | None = None) -> np.ndarray:
     """The engine's SV in litres of each pair for ``robot`` (a catalogue name, a URDF spec or a loaded
     ``sv.robots.urdf.Robot``), computed as ``sv.datasets.generate`` computes labels: the same engine, step
-    rule and link solids, so a dataset's labels reproduce exactly at its h, step fraction, geometry, estimator and
-    device."""
+    rule and link solids, so a dataset's labels reproduce exactly at its h, step fraction, link grids, geometry,
+    estimator and device."""
     from . import settings
     from .robots.catalogue import resolve
     from .sweep import (DEFAULT_ESTIMATOR, DEFAULT_H, DEFAULT_STEP_FRACTION, SweepConfig, SweptVolumeEngine,
@@ -371,7 +372,8 @@ def exact_sv(robot, pairs: np.ndarray, h: float | None = None, device: str | Non
 
     cfg = SweepConfig(h=DEFAULT_H if h is None else h,
                       step_fraction=DEFAULT_STEP_FRACTION if step_fraction is None else step_fraction,
-                      device=resolve_device(device), estimator=estimator or DEFAULT_ESTIMATOR)
+                      device=resolve_device(device), estimator=estimator or DEFAULT_ESTIMATOR,
+                      link_division=link_division)
     pairs = check_pairs(pairs)
     r = resolve(robot, robots_dir=robots_dir, geometry=geometry) if isinstance(robot, str) else robot
     engine = SweptVolumeEngine(r, cfg, settings.cache_dir(cache_dir), shapes=robot_shapes(r))

@@ -76,8 +76,7 @@ def main(argv=None) -> int:
         row = {}
         svs = {}
         for device in devices:
-            engine = SweptVolumeEngine(arm, SweepConfig(h=cfg.h, step_fraction=cfg.step_fraction, device=device,
-                                                        estimator=cfg.estimator),
+            engine = SweptVolumeEngine(arm, cfg.sweep_config(device),
                                        settings.cache_dir(args.cache_dir),
                                        shapes=robot_shapes(arm))
             engine.volumes(pairs[:2])  # kernel compile, not timed

@@ -89,7 +89,9 @@ def _dataset_info(tracker, grid, data_id: str, robots_dir) -> dict:
     specs = meta["config"]["robots"] if meta is not None else grid.data.robots
     geometry = meta["config"].get("geometry", "visual") if meta is not None else grid.data.geometry
     estimator = meta["config"].get("estimator", DEFAULT_ESTIMATOR) if meta is not None else grid.data.estimator
-    info.update(specs={spec_name(s) or s: s for s in specs}, geometry=geometry, estimator=estimator)
+    division = meta["config"].get("link_division") if meta is not None else grid.data.link_division
+    info.update(specs={spec_name(s) or s: s for s in specs}, geometry=geometry, estimator=estimator,
+                link_division=division)
     if meta is not None:
         info.update(source=f"{folder}/meta.json", h=float(meta["config"]["h"]),
                     step_fraction=float(meta["config"].get("step_fraction", 0.5)),
@@ -151,24 +153,26 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
         with np.load(path) as f:
             # a file from before the estimator was recorded holds the default estimator's SVs
             made_with = str(f["estimator"]) if "estimator" in f.files else DEFAULT_ESTIMATOR
+            division = int(f["link_division"]) if "link_division" in f.files else None  # 0 in the file: None
+            division = division or None
             same = (f["pairs"].shape == pairs.shape and np.array_equal(f["pairs"], pairs)
                     and float(f["h"]) == float(info["h"]) and float(f["step_fraction"]) == float(info["step_fraction"])
-                    and made_with == info["estimator"])
+                    and made_with == info["estimator"] and division == info.get("link_division"))
             have = [str(r) for r in f["robots"]]
             if not same or any(r not in have for r in robots):
-                raise ConfigError(f"--true-sv {path}: made for other sweeps, h, step fraction, estimator or robots "
+                raise ConfigError(f"--true-sv {path}: made for other sweeps, h, step fraction, estimator, link grids or robots "
                                   f"({', '.join(have)}; {made_with}); "
                                   "delete it to recompute, or give the options it was made with")
             return {r: f[f"sv_{r}"] for r in robots}, [f"true SVs read from {path.name} (sv-bench analyze --true-sv)"]
     out, notes = true_sv_sequences(robots, pairs, h=info["h"], step_fraction=info["step_fraction"],
                                    robots_dir=robots_dir, device=options.device, robot_info=info.get("robot_info"),
                                    specs=info.get("specs"), geometry=info.get("geometry", "visual"),
-                                   estimator=info["estimator"])
+                                   estimator=info["estimator"], link_division=info.get("link_division"))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, pairs=pairs, h=info["h"], step_fraction=info["step_fraction"], robots=np.array(list(out)),
-                 estimator=info["estimator"],
+                 estimator=info["estimator"], link_division=info.get("link_division") or 0,
                  **{f"sv_{r}": v for r, v in out.items()})
         tmp.replace(path)  # never a half-written file under the real name
     return out, notes

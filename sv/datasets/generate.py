@@ -88,6 +88,9 @@ class DataConfig:
     ranges: str = "common"
     joint_ranges_deg: tuple = ()  # ((joint, min_deg, max_deg), ...), sorted by joint; only with ranges="file"
     estimator: str = DEFAULT_ESTIMATOR  # SV estimator of the engine (sv.sweep.ESTIMATORS)
+    # Link grids at h / link_division; None: the estimator's own (sv.sweep.LINK_DIVISIONS). Finer grids for
+    # parts thinner than h/4, which the estimator's grid rounds off (with a step fraction below their thickness).
+    link_division: int | None = None
 
     def __post_init__(self):
         _check_robot_list(self.robots)
@@ -106,7 +109,7 @@ class DataConfig:
         object.__setattr__(self, "joint_ranges_deg", _joint_ranges(self.joint_ranges_deg))
         if (self.ranges == "file") != bool(self.joint_ranges_deg):
             raise ConfigError("joint_ranges_deg (a ranges file's ranges) goes with ranges='file', and only with it")
-        SweepConfig(h=self.h, step_fraction=self.step_fraction, estimator=self.estimator)  # validates h, steps, estimator
+        self.sweep_config()  # validates h, steps, estimator, link grids
         for attr in ("h", "step_fraction"):
             if isinstance(getattr(self, attr), np.generic):
                 object.__setattr__(self, attr, float(getattr(self, attr)))  # json, and the key, take Python floats
@@ -119,7 +122,14 @@ class DataConfig:
             del out["joint_ranges_deg"]
         if self.estimator == DEFAULT_ESTIMATOR:
             del out["estimator"]
+        if self.link_division is None:
+            del out["link_division"]
         return out
+
+    def sweep_config(self, device: str | None = None) -> SweepConfig:
+        """The engine's config for this dataset's labels (one mapping: generation, exact SVs, checks)."""
+        return SweepConfig(h=self.h, step_fraction=self.step_fraction, device=device, estimator=self.estimator,
+                           link_division=self.link_division)
 
     @classmethod
     def from_record(cls, record: dict) -> "DataConfig":
@@ -133,6 +143,7 @@ class DataConfig:
             robots=tuple(args.robots), n_train=args.train, n_eval=args.eval,
             h=DEFAULT_H if args.h is None else args.h, seed=args.seed, geometry=args.geometry,
             step_fraction=DEFAULT_STEP_FRACTION if getattr(args, "step_fraction", None) is None else args.step_fraction,
+            link_division=getattr(args, "link_division", None),
             ranges=ranges, joint_ranges_deg=joints, estimator=getattr(args, "estimator", DEFAULT_ESTIMATOR),
         )
 
@@ -324,7 +335,8 @@ def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
         "sampling_range_notes": notes,
         "step_rule": f"no point of a moving link moves more than {cfg.step_fraction} * h between time steps "
                      f"(bound: sum_j |dq_j| * R_j, R_j = reach beyond joint j)",
-        "voxel_rule": (VOXEL_RULES[cfg.estimator] + f"; link solids: {SOLID_ALGORITHM}"),
+        "voxel_rule": (VOXEL_RULES[cfg.estimator] + f"; link solids: {SOLID_ALGORITHM}"
+                       + ("" if cfg.link_division is None else f"; link grids at h/{cfg.link_division}")),
         "engine_version": ENGINE_VERSION,
         "code_version": __version__,
         "robot_info": {r.name: r.describe() for r in robots},
@@ -436,7 +448,7 @@ def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, packa
     cache = settings.cache_dir(cache_dir)
     settings.check_output_folder(folder, "--out" if out else "dataset folder")
     settings.check_output_folder(cache, "cache folder")
-    sweep_cfg = SweepConfig(h=cfg.h, step_fraction=cfg.step_fraction, device=device, estimator=cfg.estimator)
+    sweep_cfg = cfg.sweep_config(device)
     shapes = {r.name: robot_shapes(r) for r in p.robots}
     check_footprint(dataset_footprint(p, sweep_cfg, device, shapes), _describe(cfg), device)
     t0 = time.perf_counter()

@@ -197,24 +197,28 @@ def test_sv_estimator_fraction_reproduces_a_fraction_dataset(tmp_path, capsys):
     assert not np.array_equal(pd.read_csv(out)["sv_wam"].to_numpy(), want)
 
 
-def test_step_fraction_is_a_data_option_and_sv_reproduces_it(tmp_path, capsys):
-    """`sv-bench data --step-fraction` goes into the dataset's config and key; `sv-bench sv --step-fraction`
-    reproduces those labels exactly, and the default step gives other numbers for the same pairs."""
+def test_step_fraction_and_link_division_are_data_options_and_sv_reproduces_them(tmp_path, capsys):
+    """`sv-bench data --step-fraction --link-division` go into the dataset's config and key; `sv-bench sv` with the
+    same options reproduces its labels exactly, and leaving either out gives other numbers for the same pairs."""
     base = ["data", "--robots", "wam", "--train", "3", "--eval", "3", "--h", "0.1", "--device", "cpu",
             "--robots-dir", "builtin", "--quiet", "--data-dir", tmp_path / "data"]
-    assert cli([*base, "--step-fraction", "0.25"]) == 0
+    options = ["--step-fraction", "0.25", "--link-division", "3"]
+    assert cli([*base, *options]) == 0
     folder = Path(capsys.readouterr().out.strip().splitlines()[-1])
-    assert load(folder).meta["config"]["step_fraction"] == 0.25
+    config = load(folder).meta["config"]
+    assert config["step_fraction"] == 0.25 and config["link_division"] == 3
     assert cli(base) == 0
-    assert Path(capsys.readouterr().out.strip().splitlines()[-1]) != folder  # another key
+    default = Path(capsys.readouterr().out.strip().splitlines()[-1])
+    assert default != folder and "link_division" not in load(default).meta["config"]  # another key; old keys kept
     out = tmp_path / "wam.csv"
     argv = ["sv", "--robot", "wam", "--pairs", folder / "eval.parquet", "--h", "0.1", "--device", "cpu",
             "--robots-dir", "builtin", "--quiet", "--out", out]
     want = load(folder).labels("eval", "wam")
-    assert cli([*argv, "--step-fraction", "0.25"]) == 0
+    assert cli([*argv, *options]) == 0
     np.testing.assert_array_equal(pd.read_csv(out)["sv_wam"].to_numpy(), want)
-    assert cli(argv) == 0
-    assert not np.array_equal(pd.read_csv(out)["sv_wam"].to_numpy(), want)
+    for partial in (options[:2], options[2:]):
+        assert cli([*argv, *partial]) == 0
+        assert not np.array_equal(pd.read_csv(out)["sv_wam"].to_numpy(), want), partial
 
 
 # ------------------------------------------------------------------ a real model server

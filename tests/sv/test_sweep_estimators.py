@@ -97,20 +97,24 @@ def test_a_plate_as_thin_as_a_voxel_or_half_swept_through_itself(t, worst):
     assert abs(e.mean()) < worst, e
 
 
-def test_a_plate_thinner_than_the_step_needs_a_smaller_step_fraction():
+def test_a_plate_thinner_than_a_quarter_voxel_needs_finer_steps_and_link_grids():
     """A plate h/4 thick moved along its normal in steps of h/2 (the default step rule) leaves voxel centres between
-    two steps that no step comes near: -43.6 % (phase mean) measured. Half of that is the steps (-22.7 % at h/4,
-    -17.6 % at h/8: what `--step-fraction` buys), the rest its link grid's pitch, h/4, as thick as the plate."""
+    two steps that no step comes near, and its h/4 link grid (one pitch thick) rounds it off: -43.6 % (phase mean)
+    measured; steps of h/4 (`--step-fraction 0.25`) -22.7 %; with link grids at h/8 as well (`--link-division 8`)
+    -0.82 %. Either alone is not enough (h/8 grids at the default step: -37.6 %)."""
     h, travel, t = 0.02, 0.2, 0.005
-    solid = _solid("box", (0.2, 0.2, t), h, "fraction")
     grid = Grid.around(np.array([0.0, 0.0, travel / 2]), 0.2, h)
     err = {}
-    for fraction in (0.5, 0.25):
+    for division, fraction in ((4, 0.5), (4, 0.25), (8, 0.5), (8, 0.25)):
+        margin = link_margin(SweepConfig(h=h, estimator="fraction", link_division=division))
+        solid = voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry("box", np.eye(4), (0.2, 0.2, t)),)),
+                              h / division, margin)
         n = math.ceil(travel / (fraction * h))
         poses = np.tile(np.eye(4), (n + 1, 1, 1))
         poses[:, 2, 3] = np.linspace(0, travel, n + 1)
-        err[fraction] = _errors(solid, poses[:, None], grid, 0.2 * 0.2 * (travel + t) * 1000, "fraction").mean()
-    assert err[0.5] < -0.30 and err[0.25] > -0.30 and err[0.25] - err[0.5] > 0.15, err
+        err[division, fraction] = _errors(solid, poses[:, None], grid, 0.2 * 0.2 * (travel + t) * 1000, "fraction").mean()
+    assert err[4, 0.5] < -0.30 and err[8, 0.5] < -0.30 and err[4, 0.25] < -0.15, err
+    assert abs(err[8, 0.25]) < 0.02, err
 
 
 @pytest.mark.parametrize("division", [4, 8])

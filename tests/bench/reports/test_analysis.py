@@ -339,11 +339,11 @@ def test_true_sv_file_of_other_sweeps_is_refused(tmp_path, capsys):
     with np.load(sv_file) as f:
         saved = {k: f[k] for k in f.files}
     error = _one_line_error(capsys, [*base, "--increments", "2", "--out", tmp_path / "a"])  # other pairs
-    assert re.search(r"--true-sv .*true\.npz: made for other sweeps, h, step fraction, estimator or robots "
+    assert re.search(r"--true-sv .*true\.npz: made for other sweeps, h, step fraction, estimator, link grids or robots "
                      r"\(kuka, wam, sawyer; count\); delete it to recompute", error), error
     assert _one_line_error(capsys, [*base, "--increments", "1", "--fixed", "midpoint", "--out", tmp_path / "b"]) == error
     for changes in ({"h": np.float64(0.02)}, {"step_fraction": np.float64(0.25)}, {"robots": np.array(["kuka", "wam"])},
-                    {"estimator": np.array("fraction")}):
+                    {"estimator": np.array("fraction")}, {"link_division": np.int64(8)}):
         other = tmp_path / "other.npz"
         np.savez(other, **{**saved, **changes})
         error = _one_line_error(capsys, [*base[:-1], other, "--increments", "1", "--out", tmp_path / "c"])
