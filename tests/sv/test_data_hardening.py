@@ -156,7 +156,8 @@ def test_link_thinner_than_half_h_is_warned():
     shapes = {"arm": {"l6": NS(name="l6", thickness=0.04), "l7": NS(name="l7", thickness=0.02)}}
     out = link_warnings({"arm": NS(vanished=())}, shapes, 0.05)
     assert out == ["arm: link l7 (0.02 m thick) is thinner than half the voxel size h = 0.05 m: may vanish at some "
-                   "poses or be mis-measured; use a smaller --h"]
+                   "poses or be mis-measured; use a smaller --h, or --estimator fraction --step-fraction 0.4 "
+                   "--link-division 8"]
     assert link_warnings({"arm": NS(vanished=())}, shapes, 0.03) == []
 
 
