@@ -254,7 +254,7 @@ def run(dataset_dir, models: Mapping[str, str], out, cfg: PlannerConfig = Planne
     from sv.datasets.generate import DataConfig, plan
     from sv.predict import load as load_model
     from sv.references import fit_metric
-    from sv.sweep import SweepConfig, SweptVolumeEngine, resolve_device, robot_shapes
+    from sv.sweep import SweptVolumeEngine, resolve_device, robot_shapes
 
     ds = load(dataset_dir)
     unknown = sorted(set(models) - set(ds.robots))

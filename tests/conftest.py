@@ -3,6 +3,7 @@ import dataclasses
 import fcntl
 import os
 import pickle
+import re
 import shutil
 import sqlite3
 import time
@@ -264,6 +265,29 @@ def copy_tiny_store(store: TinyStore, dest: Path) -> TinyStore:
 def tiny_store_copy(tiny_store, tmp_path) -> TinyStore:
     """This test's own copy of the session's tiny store: free to add runs, rerun, kill or mark."""
     return copy_tiny_store(tiny_store, tmp_path / "tiny-store")
+
+
+def refused(capsys, argv, match: str | None = None, absent=(), *, alone: bool = False) -> str:
+    """`sv-bench ARGV` refused as the README promises a user error is: exit status 2, no traceback, one
+    ``sv-bench: error:`` line and it last (informational ``sv-bench:`` lines, e.g. "using the built-in
+    APPROXIMATION", may precede it; ``alone``: none may), ``match`` (a regex) found in it, and no path of
+    ``absent`` left behind. Returns the error line."""
+    from sv_bench.cli import main
+
+    code = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    errors = [line for line in lines if line.startswith("sv-bench: error: ")]
+    assert code == 2, (argv, code, err[-2000:])
+    assert "Traceback" not in err, err[-2000:]
+    assert len(errors) == 1 and lines[-1] == errors[0], lines
+    assert all(line.startswith("sv-bench: ") for line in lines), lines
+    assert not alone or len(lines) == 1, lines
+    if match is not None:
+        assert re.search(match, errors[0]), (match, errors[0])
+    for path in absent:
+        assert not Path(path).exists(), f"{path} was left behind"
+    return errors[0]
 
 
 def write_urdf(path: Path, links: list[dict]) -> Path:

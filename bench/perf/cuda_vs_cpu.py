@@ -32,7 +32,7 @@ import numpy as np
 from sv import settings
 from sv.datasets import load
 from sv.datasets.generate import DataConfig, plan
-from sv.sweep import SweepConfig, SweptVolumeEngine, robot_shapes
+from sv.sweep import SweptVolumeEngine, robot_shapes
 from sv.trajectories import sample_pairs
 
 

@@ -10,7 +10,6 @@ import json
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,23 +17,9 @@ import pytest
 from sv_bench.cli import main
 from sv.datasets.store import write_dataset
 from sv.datasets.synthetic import make_synthetic
-from tests.conftest import write_urdf
+from tests.conftest import refused, write_urdf
 
 BOX = '<box size="0.1 0.1 0.1"/>'
-
-
-def _refused(capsys, argv, match, absent=()):
-    code = main([str(a) for a in argv])
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert code == 2, lines
-    # Informational lines (e.g. "using the built-in APPROXIMATION") may precede it; the error is one line.
-    errors = [l for l in lines if l.startswith("sv-bench: error: ")]
-    assert len(errors) == 1 and lines[-1] == errors[0], lines
-    assert all(l.startswith("sv-bench: ") for l in lines), lines
-    assert re.search(match, errors[0]), errors[0]
-    for path in absent:
-        assert not Path(path).exists(), f"{path} was left behind"
-    return errors[0]
 
 
 def _data(tmp_path, robots, *extra):
@@ -53,18 +38,18 @@ def test_urdf_not_xml(tmp_path, capsys):
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='x'><link name='a'>")
     argv, absent = _data(tmp_path, f"{bad}:a:b")
-    _refused(capsys, argv, r"bad\.urdf: not valid XML", absent)
+    refused(capsys, argv, r"bad\.urdf: not valid XML", absent)
 
 
 def test_missing_urdf(tmp_path, capsys):
     argv, absent = _data(tmp_path, f"{tmp_path}/nope.urdf:base:l7")
-    _refused(capsys, argv, r"URDF file .*nope\.urdf does not exist", absent)
+    refused(capsys, argv, r"URDF file .*nope\.urdf does not exist", absent)
 
 
 def test_missing_mesh(tmp_path, capsys):
     arm = _arm(tmp_path, geometry='<mesh filename="meshes/gone.stl"/>')
     argv, absent = _data(tmp_path, f"{arm}:base:l7")
-    _refused(capsys, argv, r"mesh file .*gone\.stl does not exist", absent)
+    refused(capsys, argv, r"mesh file .*gone\.stl does not exist", absent)
 
 
 def test_unreadable_mesh(tmp_path, capsys):
@@ -72,59 +57,59 @@ def test_unreadable_mesh(tmp_path, capsys):
     (tmp_path / "meshes" / "junk.stl").write_bytes(b"\x00\x01not a mesh" * 3)
     arm = _arm(tmp_path, geometry='<mesh filename="meshes/junk.stl"/>')
     argv, absent = _data(tmp_path, f"{arm}:base:l7")
-    _refused(capsys, argv, r"mesh file .*junk\.stl: (unreadable|contains no triangles)", absent)
+    refused(capsys, argv, r"mesh file .*junk\.stl: (unreadable|contains no triangles)", absent)
 
 
 def test_chain_not_found(tmp_path, capsys):
     arm = _arm(tmp_path)
     argv, absent = _data(tmp_path, f"{arm}:base:hand")
-    _refused(capsys, argv, r"tip link 'hand' not found", absent)
+    refused(capsys, argv, r"tip link 'hand' not found", absent)
 
 
 def test_chain_of_six_joints(tmp_path, capsys):
     arm = _arm(tmp_path, n=6)
     argv, absent = _data(tmp_path, f"{arm}:base:l6")
-    _refused(capsys, argv, r"has 6 revolute joints \(j1, j2, j3, j4, j5, j6\); the paper's grid needs 7", absent)
+    refused(capsys, argv, r"has 6 revolute joints \(j1, j2, j3, j4, j5, j6\); the paper's grid needs 7", absent)
 
 
 def test_prismatic_joint_in_chain(tmp_path, capsys):
     arm = _arm(tmp_path, type="prismatic")
     argv, absent = _data(tmp_path, f"{arm}:base:l7")
-    _refused(capsys, argv, r"joint 'j1' in chain base->l7 is prismatic", absent)
+    refused(capsys, argv, r"joint 'j1' in chain base->l7 is prismatic", absent)
 
 
 def test_inverted_limits(tmp_path, capsys):
     arm = _arm(tmp_path, lower=1.0, upper=-1.0)
     argv, absent = _data(tmp_path, f"{arm}:base:l7")
-    _refused(capsys, argv, r"joint 'j1' has inverted limits", absent)
+    refused(capsys, argv, r"joint 'j1' has inverted limits", absent)
 
 
 def test_nan_limits(tmp_path, capsys):
     arm = _arm(tmp_path, upper="nan")
     argv, absent = _data(tmp_path, f"{arm}:base:l7")
-    _refused(capsys, argv, r"joint 'j1' has non-finite limits", absent)
+    refused(capsys, argv, r"joint 'j1' has non-finite limits", absent)
 
 
 def test_table_i_outside_urdf_limits(tmp_path, capsys):
     arm = _arm(tmp_path, lower=-0.5, upper=0.5)
     argv, absent = _data(tmp_path, f"{arm}:base:l7", "--ranges", "strict")
-    _refused(capsys, argv, r"joint j1 limits \[-0\.5000, 0\.5000\] rad do not contain the sampling range J0", absent)
+    refused(capsys, argv, r"joint j1 limits \[-0\.5000, 0\.5000\] rad do not contain the sampling range J0", absent)
 
 
 def test_unknown_robot(tmp_path, capsys):
     argv, absent = _data(tmp_path, "kuka,optimus")
-    _refused(capsys, argv, r"unknown robot 'optimus'", absent)
+    refused(capsys, argv, r"unknown robot 'optimus'", absent)
 
 
 @pytest.mark.parametrize("h", ["0", "-0.02", "nan"])
 def test_voxel_size_not_positive(tmp_path, capsys, h):
     argv, absent = _data(tmp_path, "kuka", "--h", h)
-    _refused(capsys, argv, r"voxel size h must be a positive number of metres", absent)
+    refused(capsys, argv, r"voxel size h must be a positive number of metres", absent)
 
 
 def test_unknown_device(tmp_path, capsys):
     argv, absent = _data(tmp_path, "kuka", "--device", "tpu")
-    _refused(capsys, argv, r"--device must be cpu, cuda or cuda:N, got 'tpu'", absent)
+    refused(capsys, argv, r"--device must be cpu, cuda or cuda:N, got 'tpu'", absent)
 
 
 def test_out_of_disk_leaves_no_dataset(tmp_path, capsys, monkeypatch):
@@ -135,7 +120,7 @@ def test_out_of_disk_leaves_no_dataset(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(gen, "_save_part", full)
     argv, _ = _data(tmp_path, "kuka")
-    _refused(capsys, argv, r"No space left on device")
+    refused(capsys, argv, r"No space left on device")
     assert not list((tmp_path / "d").rglob("meta.json"))
 
 
@@ -158,13 +143,13 @@ def test_nan_in_dataset(tmp_path, capsys):
     labels = {"kuka": np.array([10.0, np.nan] + [20.0] * 18), "wam": np.full(20, 30.0)}
     folder = _write(tmp_path, "nan", labels=labels)
     argv, absent = _train(tmp_path, folder)
-    _refused(capsys, argv, r"train\.parquet: non-finite value in column sv_kuka at row 1", absent)
+    refused(capsys, argv, r"train\.parquet: non-finite value in column sv_kuka at row 1", absent)
 
 
 def test_empty_dataset(tmp_path, capsys):
     folder = _write(tmp_path, "empty", n=0)
     argv, absent = _train(tmp_path, folder)
-    _refused(capsys, argv, r"train\.parquet: empty dataset \(0 rows\)", absent)
+    refused(capsys, argv, r"train\.parquet: empty dataset \(0 rows\)", absent)
 
 
 def test_wrong_columns(tmp_path, capsys):
@@ -177,7 +162,7 @@ def test_wrong_columns(tmp_path, capsys):
     meta["content_hash"] = content_hash(meta)
     (folder / "meta.json").write_text(json.dumps(meta))
     argv, absent = _train(tmp_path, folder)
-    _refused(capsys, argv, r"train\.parquet: missing columns sv_wam", absent)
+    refused(capsys, argv, r"train\.parquet: missing columns sv_wam", absent)
 
 
 def test_tampered_dataset(tmp_path, capsys):
@@ -186,12 +171,12 @@ def test_tampered_dataset(tmp_path, capsys):
     data[-20] ^= 0xFF
     (folder / "eval.parquet").write_bytes(bytes(data))
     argv, absent = _train(tmp_path, folder)
-    _refused(capsys, argv, r"eval\.parquet: sha256 mismatch .*regenerate it with `sv-bench data`", absent)
+    refused(capsys, argv, r"eval\.parquet: sha256 mismatch .*regenerate it with `sv-bench data`", absent)
 
 
 def test_missing_dataset(tmp_path, capsys):
     argv, absent = _train(tmp_path, tmp_path / "nowhere")
-    _refused(capsys, argv, r"dataset folder .*nowhere does not exist", absent)
+    refused(capsys, argv, r"dataset folder .*nowhere does not exist", absent)
 
 
 @pytest.fixture
@@ -202,13 +187,13 @@ def synth(tmp_path):
 
 def test_datasize_larger_than_dataset(tmp_path, capsys, synth):
     argv, absent = _train(tmp_path, synth, "--datasize", 61)
-    _refused(capsys, argv, r"datasize=61 is larger than the training split .* \(60 rows\)", absent)
+    refused(capsys, argv, r"datasize=61 is larger than the training split .* \(60 rows\)", absent)
 
 
 def test_robot_not_in_dataset(tmp_path, capsys, synth):
     argv, absent = _train(tmp_path, synth)
     argv[argv.index("kuka")] = "atlas"
-    _refused(capsys, argv, r"robot 'atlas' is not in dataset", absent)
+    refused(capsys, argv, r"robot 'atlas' is not in dataset", absent)
 
 
 def test_hl_above_sl_and_target_among_sources(tmp_path, capsys, synth):
@@ -218,8 +203,8 @@ def test_hl_above_sl_and_target_among_sources(tmp_path, capsys, synth):
     run_id = re.search(r"run ([0-9a-f]{32})", capsys.readouterr().out).group(1)
     base = ["train", "transfer", "--source", run_id, "--dataset", synth, "--epochs", 1, "--device", "cpu",
             "--tracking-uri", uri]
-    _refused(capsys, base + ["--hl", 2, "--target", "baxter"], r"hl=2 > sl=1")
-    _refused(capsys, base + ["--hl", 1, "--target", "wam"], r"target='wam' is one of the source robots")
+    refused(capsys, base + ["--hl", 2, "--target", "baxter"], r"hl=2 > sl=1")
+    refused(capsys, base + ["--hl", 1, "--target", "wam"], r"target='wam' is one of the source robots")
     from sv.tracking import Tracker
 
     assert len(Tracker(uri).find_runs({}, status=None)) == 1  # only the MT-Net: no half-made transfer runs
@@ -229,7 +214,7 @@ def test_hl_above_sl_and_target_among_sources(tmp_path, capsys, synth):
 def test_unreachable_tracking_server(tmp_path, capsys, synth):
     argv, _ = _train(tmp_path, synth)
     argv[argv.index("--tracking-uri") + 1] = "http://127.0.0.1:9"
-    _refused(capsys, argv, r"tracking server http://127\.0\.0\.1:9 is unreachable")
+    refused(capsys, argv, r"tracking server http://127\.0\.0\.1:9 is unreachable")
 
 
 def test_tracking_uri_not_writable(tmp_path, capsys, synth):
@@ -237,13 +222,13 @@ def test_tracking_uri_not_writable(tmp_path, capsys, synth):
     blocker.write_text("not a folder")
     argv, _ = _train(tmp_path, synth)
     argv[argv.index("--tracking-uri") + 1] = f"sqlite:///{blocker}/mlflow.db"
-    _refused(capsys, argv, r"tracking URI .*: cannot create folder .*file \((File exists|Not a directory)\)")
+    refused(capsys, argv, r"tracking URI .*: cannot create folder .*file \((File exists|Not a directory)\)")
     argv[argv.index("--tracking-uri") + 1] = f"sqlite:///{tmp_path}"
-    _refused(capsys, argv, r"is a folder, not a database file")
+    refused(capsys, argv, r"is a folder, not a database file")
 
 
 def test_unknown_grid(tmp_path, capsys):
-    _refused(capsys, ["run", "--grid", "everything", "--tracking-uri", f"sqlite:///{tmp_path}/g.db"],
+    refused(capsys, ["run", "--grid", "everything", "--tracking-uri", f"sqlite:///{tmp_path}/g.db"],
              r"unknown grid 'everything'; known: full, smoke, tiny", [tmp_path / "g.db"])
 
 

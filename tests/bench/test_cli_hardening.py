@@ -31,6 +31,7 @@ from sv_bench.cli import build_parser, main
 
 from sv.datasets.synthetic import make_synthetic
 from sv.tracking import Tracker
+from tests.conftest import refused
 
 ROOT = Path(__file__).resolve().parents[2]
 UNTUNED = ROOT / "reports" / "tuned_vs_untuned" / "grid" / "untuned"
@@ -50,21 +51,6 @@ def _snapshot(*roots: Path) -> dict[str, tuple[int, int]]:
             elif path.is_dir() and not any(path.iterdir()):
                 out[str(path)] = (-1, 0)  # an empty folder counts as written too
     return out
-
-
-def _refused(capsys, argv, match: str | None = None) -> str:
-    code = main([str(a) for a in argv])
-    captured = capsys.readouterr()
-    err = captured.err.strip().splitlines()
-    errors = [line for line in err if line.startswith("sv-bench: error: ")]
-    assert code == 2, (argv, code, captured.err[-2000:])
-    assert "Traceback" not in captured.err, captured.err[-2000:]
-    # Informational lines ("using the built-in APPROXIMATION") may precede it; the error is one line, last.
-    assert len(errors) == 1 and err[-1] == errors[0], err
-    assert all(line.startswith("sv-bench: ") for line in err), err
-    if match is not None:
-        assert re.search(match, errors[0]), (match, errors[0])
-    return errors[0]
 
 
 def _chattr(flag: str, path: Path) -> bool:
@@ -488,7 +474,7 @@ def test_every_option_is_refused_in_one_line(world, tmp_path, monkeypatch, capsy
         ro.mkdir()
         ctx["ro"] = str(read_only(ro))
     before = _snapshot(tmp_path, world["root"])
-    _refused(capsys, _argv(path, option, value, extra, ctx), match.format(**ctx) if "{" in match else match)
+    refused(capsys, _argv(path, option, value, extra, ctx), match.format(**ctx) if "{" in match else match)
     assert _snapshot(tmp_path, world["root"]) == before, "a refused command wrote something"
     assert not (tmp_path / "mlflow.db").exists() and not (tmp_path / "new.db").exists()
 
@@ -501,18 +487,18 @@ def test_filesystem_tracking_uris_are_refused_everywhere(world, tmp_path, monkey
                  ["run", "--grid", "tiny", "--quiet"], ["tasks", "--grid", "tiny"], ["report", "--grid", "tiny"],
                  ["analyze", "--grid", "tiny"], TUNE_BASE[:-2]):
         argv = [a.format(tmp=tmp_path, ds=world["ds"]) for a in argv]
-        err = _refused(capsys, [*argv, "--tracking-uri", uri], r"is not supported .*; use sqlite:///path/to/"
+        err = refused(capsys, [*argv, "--tracking-uri", uri], r"is not supported .*; use sqlite:///path/to/"
                                                                r"mlflow\.db or http\(s\)://host:port")
         assert "MlflowException" not in err
     monkeypatch.setenv("SV_BENCH_TRACKING_URI", uri)  # the same from the environment
-    _refused(capsys, ["tasks", "--grid", "tiny"], r"is not supported")
+    refused(capsys, ["tasks", "--grid", "tiny"], r"is not supported")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_tune_storage_with_an_unknown_scheme(world, tmp_path, capsys):
     argv = [a.format(tmp=tmp_path, ds=world["ds"]) for a in TUNE_BASE]
     argv[argv.index("--storage") + 1] = "foo://x"
-    err = _refused(capsys, argv, r"--storage foo://x: not a database sv-bench can open")
+    err = refused(capsys, argv, r"--storage foo://x: not a database sv-bench can open")
     assert "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
 
@@ -525,7 +511,7 @@ def test_read_only_artifact_folder_is_refused_before_training(world, tmp_path, c
     capsys.readouterr()
     read_only(tmp_path / "s" / "mlartifacts")
     before = _snapshot(tmp_path)
-    _refused(capsys, train, r"experiment 'sv-bench' at .*: its artifacts \(model\.pt, curves\.png\) cannot be written: "
+    refused(capsys, train, r"experiment 'sv-bench' at .*: its artifacts \(model\.pt, curves\.png\) cannot be written: "
                             r".*mlartifacts is not writable")
     assert _snapshot(tmp_path) == before
     assert len(Tracker(uri, create=False).find_runs({}, status=None)) == 1  # no second run, not even a failed one
@@ -534,7 +520,7 @@ def test_read_only_artifact_folder_is_refused_before_training(world, tmp_path, c
 def test_new_store_beside_a_read_only_artifact_folder(world, tmp_path, capsys, read_only):
     (tmp_path / "s" / "mlartifacts").mkdir(parents=True)
     read_only(tmp_path / "s" / "mlartifacts")
-    _refused(capsys, ["train", "baseline", "--robot", "kuka", "--dataset", world["ds"], "--epochs", "1",
+    refused(capsys, ["train", "baseline", "--robot", "kuka", "--dataset", world["ds"], "--epochs", "1",
                       "--tracking-uri", f"sqlite:///{tmp_path}/s/mlflow.db"], r"cannot be written")
     assert not (tmp_path / "s" / "mlflow.db").exists()
 
@@ -543,13 +529,13 @@ def test_new_store_beside_a_read_only_artifact_folder(world, tmp_path, capsys, r
 def test_output_folder_through_a_file_or_read_only(world, tmp_path, monkeypatch, capsys, read_only, command):
     monkeypatch.chdir(tmp_path)
     base = [command, "--grid", "tiny", "--tracking-uri", world["store"]]
-    _refused(capsys, [*base, "--out", f"{world['afile']}/sub"], r"--out .*afile/sub: cannot create folder")
+    refused(capsys, [*base, "--out", f"{world['afile']}/sub"], r"--out .*afile/sub: cannot create folder")
     (tmp_path / "ro").mkdir()
     ro = read_only(tmp_path / "ro")
-    _refused(capsys, [*base, "--out", f"{ro}/sub"], r"--out .*ro/sub: cannot create folder .* is not writable")
+    refused(capsys, [*base, "--out", f"{ro}/sub"], r"--out .*ro/sub: cannot create folder .* is not writable")
     # The default folder (reports/<grid>...) too: a file named reports in the current folder.
     (tmp_path / "reports").write_text("in the way")
-    _refused(capsys, base, r"(report|analysis) folder reports/tiny.*: cannot create folder")
+    refused(capsys, base, r"(report|analysis) folder reports/tiny.*: cannot create folder")
 
 
 # ------------------------------------------------------------------ a grid's runs, without training
@@ -589,12 +575,12 @@ def test_report_seeds_beyond_the_runs_is_refused_not_counted_failed(fake_tiny_st
     _, uri = fake_tiny_store
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "rep"
-    _refused(capsys, ["report", "--grid", "tiny", "--seeds", "2", "--tracking-uri", uri, "--out", out],
+    refused(capsys, ["report", "--grid", "tiny", "--seeds", "2", "--tracking-uri", uri, "--out", out],
              r"grid tiny: seed 1 of --seeds 2 has no runs at .*; run `sv-bench run --grid tiny --seeds 2` first, "
              r"or report with --seeds 1")
-    _refused(capsys, ["report", "--grid", "tiny", "--seeds", "3", "--tracking-uri", uri, "--out", out],
+    refused(capsys, ["report", "--grid", "tiny", "--seeds", "3", "--tracking-uri", uri, "--out", out],
              r"seeds 1, 2 of --seeds 3 have no runs .*or report with --seeds 1")
-    _refused(capsys, ["analyze", "--grid", "tiny", "--seeds", "2", "--tracking-uri", uri, "--out", out],
+    refused(capsys, ["analyze", "--grid", "tiny", "--seeds", "2", "--tracking-uri", uri, "--out", out],
              r"seed 1 of --seeds 2 has no finished full-data baseline .*or analyze with --seeds 1")
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
@@ -623,12 +609,12 @@ def test_readers_work_on_a_read_only_store_and_count_missing_apart(fake_tiny_sto
 # ------------------------------------------------------------------ readers never create a store
 def test_transfer_from_an_unknown_source_leaves_no_store(world, tmp_path, capsys):
     new = tmp_path / "new.db"
-    _refused(capsys, ["train", "transfer", "--source", "deadbeef", "--hl", "1", "--target", "baxter",
+    refused(capsys, ["train", "transfer", "--source", "deadbeef", "--hl", "1", "--target", "baxter",
                       "--dataset", world["ds"], "--tracking-uri", f"sqlite:///{new}"],
              r"--source deadbeef: no MLflow store at .*new\.db")
     assert list(tmp_path.iterdir()) == []
     n = len(Tracker(world["store"], create=False).find_runs({}, status=None))
-    _refused(capsys, ["train", "transfer", "--source", "deadbeef", "--hl", "1", "--target", "baxter",
+    refused(capsys, ["train", "transfer", "--source", "deadbeef", "--hl", "1", "--target", "baxter",
                       "--dataset", world["ds"], "--tracking-uri", world["store"], "--experiment", "other"],
              r"no MLflow run with id 'deadbeef'")
     tracker = Tracker(world["store"], create=False, need_experiment=False)
@@ -639,7 +625,7 @@ def test_transfer_from_an_unknown_source_leaves_no_store(world, tmp_path, capsys
 def test_tasks_is_a_reader(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path}/new.db"
-    _refused(capsys, ["tasks", "--grid", "tiny", "--seeds", "-1", "--tracking-uri", uri], r"--seeds must be >= 1, got -1")
+    refused(capsys, ["tasks", "--grid", "tiny", "--seeds", "-1", "--tracking-uri", uri], r"--seeds must be >= 1, got -1")
     assert main(["tasks", "--grid", "tiny", "--tracking-uri", uri]) == 0
     out = capsys.readouterr().out
     assert re.search(r"^\d+ tasks: \d+ pending$", out, re.MULTILINE) and "no MLflow store or experiment at" in out
@@ -648,7 +634,7 @@ def test_tasks_is_a_reader(tmp_path, monkeypatch, capsys):
 
 def test_analyze_increments_zero_leaves_no_folder(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    _refused(capsys, ["analyze", "--grid", "tiny", "--increments", "0", "--out", tmp_path / "ana"],
+    refused(capsys, ["analyze", "--grid", "tiny", "--increments", "0", "--out", tmp_path / "ana"],
              r"--increments must be >= 1, got 0")
     assert list(tmp_path.iterdir()) == []
 
@@ -717,7 +703,7 @@ def test_parser_errors_are_one_line(capsys):
                         (["tasks", "--grid", "tiny", "--bogus"], r"unrecognized arguments: --bogus"),
                         (["train", "baseline", "--robot", "kuka", "--dataset", "d", "--sl", "1"], r"unrecognized"),
                         (["nope"], r"argument command: invalid choice: 'nope'")):
-        _refused(capsys, argv, match)
+        refused(capsys, argv, match)
 
 
 def test_version_and_help_texts(capsys):
@@ -751,8 +737,8 @@ def test_version_and_help_texts(capsys):
 
 
 def test_report_rebuild_refuses_a_folder_without_raw_runs(tmp_path, capsys):
-    _refused(capsys, ["report", "--rebuild", str(tmp_path)], r"--rebuild .*: no raw_runs\.csv")
-    _refused(capsys, ["report"], r"report needs --grid NAME \(or --rebuild FOLDER\)")
+    refused(capsys, ["report", "--rebuild", str(tmp_path)], r"--rebuild .*: no raw_runs\.csv")
+    refused(capsys, ["report"], r"report needs --grid NAME \(or --rebuild FOLDER\)")
 
 
 def test_report_rebuild_rewrites_a_copy_of_a_committed_report_with_the_same_tables(tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import shutil
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from sv_bench.grids import GRIDS, get
 
 from sv.errors import ConfigError
 from sv.robots.catalogue import BUILTIN_DIR
+from tests.conftest import refused
 
 ROOT = Path(__file__).resolve().parents[2]
 BUILTIN = ("full", "smoke", "tiny", "full-modern", "smoke-modern")
@@ -22,15 +22,6 @@ def _cli(capsys, *argv) -> tuple[int, str, str]:
     code = main([str(a) for a in argv])
     out = capsys.readouterr()
     return code, out.out, out.err
-
-
-def _refused(capsys, argv, match: str) -> str:
-    code, _, err = _cli(capsys, *argv)
-    lines = err.strip().splitlines()
-    assert code == 2, (argv, code, err)
-    assert len(lines) == 1 and lines[0].startswith("sv-bench: error: "), err
-    assert re.search(match, lines[0]), (match, lines[0])
-    return lines[0]
 
 
 def _tiny_file(tmp_path: Path, edit=lambda text: text, name: str = "grid.toml") -> Path:
@@ -137,7 +128,8 @@ def test_a_bad_grid_file_is_a_one_line_error_naming_the_file_and_key(edit, match
     monkeypatch.chdir(tmp_path)
     _tiny_file(tmp_path, edit)
     for command in ("tasks", "run", "report", "analyze"):  # every command taking --grid checks the file first
-        _refused(capsys, [command, "--grid", "grid.toml", "--tracking-uri", f"sqlite:///{tmp_path}/new.db"], match)
+        refused(capsys, [command, "--grid", "grid.toml", "--tracking-uri", f"sqlite:///{tmp_path}/new.db"],
+                            match, alone=True)
     with pytest.raises(ConfigError, match=match):
         load_grid("grid.toml")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.toml"]  # no store, no data, no report
@@ -145,10 +137,11 @@ def test_a_bad_grid_file_is_a_one_line_error_naming_the_file_and_key(edit, match
 
 def test_grids_show_refuses_in_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    _refused(capsys, ["grids", "--out", "g.toml"], r"--out goes with --show GRID")
-    _refused(capsys, ["grids", "--show", "tiny", "--out", "g.txt"], r"--out g\.txt: a grid file ends in \.toml")
-    _refused(capsys, ["grids", "--show", "everything"], r"unknown grid 'everything'; .* or give a grid file FILE\.toml")
-    _refused(capsys, ["grids", "--show", "none.toml"], r"none\.toml: no such grid file")
+    refused(capsys, ["grids", "--out", "g.toml"], r"--out goes with --show GRID", alone=True)
+    refused(capsys, ["grids", "--show", "tiny", "--out", "g.txt"], r"--out g\.txt: a grid file ends in \.toml", alone=True)
+    refused(capsys, ["grids", "--show", "everything"],
+                        r"unknown grid 'everything'; .* or give a grid file FILE\.toml", alone=True)
+    refused(capsys, ["grids", "--show", "none.toml"], r"none\.toml: no such grid file", alone=True)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -202,4 +195,5 @@ def test_rebuild_finds_a_grid_file_beside_an_older_report_and_needs_no_urdf(tmp_
     (tmp_path / "arms" / "k2.urdf").unlink()
     assert report_grid({"grid": "mine", "grid_file": grid_toml(grid)}, tmp_path) == grid
     (folder / "grid.toml").unlink()
-    _refused(capsys, ["report", "--rebuild", folder], r"grid 'five-arms-smoke' is not built in and neither spec\.json")
+    refused(capsys, ["report", "--rebuild", folder],
+                        r"grid 'five-arms-smoke' is not built in and neither spec\.json", alone=True)

@@ -27,6 +27,7 @@ from sv.datasets.store import INPUT_COLS
 from sv.datasets.synthetic import make_synthetic
 from sv.errors import DatasetError
 from sv.tracking import Tracker
+from tests.conftest import refused
 
 
 def cli(argv) -> int:
@@ -51,15 +52,6 @@ def trained(tmp_path_factory):
     train("transfer", "transfer", "--source", runs["mt"], "--hl", "1", "--target", "baxter", "--epochs", "2")
     train("modern", "baseline", "--robot", "wam", "--epochs", "3", "--protocol", "modern")
     return {"root": root, "ds": root / "ds", "store": store, "runs": runs}
-
-
-def _one_error(capsys, argv, match: str) -> str:
-    code = cli([str(a) for a in argv])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2, err
-    assert len(err) == 1 and err[0].startswith("sv-bench: error: "), err
-    assert match in err[0], (match, err[0])
-    return err[0]
 
 
 # ------------------------------------------------------------------ predict reproduces the runs
@@ -153,15 +145,16 @@ def test_bad_pair_files_are_one_line_errors(trained, tmp_path, capsys, command, 
     out = tmp_path / "out.csv"
     argv = (["predict", "--model", f"runs:/{trained['runs']['baseline']}/model", "--tracking-uri", trained["store"]]
             if command == "predict" else ["sv", "--robot", "kuka", "--h", "0.2", "--device", "cpu"])
-    _one_error(capsys, [*argv, "--pairs", path, "--out", out], match)
+    refused(capsys, [*argv, "--pairs", path, "--out", out], re.escape(match), alone=True)
     assert not out.exists() and not list(tmp_path.glob(".out.csv*"))
 
 
 def test_predict_refuses_a_robot_the_net_does_not_predict(trained, tmp_path, capsys):
     out = tmp_path / "out.csv"
-    _one_error(capsys, ["predict", "--model", f"runs:/{trained['runs']['mt']}/model", "--tracking-uri",
-                        trained["store"], "--pairs", trained["ds"] / "eval.parquet", "--robot", "baxter", "--out", out],
-               "robot 'baxter' is not an output of this mt net (it predicts kuka, wam)")
+    refused(capsys, ["predict", "--model", f"runs:/{trained['runs']['mt']}/model", "--tracking-uri",
+                                 trained["store"], "--pairs", trained["ds"] / "eval.parquet", "--robot", "baxter",
+                                 "--out", out],
+                        re.escape("robot 'baxter' is not an output of this mt net (it predicts kuka, wam)"), alone=True)
     assert not out.exists()
 
 

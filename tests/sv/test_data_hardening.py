@@ -19,7 +19,7 @@ from sv_bench.cli import main
 from sv.datasets import load
 from sv.errors import ConfigError, DatasetError
 from sv.robots.urdf import forward_kinematics, load_robot
-from tests.conftest import write_urdf
+from tests.conftest import refused, write_urdf
 
 BOX = '<box size="0.05 0.05 0.2"/>'
 AXES = ["0 0 1", "0 1 0", "0 0 1", "0 1 0", "0 0 1", "0 1 0", "0 0 1", "0 1 0"]
@@ -29,19 +29,6 @@ def _argv(tmp_path, *extra, robots="kuka", h=0.05):
     # The built-in arms, whatever $SV_BENCH_ROBOTS_DIR says: the figures below are theirs.
     return ["data", "--robots", robots, "--train", 3, "--eval", 2, "--h", h, "--data-dir", tmp_path / "d",
             "--robots-dir", "builtin", "--device", "cpu", "--quiet", *extra]
-
-
-def _refused(capsys, argv, match, absent=()):
-    code = main([str(a) for a in argv])
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert code == 2, lines
-    errors = [l for l in lines if l.startswith("sv-bench: error: ")]
-    assert len(errors) == 1 and lines[-1] == errors[0], lines
-    assert all(l.startswith("sv-bench: ") for l in lines), lines
-    assert re.search(match, errors[0]), errors[0]
-    for path in absent:
-        assert not Path(path).exists(), f"{path} was left behind"
-    return errors[0]
 
 
 def _warned(capsys, argv, match):
@@ -70,7 +57,7 @@ def _chain(tmp_path, name="arm.urdf", n=7, **changes):
 def test_absurd_pair_count_is_refused_before_any_allocation(tmp_path, capsys):
     argv = _argv(tmp_path)
     argv[argv.index("--train") + 1] = "99999999999999999999"
-    _refused(capsys, argv, r"--train must be a positive integer of at most 100,000,000 pairs, got 99999999999999999999",
+    refused(capsys, argv, r"--train must be a positive integer of at most 100,000,000 pairs, got 99999999999999999999",
              [tmp_path / "d"])
 
 
@@ -78,24 +65,24 @@ def test_pairs_beyond_the_memory_limit_are_refused_with_the_figures(tmp_path, ca
     monkeypatch.setenv("SV_BENCH_MAX_MEMORY_GB", "0.5")
     argv = _argv(tmp_path)
     argv[argv.index("--train") + 1] = "20000000"
-    _refused(capsys, argv, r"needs about [\d.]+ GiB of memory, above the limit of 512\.0 MiB \(\$SV_BENCH_MAX_MEMORY_GB\)"
+    refused(capsys, argv, r"needs about [\d.]+ GiB of memory, above the limit of 512\.0 MiB \(\$SV_BENCH_MAX_MEMORY_GB\)"
                            r"; the largest part is the dataset tables \(20,000,002 rows", [tmp_path / "d"])
 
 
 def test_bad_memory_limit_setting(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("SV_BENCH_MAX_MEMORY_GB", "lots")
-    _refused(capsys, _argv(tmp_path), r"\$SV_BENCH_MAX_MEMORY_GB .* must be a positive number of GB, got 'lots'",
+    refused(capsys, _argv(tmp_path), r"\$SV_BENCH_MAX_MEMORY_GB .* must be a positive number of GB, got 'lots'",
              [tmp_path / "d"])
 
 
 @pytest.mark.parametrize("seed", ["-1", str(2**64)])
 def test_seed_out_of_range(tmp_path, capsys, seed):
-    _refused(capsys, _argv(tmp_path, "--seed", seed), rf"--seed must be an integer from 0 to 2\*\*63 - 1, got {seed}",
+    refused(capsys, _argv(tmp_path, "--seed", seed), rf"--seed must be an integer from 0 to 2\*\*63 - 1, got {seed}",
              [tmp_path / "d"])
 
 
 def test_tiny_h_is_refused_with_the_memory_it_would_need(tmp_path, capsys):
-    msg = _refused(capsys, _argv(tmp_path, h="1e-5"), r"needs about [\d.]+ PiB of memory, above the limit of", [tmp_path / "d"])
+    msg = refused(capsys, _argv(tmp_path, h="1e-5"), r"needs about [\d.]+ PiB of memory, above the limit of", [tmp_path / "d"])
     assert "kuka link" in msg and "use a larger --h" in msg
 
 
@@ -104,7 +91,7 @@ def test_huge_mesh_scale_is_refused_naming_the_link(tmp_path, capsys):
 
     trimesh.creation.box((0.1, 0.1, 0.1)).export(tmp_path / "box.stl")
     arm = _chain(tmp_path, **{"3": {"geometry": '<mesh filename="box.stl" scale="1000 1000 1000"/>'}})
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"),
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"),
              r"needs about [\d.]+ TiB of memory, .*voxelising arm link l3 \(\d+x\d+x\d+ voxels", [tmp_path / "d"])
 
 
@@ -135,7 +122,7 @@ def test_voxelising_memory_is_known_before_it_is_allocated(tmp_path, kind):
 # ------------------------------------------------------------------ coarse h
 @pytest.mark.parametrize("h", ["0.3", "0.5", "1", "10"])
 def test_h_too_coarse_for_any_voxel_is_refused(tmp_path, capsys, h):
-    _refused(capsys, _argv(tmp_path, h=h), rf"voxel size h = {h} m is too coarse for robot kuka: none of its moving "
+    refused(capsys, _argv(tmp_path, h=h), rf"voxel size h = {h} m is too coarse for robot kuka: none of its moving "
                                            r"links contains a voxel centre", [tmp_path / "d"])
 
 
@@ -172,12 +159,12 @@ def test_default_datasets_say_nothing(tmp_path, capsys):
 # ------------------------------------------------------------------ robots
 def test_two_robots_with_one_name_are_refused(tmp_path, capsys):
     arm = _chain(tmp_path)
-    _refused(capsys, _argv(tmp_path, robots=f"kuka={arm}:base:l7,kuka"),
+    refused(capsys, _argv(tmp_path, robots=f"kuka={arm}:base:l7,kuka"),
              r"--robots: 'kuka=.*arm\.urdf:base:l7' and 'kuka' are both named 'kuka' \(one sv_kuka column\)", [tmp_path / "d"])
     other = tmp_path / "other"
     other.mkdir()
     twin = _chain(other)
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7,{twin}:base:l7"), r"are both named 'arm'", [tmp_path / "d"])
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7,{twin}:base:l7"), r"are both named 'arm'", [tmp_path / "d"])
 
 
 def _mimic_arm(tmp_path, source="j4", multiplier="-0.5", offset="0.2"):
@@ -217,7 +204,7 @@ def test_mimic_joint_is_not_sampled_in_a_dataset(tmp_path, capsys):
 
 def test_mimic_of_a_joint_off_the_chain_is_refused(tmp_path, capsys):
     arm = _mimic_arm(tmp_path, source="gripper_finger")
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l8"),
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l8"),
              r"joint 'j5' mimics 'gripper_finger', which is not a revolute joint of the chain base->l8", [tmp_path / "d"])
 
 
@@ -238,23 +225,23 @@ def test_zero_width_joint_range_is_warned(tmp_path, capsys):
 def test_joint_ranges_that_do_not_overlap_are_refused(tmp_path, capsys):
     a = _chain(tmp_path, "a.urdf", **{"1": {"lower": 0.5, "upper": 1.0}})
     b = _chain(tmp_path, "b.urdf", **{"1": {"lower": -1.0, "upper": -0.5}})
-    _refused(capsys, _argv(tmp_path, robots=f"{a}:base:l7,{b}:base:l7"),
+    refused(capsys, _argv(tmp_path, robots=f"{a}:base:l7,{b}:base:l7"),
              r"J0: the robots' joint limits do not overlap \(a: j1 .*; b: j1 .*\)", [tmp_path / "d"])
 
 
 def test_duplicate_link_name(tmp_path, capsys):
     arm = _chain(tmp_path)
     arm.write_text(arm.read_text().replace('<link name="l5">', '<link name="l3">', 1))
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"), r"arm\.urdf: duplicate link name 'l3'", [tmp_path / "d"])
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"), r"arm\.urdf: duplicate link name 'l3'", [tmp_path / "d"])
 
 
 # ------------------------------------------------------------------ paths and devices
 def test_out_is_a_file(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    _refused(capsys, _argv(tmp_path, "--out", blocker), r"--out .*file: cannot create folder .*: a file is in the way")
+    refused(capsys, _argv(tmp_path, "--out", blocker), r"--out .*file: cannot create folder .*: a file is in the way")
     assert blocker.read_text() == "x"
-    _refused(capsys, _argv(tmp_path, "--out", blocker / "ds"), r"--out .*ds: cannot create folder .*file is a file")
+    refused(capsys, _argv(tmp_path, "--out", blocker / "ds"), r"--out .*ds: cannot create folder .*file is a file")
 
 
 def test_data_dir_and_cache_not_writable(tmp_path, capsys, monkeypatch):
@@ -262,9 +249,9 @@ def test_data_dir_and_cache_not_writable(tmp_path, capsys, monkeypatch):
     blocker.write_text("x")
     argv = _argv(tmp_path)
     argv[argv.index("--data-dir") + 1] = blocker / "data"
-    _refused(capsys, argv, r"dataset folder .*: cannot create folder .*file is a file")
+    refused(capsys, argv, r"dataset folder .*: cannot create folder .*file is a file")
     monkeypatch.setenv("SV_BENCH_CACHE_DIR", str(blocker / "cache"))
-    _refused(capsys, _argv(tmp_path), r"cache folder .*: cannot create folder .*file is a file", [tmp_path / "d"])
+    refused(capsys, _argv(tmp_path), r"cache folder .*: cannot create folder .*file is a file", [tmp_path / "d"])
 
 
 def test_dataset_naming_a_file(tmp_path, capsys):
@@ -272,7 +259,7 @@ def test_dataset_naming_a_file(tmp_path, capsys):
 
     file = tmp_path / "train.parquet"
     file.write_bytes(b"PAR1")
-    _refused(capsys, ["train", "baseline", "--robot", "kuka", "--dataset", file, "--epochs", 1, "--device", "cpu"],
+    refused(capsys, ["train", "baseline", "--robot", "kuka", "--dataset", file, "--epochs", 1, "--device", "cpu"],
              r"dataset .*train\.parquet is a file, not a dataset folder")
     with pytest.raises(DatasetError, match="is a file, not a dataset folder"):
         pinned(DataConfig(), file)
@@ -280,7 +267,7 @@ def test_dataset_naming_a_file(tmp_path, capsys):
 
 @pytest.mark.parametrize("device", ["cuda:x", "gpu0"])
 def test_malformed_device(tmp_path, capsys, device):
-    _refused(capsys, _argv(tmp_path, "--device", device), rf"--device must be cpu, cuda or cuda:N, got '{device}'",
+    refused(capsys, _argv(tmp_path, "--device", device), rf"--device must be cpu, cuda or cuda:N, got '{device}'",
              [tmp_path / "d"])
 
 

@@ -13,6 +13,7 @@ from sv.analysis import HIDDEN_LAYERS, LAYERS, PAPER_TABLE_V, cumulative_activat
 from sv.errors import ConfigError
 from sv.models import HIDDEN, SVNet
 from sv.robots.limits import TABLE_I
+from tests.conftest import refused
 
 
 # ---------------------------------------------------------------- KS
@@ -256,16 +257,6 @@ def _fake_tiny_store(root, baselines: bool = True) -> str:
     return uri
 
 
-def _one_line_error(capsys, argv) -> str:
-    from sv_bench.cli import main
-
-    rc = main([str(a) for a in argv])
-    err = capsys.readouterr().err
-    errors = [line for line in err.splitlines() if line.startswith("sv-bench: error: ")]
-    assert rc == 2 and "Traceback" not in err and len(errors) == 1 and err.strip().splitlines()[-1] == errors[0], err
-    return errors[0]
-
-
 @pytest.mark.timeout(120)
 def test_true_sv_file_is_written_then_read_instead_of_the_engine(tmp_path, monkeypatch, capsys):
     import sv.analysis
@@ -338,15 +329,15 @@ def test_true_sv_file_of_other_sweeps_is_refused(tmp_path, capsys):
     capsys.readouterr()
     with np.load(sv_file) as f:
         saved = {k: f[k] for k in f.files}
-    error = _one_line_error(capsys, [*base, "--increments", "2", "--out", tmp_path / "a"])  # other pairs
+    error = refused(capsys, [*base, "--increments", "2", "--out", tmp_path / "a"])  # other pairs
     assert re.search(r"--true-sv .*true\.npz: made for other sweeps, h, step fraction, estimator, link grids or robots "
                      r"\(kuka, wam, sawyer; count\); delete it to recompute", error), error
-    assert _one_line_error(capsys, [*base, "--increments", "1", "--fixed", "midpoint", "--out", tmp_path / "b"]) == error
+    assert refused(capsys, [*base, "--increments", "1", "--fixed", "midpoint", "--out", tmp_path / "b"]) == error
     for changes in ({"h": np.float64(0.02)}, {"step_fraction": np.float64(0.25)}, {"robots": np.array(["kuka", "wam"])},
                     {"estimator": np.array("fraction")}, {"link_division": np.int64(8)}):
         other = tmp_path / "other.npz"
         np.savez(other, **{**saved, **changes})
-        error = _one_line_error(capsys, [*base[:-1], other, "--increments", "1", "--out", tmp_path / "c"])
+        error = refused(capsys, [*base[:-1], other, "--increments", "1", "--out", tmp_path / "c"])
         assert "made for other sweeps" in error and "other.npz" in error, (changes, error)
     assert main([str(a) for a in [*base, "--increments", "1", "--out", tmp_path / "ok"]]) == 0  # its own options
 
@@ -371,7 +362,7 @@ def test_garbage_true_sv_file_is_refused_before_the_store(tmp_path, monkeypatch,
     uri = f"sqlite:///{tmp_path}/none.db"  # no store: the file is checked first
     for path in (bad, partial):
         for extra in ([], ["--engine-only"]):
-            error = _one_line_error(capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", path,
+            error = refused(capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", path,
                                              "--out", tmp_path / "ana", *extra])
             assert f"--true-sv {path}: not a .npz of true SVs" in error, error
     assert bad.read_text() == "not an archive\n"  # refused, never overwritten
@@ -381,7 +372,7 @@ def test_garbage_true_sv_file_is_refused_before_the_store(tmp_path, monkeypatch,
         with pytest.raises(ConfigError, match=match):
             check_true_sv_file(path)
         for extra in ([], ["--engine-only"]):
-            error = _one_line_error(capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", path,
+            error = refused(capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--true-sv", path,
                                              "--out", tmp_path / "ana", *extra])
             assert error.startswith(f"sv-bench: error: --true-sv {path}: ") and re.search(match, error), error
     check_true_sv_file(tmp_path / "new" / "sv.npz")  # a folder that can be made is fine
@@ -396,7 +387,7 @@ def test_engine_only_writes_the_file_without_baselines(tmp_path, monkeypatch, ca
     monkeypatch.chdir(tmp_path)
     uri = _fake_tiny_store(tmp_path, baselines=False)  # only the data run
     runs = len(Tracker(uri).find_runs({}, status=None))
-    assert "--engine-only needs --true-sv FILE" in _one_line_error(
+    assert "--engine-only needs --true-sv FILE" in refused(
         capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--engine-only"])
     sv_file = tmp_path / "new" / "true.npz"  # its folder is made
     assert main(["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "2", "--engine-only",
@@ -408,7 +399,7 @@ def test_engine_only_writes_the_file_without_baselines(tmp_path, monkeypatch, ca
     assert not (tmp_path / "reports").exists()  # no analysis folder
     assert len(Tracker(uri).find_runs({}, status=None)) == runs  # nothing logged
     # The analysis itself still needs the baselines.
-    assert "no finished full-data baseline" in _one_line_error(
+    assert "no finished full-data baseline" in refused(
         capsys, ["analyze", "--grid", "tiny", "--tracking-uri", uri, "--increments", "2", "--true-sv", sv_file])
 
 
