@@ -12,7 +12,8 @@ import pytest
 from sv.datasets import load
 from sv.datasets.generate import DataConfig, pinned
 from sv.robots.urdf import load_robot
-from tests.sv.test_data_hardening import _argv, _chain, _refused
+from tests.conftest import refused
+from tests.sv.test_data_hardening import _argv, _chain
 
 ROOT = Path(__file__).resolve().parents[2]
 DEG = math.radians
@@ -36,7 +37,7 @@ def _ranges(tmp_path, text: str, name="ranges.toml") -> Path:
 # ------------------------------------------------------------------ the arm of the issue
 def test_arm_outside_table_i_fails_in_one_line_naming_joint_robot_and_options(tmp_path, capsys):
     arm = _chain(tmp_path, **J4)
-    _refused(capsys, _argv(tmp_path, robots=f"myarm={arm}:base:l7"),
+    refused(capsys, _argv(tmp_path, robots=f"myarm={arm}:base:l7"),
              r"^sv-bench: error: J3: Table I's range \[-2\.865, 120\] deg and myarm's limits do not overlap "
              r"\(myarm: j4 has limits \[-176\.000, -4\.000\] deg\); use --ranges urdf .* or --ranges FILE\.toml",
              [tmp_path / "d"])
@@ -71,7 +72,7 @@ def test_arm_works_beside_kuka_with_a_ranges_file(tmp_path, capsys):
 
 def test_ranges_file_outside_a_robots_limits_is_refused(tmp_path, capsys):
     arm = _chain(tmp_path, **J4)
-    _refused(capsys, _argv(tmp_path, "--ranges", _ranges(tmp_path, "J3 = [-170, -10]\n"), robots=f"myarm={arm}:base:l7,kuka"),
+    refused(capsys, _argv(tmp_path, "--ranges", _ranges(tmp_path, "J3 = [-170, -10]\n"), robots=f"myarm={arm}:base:l7,kuka"),
              r"ranges file: J3 \[-170, -10\] deg is not inside kuka: iiwa_joint_4 has limits \[-120\.000, 120\.000\] deg",
              [tmp_path / "d"])
 
@@ -86,18 +87,18 @@ def test_ranges_file_outside_a_robots_limits_is_refused(tmp_path, capsys):
 ])
 def test_bad_ranges_file_is_one_line_naming_file_and_key(tmp_path, capsys, text, match):
     path = _ranges(tmp_path, text)
-    _refused(capsys, _argv(tmp_path, "--ranges", path), rf"ranges file {re.escape(str(path))}: {match}", [tmp_path / "d"])
+    refused(capsys, _argv(tmp_path, "--ranges", path), rf"ranges file {re.escape(str(path))}: {match}", [tmp_path / "d"])
 
 
 def test_missing_ranges_file(tmp_path, capsys):
-    _refused(capsys, _argv(tmp_path, "--ranges", tmp_path / "none.toml"), r"ranges file .*none\.toml: no such file",
+    refused(capsys, _argv(tmp_path, "--ranges", tmp_path / "none.toml"), r"ranges file .*none\.toml: no such file",
              [tmp_path / "d"])
 
 
 def test_robots_whose_own_limits_exclude_each_other(tmp_path, capsys):
     a = _chain(tmp_path, "a.urdf", **{"2": {"lower": 0.5, "upper": 1.0}})
     b = _chain(tmp_path, "b.urdf", **{"2": {"lower": -1.0, "upper": -0.5}})
-    _refused(capsys, _argv(tmp_path, "--ranges", "urdf", robots=f"{a}:base:l7,{b}:base:l7"),
+    refused(capsys, _argv(tmp_path, "--ranges", "urdf", robots=f"{a}:base:l7,{b}:base:l7"),
              r"J1: the robots' joint limits do not overlap \(a: j2 .*; b: j2 .*\); .*leave one of them out of --robots",
              [tmp_path / "d"])
 
@@ -125,7 +126,7 @@ def _unlimited(tmp_path, how: str) -> Path:
 def test_joint_without_limits_needs_a_range_from_the_user(tmp_path, capsys, how):
     arm = _unlimited(tmp_path, how)
     assert np.isinf(load_robot(arm, "base", "l7").limits[6]).all()
-    _refused(capsys, _argv(tmp_path, "--ranges", "urdf", robots=f"{arm}:base:l7"),
+    refused(capsys, _argv(tmp_path, "--ranges", "urdf", robots=f"{arm}:base:l7"),
              r"J6: arm's joint j7 has no limits \(continuous, or no <limit lower upper>\), so --ranges urdf has no "
              r"range for it; give one in a ranges file \(J6 = \[min, max\], degrees\)", [tmp_path / "d"])
     ds = load(_ok(capsys, _argv(tmp_path, "--ranges", _ranges(tmp_path, "J6 = [-180, 180]\n"), robots=f"{arm}:base:l7")))
@@ -138,7 +139,7 @@ def test_joint_without_limits_needs_a_range_from_the_user(tmp_path, capsys, how)
 def test_joint_with_only_one_limit_is_refused(tmp_path, capsys):
     arm = _chain(tmp_path)
     arm.write_text(arm.read_text().replace('<limit lower="-3.2" upper="3.2"', '<limit lower="-3.2"', 1))
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"), r"revolute joint 'j1' has only one of <limit lower upper>",
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"), r"revolute joint 'j1' has only one of <limit lower upper>",
              [tmp_path / "d"])
 
 
@@ -158,7 +159,7 @@ def _mesh_arm(tmp_path, filename: str, scale: str = "1 1 1") -> Path:
 def test_package_uri_without_a_package_path_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.delenv("SV_BENCH_PACKAGE_PATH", raising=False)
     arm = _mesh_arm(tmp_path, "package://mypkg/meshes/box.stl")
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"),
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"),
              r"mesh 'package://mypkg/meshes/box\.stl': package 'mypkg' not found on the package path \(no folders\); "
              r"give --package-path DIR", [tmp_path / "d"])
 
@@ -194,5 +195,5 @@ def test_mesh_scale_is_applied_and_a_mirroring_one_too(tmp_path):
 
 def test_zero_mesh_scale_is_refused(tmp_path, capsys):
     arm = _mesh_arm(tmp_path, "meshes/box.stl", "0 1 1")
-    _refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"),
+    refused(capsys, _argv(tmp_path, robots=f"{arm}:base:l7"),
              r"link 'l3' has a mesh with zero, negative or NaN size \(0\.0, 1\.0, 1\.0\)", [tmp_path / "d"])
