@@ -153,8 +153,7 @@ def _true_svs(robots, pairs: np.ndarray, info: dict, robots_dir, options: Analys
         with np.load(path) as f:
             # a file from before the estimator was recorded holds the default estimator's SVs
             made_with = str(f["estimator"]) if "estimator" in f.files else DEFAULT_ESTIMATOR
-            division = int(f["link_division"]) if "link_division" in f.files else None  # 0 in the file: None
-            division = division or None
+            division = int(f["link_division"]) or None if "link_division" in f.files else None  # 0 in the file: None
             same = (f["pairs"].shape == pairs.shape and np.array_equal(f["pairs"], pairs)
                     and float(f["h"]) == float(info["h"]) and float(f["step_fraction"]) == float(info["step_fraction"])
                     and made_with == info["estimator"] and division == info.get("link_division"))

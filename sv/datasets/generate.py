@@ -496,7 +496,7 @@ def link_warnings(engines: dict, shapes: dict, h: float) -> list[str]:
                        "left out of every swept volume; use a smaller --h")
         if thin:
             # Steps longer than a part is thick, and link grids as coarse as it, lose it (README: thin parts).
-            step = min(THIN_LINK, min(shapes[name][n].thickness for n in thin) / h)
+            step = min(shapes[name][n].thickness for n in thin) / h
             out.append(f"{name}: {_links(thin, shapes[name])} {'is' if len(thin) == 1 else 'are'} thinner than "
                        f"half the voxel size h = {h:g} m: may vanish at some poses or be mis-measured; use a smaller "
                        f"--h, or --estimator fraction --step-fraction {step:.2g} --link-division 8")

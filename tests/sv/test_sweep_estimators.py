@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 from sv_bench.perf.sv_estimators import rotating_rect_area
+from sv_bench.perf.thin_parts import plate_error
 
 from sv.errors import ConfigError
 from sv.robots.solids import voxelize_link
@@ -87,14 +88,8 @@ def test_a_plate_as_thin_as_a_voxel_or_half_swept_through_itself(t, worst):
     its normal came out 13.5 % short (phase mean), h/2 thick 36 %. Voxels whose centre and six neighbours were
     swept through count whole (revision 4: -4.1 % and -14.2 % left, the sweep's boundary layer); there the depth
     the outside neighbours see replaces the pinned minimum (revision 5: -0.70 % and -1.68 % measured)."""
-    h, travel = 0.02, 0.2
-    solid = _solid("box", (0.2, 0.2, t), h, "fraction")
-    n = math.ceil(travel / (0.5 * h))  # the engine's step rule
-    poses = np.tile(np.eye(4), (n + 1, 1, 1))
-    poses[:, 2, 3] = np.linspace(0, travel, n + 1)
-    grid = Grid.around(np.array([0.0, 0.0, travel / 2]), 0.2, h)
-    e = _errors(solid, poses[:, None], grid, 0.2 * 0.2 * (travel + t) * 1000, "fraction")
-    assert abs(e.mean()) < worst, e
+    e = plate_error(t, LINK_DIVISIONS["fraction"], 0.5)  # h = 0.02, moved 0.2 m at the engine's step rule
+    assert abs(e) < worst, e
 
 
 def test_a_plate_thinner_than_a_quarter_voxel_needs_finer_steps_and_link_grids():
@@ -102,17 +97,7 @@ def test_a_plate_thinner_than_a_quarter_voxel_needs_finer_steps_and_link_grids()
     two steps that no step comes near, and its h/4 link grid (one pitch thick) rounds it off: -43.6 % (phase mean)
     measured; steps of h/4 (`--step-fraction 0.25`) -22.7 %; with link grids at h/8 as well (`--link-division 8`)
     -0.82 %. Either alone is not enough (h/8 grids at the default step: -37.6 %)."""
-    h, travel, t = 0.02, 0.2, 0.005
-    grid = Grid.around(np.array([0.0, 0.0, travel / 2]), 0.2, h)
-    err = {}
-    for division, fraction in ((4, 0.5), (4, 0.25), (8, 0.5), (8, 0.25)):
-        margin = link_margin(SweepConfig(h=h, estimator="fraction", link_division=division))
-        solid = voxelize_link(MovingLink("body", 0, np.eye(4), (Geometry("box", np.eye(4), (0.2, 0.2, t)),)),
-                              h / division, margin)
-        n = math.ceil(travel / (fraction * h))
-        poses = np.tile(np.eye(4), (n + 1, 1, 1))
-        poses[:, 2, 3] = np.linspace(0, travel, n + 1)
-        err[division, fraction] = _errors(solid, poses[:, None], grid, 0.2 * 0.2 * (travel + t) * 1000, "fraction").mean()
+    err = {(n, f): plate_error(0.005, n, f) for n, f in ((4, 0.5), (4, 0.25), (8, 0.5), (8, 0.25))}
     assert err[4, 0.5] < -0.30 and err[8, 0.5] < -0.30 and err[4, 0.25] < -0.15, err
     assert abs(err[8, 0.25]) < 0.02, err
 
