@@ -34,6 +34,7 @@ import argparse
 import copy
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -188,11 +189,14 @@ def main() -> int:
         model, dtype = at_precision(net, precision)
         with precision_mode("tf32" if precision == "tf32" else "fp32"):
             accuracy[precision] = eval_accuracy(model, dtype, x_eval, y_eval, res.normaliser_litres, device)
+            print(f"measured: eval accuracy at {precision}: {accuracy[precision]:.4f} %", file=sys.stderr, flush=True)
             for B in (int(s) for s in args.sizes.split(",")):
                 host = np.resize(x_eval, (B, x_eval.shape[1]))  # the eval pairs, tiled
                 calls = max(1, min(args.max_calls, -(-args.min_rows // B)))
-                rows += [{"precision": precision, **r}
-                         for r in time_batch(model, host, calls, device, args.repeats, dtype, args.graph)]
+                for r in time_batch(model, host, calls, device, args.repeats, dtype, args.graph):
+                    rows.append({"precision": precision, **r})
+                    # as it goes, so that a run cut off by its time limit still shows what it measured
+                    print(f"measured: {precision} B={B} {r['mode']}: {r['per_s']:.4g}/s", file=sys.stderr, flush=True)
 
     rate, source = engine_rate(args, args.robot, h, device)
     dev = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
