@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from sv.datasets import load
+from sv.sweep import DEFAULT_ESTIMATOR
 from sv.train import TrainConfig, pick_device, precision_mode, train
 
 PRECISIONS = ("fp32", "tf32", "bf16")
@@ -118,15 +119,17 @@ def eval_accuracy(net, dtype, x: np.ndarray, y_litres: np.ndarray, scale: float,
     return float(100.0 * (1.0 - np.mean(np.abs(pred - y_litres) / y_litres)))
 
 
-def engine_rate(args, robot: str, h: float, device: str) -> tuple[float | None, str]:
-    """Engine SV/s for ``robot`` on ``device``: measured here or read from --engine-json."""
+def engine_rate(args, robot: str, h: float, device: str, estimator: str) -> tuple[float | None, str]:
+    """Engine SV/s for ``robot`` on ``device`` with the dataset's estimator: measured here or read from --engine-json."""
     if args.engine_json:
         rows = json.loads(Path(args.engine_json).read_text())
         kind = "cuda" if device.startswith("cuda") else "cpu"
         for r in rows:
-            if r["robot"] == robot and r["device"].split(":")[0] == kind and abs(r["h"] - h) < 1e-12:
+            # rows written before engine_throughput had --estimator are of the count estimator
+            if (r["robot"] == robot and r["device"].split(":")[0] == kind and abs(r["h"] - h) < 1e-12
+                    and r.get("estimator", DEFAULT_ESTIMATOR) == estimator):
                 return float(r["sv_per_s"]), f"{args.engine_json} ({r['pairs']} pairs)"
-        return None, f"no {robot}/{kind}/h={h} row in {args.engine_json}"
+        return None, f"no {robot}/{kind}/h={h}/{estimator} row in {args.engine_json}"
     if not args.robots_dir:
         return None, "not measured (give --robots-dir or --engine-json)"
     from sv.robots.catalogue import resolve
@@ -135,7 +138,8 @@ def engine_rate(args, robot: str, h: float, device: str) -> tuple[float | None, 
     from sv.trajectories import sample_pairs
 
     wp = warp_runtime()
-    engine = SweptVolumeEngine(resolve(robot, robots_dir=args.robots_dir), SweepConfig(h=h, device=device))
+    engine = SweptVolumeEngine(resolve(robot, robots_dir=args.robots_dir),
+                               SweepConfig(h=h, device=device, estimator=estimator))
     pairs = sample_pairs(args.engine_pairs, TABLE_I, seed=12345, split="train")
     engine.volumes(pairs[:4])  # compile + warm-up
     times = []
@@ -198,12 +202,13 @@ def main() -> int:
                     # as it goes, so that a run cut off by its time limit still shows what it measured
                     print(f"measured: {precision} B={B} {r['mode']}: {r['per_s']:.4g}/s", file=sys.stderr, flush=True)
 
-    rate, source = engine_rate(args, args.robot, h, device)
+    estimator = ds.meta.get("config", {}).get("estimator", DEFAULT_ESTIMATOR)  # recorded only when not the default
+    rate, source = engine_rate(args, args.robot, h, device, estimator)
     dev = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
     print(f"device {device} ({dev}), torch {torch.__version__}, {torch.get_num_threads()} CPU threads; "
           f"net: baseline {args.robot}, {args.datasize} rows x {args.epochs} epochs ({train_s:.1f} s), "
           f"eval accuracy {res.accuracy:.2f} %; median of {args.repeats}")
-    print(f"engine ({args.robot}, h = {h}, {device}): "
+    print(f"engine ({args.robot}, h = {h}, {estimator} estimator, {device}): "
           + (f"{rate:.1f} SV/s, {source}" if rate else source) + "\n")
     for p in precisions:
         print(f"eval accuracy at {p}: {accuracy[p]:.4f} % ({accuracy[p] - accuracy[precisions[0]]:+.4f} points "
@@ -218,7 +223,7 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "device_name": dev, "accuracy": res.accuracy,
                                                "train_s": train_s, "engine_sv_per_s": rate, "engine_source": source,
-                                               "accuracy_by_precision": accuracy, "rows": rows}, indent=2))
+                                               "engine_estimator": estimator, "accuracy_by_precision": accuracy, "rows": rows}, indent=2))
     return 0
 
 

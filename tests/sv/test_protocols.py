@@ -110,13 +110,13 @@ def test_modern_outputs_start_at_the_best_constant_of_their_training_labels(ds):
     assert bias == pytest.approx([best_constant(ds.labels("train", r, 100)) / scale for r in ("kuka", "wam")])
     torch.manual_seed(0)
     net = build_model(mt, bias=bias)
-    assert [float(h.out.bias) for h in net.heads] == pytest.approx(bias)
+    assert [float(h.out.bias.detach()) for h in net.heads] == pytest.approx(bias)
     torch.manual_seed(0)
     plain = build_model(mt)  # the bias is set after the draws: every other weight is the same
     assert all(torch.equal(a, b) for (k, a), (_, b) in zip(net.state_dict().items(), plain.state_dict().items())
                if not k.endswith("out.bias"))
     base = TrainConfig("baseline", target="kuka", datasize=100, protocol="modern").resolve(ds)
-    assert float(build_model(base, bias=output_bias(base, ds, scale)).out.bias) == pytest.approx(bias[0])
+    assert float(build_model(base, bias=output_bias(base, ds, scale)).out.bias.detach()) == pytest.approx(bias[0])
     assert output_bias(TrainConfig("baseline", target="kuka").resolve(ds), ds, scale) is None  # paper: torch's init
 
 
