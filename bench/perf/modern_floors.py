@@ -56,8 +56,9 @@ def summarise(runs: list[dict], robots: list[str], floor) -> dict:
 _SAME = ("data", "content_hash", "precision", "epochs", "protocol", "robots")
 
 
-def merge(paths: list[str]) -> dict:
-    """One result from several files of this script: runs pooled per size, statistics recomputed."""
+def merge(paths: list[str], sizes_kept: list[str] | None = None) -> dict:
+    """One result from several files of this script: runs pooled per size (those in ``sizes_kept``, default all),
+    statistics recomputed."""
     docs = [json.loads(Path(p).read_text()) for p in paths]
     out = {k: v for k, v in docs[0].items() if k != "sizes"}
     for p, d in zip(paths, docs):
@@ -69,6 +70,8 @@ def merge(paths: list[str]) -> dict:
     sizes: dict[str, dict] = {}
     for p, d in zip(paths, docs):
         for n, block in d["sizes"].items():
+            if sizes_kept is not None and n not in sizes_kept:
+                continue
             into = sizes.setdefault(n, {"seconds": 0.0, "runs": [], "floor": block["floor"]})
             have = {(x["robot"], x["seed"]) for x in into["runs"]}
             dup = sorted(have & {(x["robot"], x["seed"]) for x in block["runs"]})
@@ -76,6 +79,8 @@ def merge(paths: list[str]) -> dict:
                 raise SystemExit(f"modern_floors: {p}: n = {n} has run {dup[0]} (robot, seed) already in another file")
             into["runs"] += block["runs"]
             into["seconds"] = round(into["seconds"] + block["seconds"], 1)
+    if not sizes:
+        raise SystemExit(f"modern_floors: none of the sizes {sizes_kept} is in {', '.join(paths)}")
     out["sizes"] = {n: {"seconds": b["seconds"], "runs": b["runs"], **summarise(b["runs"], out["robots"], b["floor"])}
                     for n, b in sizes.items()}
     out["seeds"] = max(len(b["seeds"]) for b in out["sizes"].values())
@@ -94,7 +99,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=5, help="how many seeds")
     ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--merge", nargs="+", metavar="JSON", help="combine files of this script into --out and stop")
-    ap.add_argument("--sizes", default="100,1000,full", help="comma-separated data sizes; 'full' = n_fit")
+    ap.add_argument("--sizes", default=None,
+                    help="comma-separated data sizes; 'full' = n_fit (default 100,1000,full; with --merge: all)")
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--precision", default="fp32", choices=["fp32", "tf32"])
@@ -102,7 +108,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="JSON file for the results")
     args = ap.parse_args(argv)
     if args.merge:
-        out = merge(args.merge)
+        kept = None if args.sizes is None else [
+            str(load(args.data).n_fit) if s == "full" else str(int(s)) for s in args.sizes.split(",")]
+        out = merge(args.merge, kept)
         for n, block in out["sizes"].items():
             print(report(n, block), flush=True)
         if args.out:
@@ -111,7 +119,7 @@ def main(argv=None) -> int:
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     ds = load(args.data)
     robots = list(ds.robots)
-    sizes = [ds.n_fit if s == "full" else int(s) for s in args.sizes.split(",")]
+    sizes = [ds.n_fit if s == "full" else int(s) for s in (args.sizes or "100,1000,full").split(",")]
     device_name = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu"
     out = {"data": str(args.data), "content_hash": ds.content_hash, "device": device_name, "torch": torch.__version__,
            "precision": args.precision, "graphs": args.graphs, "epochs": args.epochs, "seeds": seeds, "protocol": "modern",

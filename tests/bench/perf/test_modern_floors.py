@@ -60,3 +60,14 @@ def test_merge_refuses_a_run_twice_and_files_of_other_settings(tmp_path):
         m.merge([str(a), str(b)])
     with pytest.raises(SystemExit, match="field 'epochs' is 5"):
         m.merge([str(a), str(c)])
+
+
+def test_merge_keeps_only_the_sizes_asked_for(tmp_path):
+    m = _module()
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_doc([0], lambda r, s: 90.0, size="100")))
+    b.write_text(json.dumps(_doc([1], lambda r, s: 92.0)))
+    assert list(m.merge([str(a), str(b)])["sizes"]) == ["100", "1000"]
+    assert list(m.merge([str(a), str(b)], ["1000"])["sizes"]) == ["1000"]
+    with pytest.raises(SystemExit, match="none of the sizes"):
+        m.merge([str(a)], ["1000"])
