@@ -71,3 +71,22 @@ def test_merge_keeps_only_the_sizes_asked_for(tmp_path):
     assert list(m.merge([str(a), str(b)], ["1000"])["sizes"]) == ["1000"]
     with pytest.raises(SystemExit, match="none of the sizes"):
         m.merge([str(a)], ["1000"])
+
+
+def test_committed_floor_files_match_their_runs_and_hold_their_floors():
+    """reports/perf/modern_floors_cpu*.json: each size's statistics recomputed from its runs; the floors held."""
+    from pathlib import Path
+
+    m = _module()
+    files = sorted((Path(__file__).resolve().parents[3] / "reports" / "perf").glob("modern_floors_cpu*.json"))
+    assert files, "no committed floor files"
+    for f in files:
+        doc = json.loads(f.read_text())
+        for n, block in doc["sizes"].items():
+            again = m.summarise(block["runs"], doc["robots"], block["floor"])
+            assert again["per_seed_mean_of_arms"] == pytest.approx(block["per_seed_mean_of_arms"]), (f.name, n)
+            assert again["per_robot_mean"] == pytest.approx(block["per_robot_mean"]), (f.name, n)
+            assert block["mean"] >= block["floor"], (f.name, n)
+            if len(again["per_seed_mean_of_arms"]) > 1:
+                assert again["ci95"] == pytest.approx(block["ci95"]), (f.name, n)
+                assert again["ci95"][0] >= block["floor"], (f.name, n)  # the floor holds with the seeds' noise too
