@@ -42,6 +42,7 @@ import numpy as np
 import torch
 
 from sv.datasets import load
+from sv.datasets.generate import DataConfig
 from sv.sweep import DEFAULT_ESTIMATOR
 from sv.train import TrainConfig, pick_device, precision_mode, train
 
@@ -185,7 +186,9 @@ def main() -> int:
     train_s = time.perf_counter() - t0
     net = res.model.eval()
     x_eval = ds.inputs("eval", None).astype(np.float32)
-    h = float(ds.meta["config"]["h"]) if "config" in ds.meta else None
+    data_cfg = DataConfig.from_record(ds.meta["config"]) if "config" in ds.meta else None  # the engine that made it
+    h = data_cfg.h if data_cfg else None
+    estimator = data_cfg.estimator if data_cfg else DEFAULT_ESTIMATOR
 
     y_eval = ds.labels("eval", args.robot, None).astype(np.float64)
     rows, accuracy = [], {}
@@ -202,7 +205,6 @@ def main() -> int:
                     # as it goes, so that a run cut off by its time limit still shows what it measured
                     print(f"measured: {precision} B={B} {r['mode']}: {r['per_s']:.4g}/s", file=sys.stderr, flush=True)
 
-    estimator = ds.meta.get("config", {}).get("estimator", DEFAULT_ESTIMATOR)  # recorded only when not the default
     rate, source = engine_rate(args, args.robot, h, device, estimator)
     dev = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
     print(f"device {device} ({dev}), torch {torch.__version__}, {torch.get_num_threads()} CPU threads; "
@@ -223,7 +225,8 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "device_name": dev, "accuracy": res.accuracy,
                                                "train_s": train_s, "engine_sv_per_s": rate, "engine_source": source,
-                                               "engine_estimator": estimator, "accuracy_by_precision": accuracy, "rows": rows}, indent=2))
+                                               "engine_estimator": estimator, "accuracy_by_precision": accuracy,
+                                               "rows": rows}, indent=2))
     return 0
 
 
