@@ -46,6 +46,9 @@ EXPERIMENT_KIND = "custom_model_development"  # its "Machine learning" (model tr
 # Values MLflow's UI writes by itself (its guesses): not a user's choice, so replaced.
 UNSET_KINDS = ("", "no_inferred_type", "genai_development_inferred", "custom_model_development_inferred")
 CONTEXT_TAG = "mlflow.data.context"  # MLflow's input tag for the role of a dataset (train, val, eval)
+INPUT_RETRIES = 5  # TrackedRun.log_inputs: tries when a concurrent writer inserted the same dataset first
+# How SQLite, PostgreSQL and MySQL word a unique-key violation (also through a tracking server's error text).
+DUPLICATE_KEY_MARKERS = ("UNIQUE constraint failed", "duplicate key value", "Duplicate entry")
 DIGEST_CHARS = 32  # MLflow's datasets.digest column holds 36 characters; a content hash has 64
 
 # Schema-migration chatter and download progress bars are noise on a CLI's stderr.
@@ -102,6 +105,10 @@ def _data_input(inp: DatasetInput) -> DataInput:
     schema = json.loads(ds.schema or "{}").get("mlflow_colspec", [])
     return DataInput(ds.name, ds.digest, json.loads(ds.source).get("uri", ""), context,
                      int(json.loads(ds.profile or "{}").get("num_rows", -1)), {c["name"]: c["type"] for c in schema})
+
+
+def _duplicate_key(exc: Exception) -> bool:
+    return any(m in str(exc) for m in DUPLICATE_KEY_MARKERS)
 
 
 def _record(run) -> RunRecord:
@@ -170,8 +177,20 @@ class TrackedRun:
     def log_inputs(self, inputs: Sequence[DataInput]) -> None:
         """The datasets the run read, in one store call: metadata and schema only, never the rows
         (a grid logs hundreds of runs on one 100k-row dataset)."""
-        if inputs:
-            self.client.log_inputs(self.run_id, datasets=[_dataset_input(d) for d in inputs])
+        if not inputs:
+            return
+        datasets = [_dataset_input(d) for d in inputs]
+        for attempt in range(INPUT_RETRIES):
+            try:
+                self.client.log_inputs(self.run_id, datasets=datasets)
+                return
+            except MlflowException as exc:
+                # The store looks a dataset up, then inserts it when absent: two processes logging one new
+                # dataset at once (grid workers on one store) can both insert, and the second violates the
+                # unique key. Its transaction is rolled back, and a retry finds the first one's row.
+                if attempt + 1 == INPUT_RETRIES or not _duplicate_key(exc):
+                    raise
+                time.sleep(0.05 * (attempt + 1))
 
     def log_state_dict(self, state_dict: dict, name: str = MODEL_ARTIFACT) -> None:
         with tempfile.TemporaryDirectory() as tmp:

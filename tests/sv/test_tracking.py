@@ -216,3 +216,44 @@ def test_experiment_kind_opens_the_model_training_view(env, tmp_path):
         assert Tracker(uri, name).experiment_id == eid and tags(eid)[EXPERIMENT_KIND_TAG] == EXPERIMENT_KIND
     Tracker(uri, "chosen")
     assert tags(chosen)[EXPERIMENT_KIND_TAG] == "genai_development"  # a user's choice is kept
+
+
+def test_a_dataset_inserted_by_a_concurrent_writer_is_reused_not_a_failure(env, monkeypatch):
+    # Grid workers logging one new dataset at once: the store looks it up, finds none, and inserts it, so
+    # the slower of two writers violates the unique key (seen in CI as a failed batched group). Forced
+    # here: the first call lets "another process" log the same dataset, then fails as the store does.
+    from mlflow.exceptions import MlflowException
+
+    from sv.runs import data_inputs
+
+    tr, ds = env["tracker"], env["ds"]
+    inputs = data_inputs(ds, 37)  # a slice no other run read: a new dataset record
+    other, run = tr.start_run({"case": "other"}), tr.start_run({"case": "this"})
+    real, calls = tr.client.log_inputs, []
+
+    def racing(run_id, datasets):
+        calls.append(run_id)
+        if len(calls) == 1:
+            real(other.run_id, datasets=datasets)
+            raise MlflowException("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, "
+                                  "datasets.name, datasets.digest")
+        return real(run_id, datasets=datasets)
+
+    monkeypatch.setattr(tr.client, "log_inputs", racing)
+    run.log_inputs(inputs)
+    assert calls == [run.run_id, run.run_id]
+    got = {d.context: (d.name, d.rows) for d in tr.inputs(run.run_id)}
+    assert got == {"train": ("ds/train[:37]", 37), "eval": ("ds/eval", 50)}
+    assert {d.name for d in tr.inputs(other.run_id)} == {"ds/train[:37]", "ds/eval"}
+
+    def broken(run_id, datasets):  # any other store error is the caller's, at once
+        calls.append(run_id)
+        raise MlflowException("no such table: datasets")
+
+    monkeypatch.setattr(tr.client, "log_inputs", broken)
+    calls.clear()
+    with pytest.raises(MlflowException, match="no such table"):
+        run.log_inputs(inputs)
+    assert calls == [run.run_id]
+    for r in (other, run):
+        r.end()

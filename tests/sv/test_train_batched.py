@@ -246,7 +246,8 @@ def test_tiny_grid_with_batched_executor(tmp_path, workers):
                    executor=BatchedExecutor(workers=workers))
     data_id = grid.data_id(None)
     tasks = [*grid.stage1(1, data_id), *grid.stage2({2: (1, 1)}, 1, data_id)]
-    assert res.count("finished") == len(tasks) and res.selection == {2: (1, 1)}
+    assert res.count("finished") == len(tasks), {k: o.reason for k, o in res.outcomes.items() if not o.ok}
+    assert res.selection == {2: (1, 1)}
     runs = [r for r in Tracker(uri).find_runs({"sv_grid": "tiny"}, status=None) if "task_key" in r.tags]
     assert Counter(r.tags["task_key"] for r in runs if r.status == "FINISHED") == {t.key: 1 for t in tasks}
     for r in runs:
