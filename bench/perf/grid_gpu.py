@@ -10,7 +10,8 @@
 ``--check`` (no grid, no store): on a synthetic dataset, (1) a mixed-batch-size SVNet group and an
 MT-Net group, each with a task that retires early, trained with CUDA graphs and eagerly: the largest
 relative difference of their curves (and against ``sv.train.train``), and how often a graph was
-captured; exit status 1 if graphs and eager differ by more than 1e-4; (2) per-step times (ms, the
+captured; exit status 1 if a run fails or, at fp32, graphs and eager differ by more than 1e-4 (at tf32
+the difference is shown, not judged: kernels chosen under capture may round differently); (2) per-step times (ms, the
 epoch's evaluation included; median over epochs 2..) of groups shaped like the grid's, eager vs graphs.
 
 Paths (``sv_bench.run.run_grid``, both stages, seed 0, each in a fresh SQLite store under ``--work``):
@@ -134,12 +135,15 @@ def part_grid(grid: Grid, epochs: int | None, precision: str) -> Grid:
 
 
 # ---------------------------------------------------------------- one path
-def executor_for(path: str, args) -> tuple[BatchedExecutor, dict]:
+def executor_opts(path: str, args) -> dict:
     if path == "new":
-        opts = {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
+        return {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
                 "cpu_workers": args.cpu_workers}
-    else:
-        opts = {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
+    return {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
+
+
+def executor_for(path: str, args) -> tuple[BatchedExecutor, dict]:
+    opts = executor_opts(path, args)
     return BatchedExecutor(threads=args.threads, **opts), opts
 
 
@@ -213,6 +217,25 @@ def run_path(path: str, grid: Grid, args, work: Path, gpu: str | None, stem: Pat
             "store": uri, "timeline_csv": tl_file.name}
 
 
+def cut_path(csv: Path, runs: int, stem: Path) -> dict:
+    """Today's path cut off by a time limit (no JSON of its own), from its store's run times (``run_times.py``):
+    how many of the grid's ``runs`` training runs had finished, and a lower bound on its wall time: the span
+    from its first run's start to the last start or end the store recorded (the process ran longer)."""
+    times = pd.read_csv(csv)
+    trained = times[times["task_key"].str.split("/").str[0].isin(TRAIN_KINDS)]
+    finished = int((trained["status"] == "FINISHED").sum())
+    last = max(times["start_ms"].max(), times["end_ms"].max())
+    times.to_csv(stem.with_name(f"{stem.name}_baseline_run_times.csv"), index=False)
+    tl_file = stem.with_name(f"{stem.name}_baseline_timeline.csv")
+    timeline(times).to_csv(tl_file, index=False)
+    return {"seconds": None, "seconds_at_least": float((last - times["start_ms"].min()) / 1000.0),
+            "cut_off": True, "precision": "fp32", "runs": runs, "finished": finished,
+            "unfinished_by_kind": {k: int(v) for k, v in
+                                   trained[trained["status"] != "FINISHED"]["task_key"].str.split("/").str[0]
+                                   .value_counts().items()},
+            "timeline_csv": tl_file.name}
+
+
 # ---------------------------------------------------------------- accuracy: new vs baseline, per task
 def final_accuracies(uri: str) -> dict[tuple[str, str], tuple[str, int, float]]:
     """{(task key less /prec=.., robot): (kind, datasize, final eval accuracy)} of the finished training runs."""
@@ -265,7 +288,7 @@ def check(args) -> int:
         ok = _check_same(args, Path(tmp), captures)
         if args.device.startswith("cuda") and not args.no_speed:  # the timed groups are the grid's: too big for a CPU
             _check_speed(args, Path(tmp))
-        else:
+        elif not args.device.startswith("cuda"):
             print("\nno CUDA: graphs are never used on a CPU, so this only ran the code; no timings")
     print("\ncheck", "passed" if ok else "FAILED: graphs and eager differ")
     return 0 if ok else 1
@@ -321,8 +344,15 @@ def _check_same(args, tmp: Path, captures: list) -> bool:
         eager = tb.train_batched(cfgs, small, srcs, cuda_graphs=False)
         d_eager = max(_max_rel(g, e) for g, e in zip(graphed, eager))
         d_train = max(_max_rel(g, train(cf, small, s)) for g, cf, s in zip(graphed, cfgs, srcs))
-        ok = ok and d_eager <= 1e-4 and all(g.ok for g in graphed)
+        # Judged at fp32 only: under tf32, cuBLAS may pick other kernels while capturing, and small-batch training
+        # amplifies their rounding (H100, 2026-12-21: 0.26 on the MT-Nets at tf32, 4.4e-5 at fp32).
+        ok = ok and all(g.ok for g in graphed) and (prec != "fp32" or d_eager <= 1e-4)
         print(f"| {name} | {n_cap} | {d_eager:.2g} | {d_train:.2g} |")
+    if prec != "fp32":
+        print(f"\n{prec}: graphs vs eager is shown, not judged (run --precision fp32 for the verdict)")
+    # sv.train.train is another float32 computation of the same runs (per-task matmuls, torch's optimisers): at
+    # batch 4-20 the two part within a few dozen steps (AdamW's first steps are sign-like), so that column
+    # is a sanity check, not a verdict; tests/sv/test_train_batched.py holds it where runs are not chaotic.
     return ok
 
 
@@ -376,6 +406,10 @@ def print_table(result: dict) -> None:
         ex = r["executor"]
         desc = (f"workers {ex['workers']}, max batch {ex['max_batch']}, graphs {ex['cuda_graphs']}, "
                 f"mixed bs {ex['mix_batch_sizes']}")
+        if r.get("cut_off"):
+            print(f"| {path} | {r['precision']} | {desc} | > {r['seconds_at_least']:.1f} (cut off) | "
+                  f"{r['finished']}/{r['runs']} | - | - | - | - |")
+            continue
         frac = "-" if r["flops_fraction"] is None else f"{100 * r['flops_fraction']:.1f} %"
         print(f"| {path} | {r['precision']} | {desc} | {r['seconds']:.1f} | {r['finished']}/{r['runs']} | "
               f"{r['runs_per_second']:.2f} | {r['train_flops'] / 1e12:.1f} | {r['flops_per_second'] / 1e12:.2f} | {frac} |")
@@ -384,6 +418,43 @@ def print_table(result: dict) -> None:
         print("| --- | ---: | ---: | ---: |")
         for k, s in result["accuracy_diff"]["per_kind_and_size"].items():
             print(f"| {k} | {s['n']} | {s['max_abs']:.3g} | {s['mean_abs']:.3g} |")
+
+
+def summarise(result: dict) -> None:
+    """The top-level keys from the paths' figures (a cut-off baseline: lower bounds only)."""
+    new, base = result.get("new"), result.get("baseline")
+    cut = bool(base and base.get("cut_off"))
+    result["precision"] = new["precision"] if new else None
+    result["seconds_per_seed"] = new["seconds"] if new else None
+    result["baseline_seconds_per_seed"] = base["seconds"] if base else None
+    result["flops_fraction"] = new["flops_fraction"] if new else None
+    result["baseline_flops_fraction"] = base.get("flops_fraction") if base else None
+    result["speedup"] = base["seconds"] / new["seconds"] if new and base and not cut else None
+    if cut:
+        result["baseline_seconds_per_seed_at_least"] = base["seconds_at_least"]
+        result["speedup_at_least"] = base["seconds_at_least"] / new["seconds"] if new else None
+
+
+def record_cut(args) -> int:
+    """--cut-baseline: today's path, cut off on the card of --json's new-path run, merged into that JSON."""
+    if args.json is None or not args.json.is_file():
+        print("grid_gpu: --cut-baseline needs --json FILE, the new path's JSON of the same card", file=sys.stderr)
+        return 2
+    result = json.loads(args.json.read_text())
+    if not result.get("new"):
+        print(f"grid_gpu: {args.json}: no new-path run to set the cut-off path beside", file=sys.stderr)
+        return 2
+    try:
+        base = cut_path(args.cut_baseline, result["new"]["runs"], args.json.with_suffix(""))
+    except (OSError, KeyError, pd.errors.ParserError) as exc:
+        print(f"grid_gpu: --cut-baseline {args.cut_baseline}: not a run-times CSV ({exc})", file=sys.stderr)
+        return 2
+    result["baseline"] = {**base, "executor": executor_opts("baseline", args)}
+    summarise(result)
+    args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print_table(result)
+    print(f"\nwrote {args.json}")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -407,7 +478,12 @@ def main(argv=None) -> int:
     ap.add_argument("--check", action="store_true", help="graphs vs eager on synthetic data, then ms per step")
     ap.add_argument("--no-speed", action="store_true", help="--check: compare only, no timed groups")
     ap.add_argument("--check-epochs", type=int, default=4, help="--check: epochs of each timed group")
+    ap.add_argument("--cut-baseline", type=Path, default=None, metavar="CSV",
+                    help="no training: record today's path as cut off by a time limit, from its store's run times "
+                         "(python -m sv_bench.perf.run_times), into --json, which holds the new path's run")
     args = ap.parse_args(argv)
+    if args.cut_baseline is not None:
+        return record_cut(args)
     args.device = pick_device(args.device)
     if args.check:
         return check(args)
@@ -437,13 +513,7 @@ def main(argv=None) -> int:
     for path in PATHS:
         if args.only in (path, "both"):
             result[path] = run_path(path, grid, args, args.work, gpu, stem)
-    new, base = result.get("new"), result.get("baseline")
-    result["precision"] = new["precision"] if new else None
-    result["seconds_per_seed"] = new["seconds"] if new else None
-    result["baseline_seconds_per_seed"] = base["seconds"] if base else None
-    result["flops_fraction"] = new["flops_fraction"] if new else None
-    result["baseline_flops_fraction"] = base["flops_fraction"] if base else None
-    result["speedup"] = base["seconds"] / new["seconds"] if new and base else None
+    summarise(result)
     stores = [args.work / p / "mlflow.db" for p in PATHS]
     same_part = all((args.work / p / "part.json").exists() and json.loads((args.work / p / "part.json").read_text())
                     == part for p in PATHS)

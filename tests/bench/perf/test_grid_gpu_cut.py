@@ -1,0 +1,55 @@
+"""bench/perf/grid_gpu.py --cut-baseline: a path cut off by a time limit is recorded by what its store saw."""
+
+import json
+
+import pandas as pd
+
+from sv_bench.perf import grid_gpu
+
+
+def _times(tmp_path):
+    t0 = 1_000_000
+    rows = [("data/robots=a/id=1", "FINISHED", t0, t0 + 100),
+            ("reference/est=constant/tgt=kuka/n=100", "FINISHED", t0 + 200, t0 + 300),
+            ("baseline/tgt=kuka/n=100/ep=100", "FINISHED", t0 + 1_000, t0 + 40_000),
+            ("mt/src=kuka+wam/sl=1/n=100/ep=100", "FINISHED", t0 + 1_000, t0 + 90_000),
+            ("transfer/src=kuka+wam/sl=1/hl=1/tgt=baxter/n=100/ep=100", "RUNNING", t0 + 95_500, None),
+            ("transfer/src=kuka+wam/sl=1/hl=1/tgt=sawyer/n=100/ep=100", "RUNNING", t0 + 95_000, None)]
+    df = pd.DataFrame(rows, columns=["task_key", "status", "start_ms", "end_ms"])
+    df["seconds"] = (df["end_ms"] - df["start_ms"]) / 1000
+    path = tmp_path / "cut.csv"
+    df.to_csv(path, index=False)
+    return path
+
+
+def test_a_cut_off_baseline_gives_lower_bounds_only(tmp_path, capsys):
+    out = tmp_path / "grid_full_gpu.json"
+    out.write_text(json.dumps({"gpu": "NVIDIA H100 80GB HBM3", "part": {"grid": "full", "epochs": 100},
+                               "new": {"seconds": 40.0, "runs": 5, "finished": 5, "precision": "tf32",
+                                       "flops_fraction": 0.05, "runs_per_second": 0.125,
+                                       "train_flops": 2e12, "flops_per_second": 5e10, "executor": {"workers": 4, "max_batch": None,
+                                                                            "cuda_graphs": True,
+                                                                            "mix_batch_sizes": True}}}))
+    assert grid_gpu.main(["--cut-baseline", str(_times(tmp_path)), "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    base = res["baseline"]
+    # 2 of the 5 training runs finished; the span runs to the last start recorded (95.5 s after the first start)
+    assert base["cut_off"] and base["finished"] == 2 and base["runs"] == 5
+    assert base["unfinished_by_kind"] == {"transfer": 2}
+    assert abs(base["seconds_at_least"] - 95.5) < 1e-9
+    assert res["baseline_seconds_per_seed"] is None and res["speedup"] is None
+    assert abs(res["speedup_at_least"] - 95.5 / 40.0) < 1e-9
+    assert res["seconds_per_seed"] == 40.0 and res["precision"] == "tf32"
+    assert (tmp_path / "grid_full_gpu_baseline_timeline.csv").is_file()
+    assert "> 95.5 (cut off)" in capsys.readouterr().out
+
+
+def test_a_cut_off_baseline_needs_the_new_paths_json(tmp_path, capsys):
+    assert grid_gpu.main(["--cut-baseline", str(_times(tmp_path)), "--json", str(tmp_path / "none.json")]) == 2
+    assert "--cut-baseline needs --json" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    out = tmp_path / "g.json"
+    out.write_text(json.dumps({"new": {"seconds": 1.0, "runs": 1}}))
+    assert grid_gpu.main(["--cut-baseline", str(bad), "--json", str(out)]) == 2
+    assert "not a run-times CSV" in capsys.readouterr().err
