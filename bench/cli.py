@@ -290,6 +290,9 @@ def _add_predict(sub) -> None:
     p.add_argument("--robot", type=text, default=None, help="only this robot's output of the net (default: all)")
     p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
     p.add_argument("--device", type=torch_device, default="cpu", help="cpu (default), auto, cuda or cuda:N")
+    p.add_argument("--precision", choices=("fp32", "tf32", "bf16"), default="fp32",
+                   help="fp32 (default: the run's own numbers), tf32 (CUDA matmuls) or bf16 (a bfloat16 copy of "
+                        "the net: faster on GPUs and on CPUs with AVX-512 BF16, about 0.01 points of accuracy)")
     p.add_argument("--tracking-uri", type=text, default=None,
                    help="the store of runs:/ and models:/ URIs, only read (default: $SV_BENCH_TRACKING_URI or "
                         "sqlite:///mlflow.db)")
@@ -308,7 +311,7 @@ def _cmd_predict(args) -> int:
         check_out_file(args.out)
     pick_device(args.device)
     x, labels = read_pairs(args.pairs)
-    predictor = load(args.model, device=args.device, tracking_uri=args.tracking_uri)
+    predictor = load(args.model, device=args.device, tracking_uri=args.tracking_uri, precision=args.precision)
     robots = [args.robot] if args.robot else list(predictor.robots)
     columns = [predictor.column(r) for r in robots]  # a robot the net does not predict fails before any work
     y = predictor(x)

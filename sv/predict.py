@@ -7,6 +7,9 @@ of the net (litres). Its own files are ``artifacts/model.pt`` (the state dict) a
 (what builds the net: kind, robots, sl, input map, label normaliser), so loading needs no pickle.
 
 ``load(uri)`` returns a ``Predictor``: called on an (N, 14) array of radians it gives the SVs in litres.
+``precision``: ``fp32`` (default; reproduces the run's eval accuracy), ``tf32`` (TF32 matmuls on CUDA) or
+``bf16`` (a bfloat16 copy of the net; on the H100 5.6x the fp32 rate at a batch of 1e6, and 2.3x on a CPU
+with AVX-512 BF16, for -0.009 / -0.0005 points of eval accuracy on a Kuka baseline: reports/performance.md).
 ``uri``: ``runs:/<run id>/model``, ``models:/<name>/<version>`` or a local model folder. The same
 model answers ``mlflow.pyfunc.load_model(uri).predict(frame)`` and ``mlflow models serve``.
 
@@ -39,6 +42,7 @@ MODEL_PATH = "model"  # the run artifact folder holding the MLflow Model
 NET_FILE = "net.json"
 STATE_FILE = "model.pt"
 NET_FORMAT = 1
+PRECISIONS = ("fp32", "tf32", "bf16")  # of predictions (training has fp32 and tf32: sv.protocols.PRECISIONS)
 DEGREES_BOUND = 2 * math.pi  # a joint value beyond one turn is taken for degrees, not radians
 SUFFIXES = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
 # What the served model needs besides the Python standard library (explicit: inferring them imports and
@@ -168,16 +172,34 @@ def write_table(df: pd.DataFrame, path) -> None:
 
 
 # ------------------------------------------------------------------ the predictor
+def check_precision(precision: str) -> str:
+    if precision not in PRECISIONS:
+        raise ConfigError(f"--precision {precision!r}: not one of {', '.join(PRECISIONS)}")
+    return precision
+
+
+def at_precision(net: torch.nn.Module, precision: str) -> tuple[torch.nn.Module, torch.dtype]:
+    """(net, input dtype) that computes at ``precision``: bf16 is a bfloat16 copy (input map included),
+    fp32/tf32 the net itself (tf32 is a matmul flag, set around each call by ``sv.train.precision_mode``)."""
+    import copy
+
+    if check_precision(precision) == "bf16":
+        return copy.deepcopy(net).to(torch.bfloat16), torch.bfloat16
+    return net, torch.float32
+
+
 class Predictor:
     """A trained net as a function: ``predictor(x)`` -> (N, len(robots)) litres; ``predictor(x, robot)`` -> (N,)."""
 
-    def __init__(self, net: torch.nn.Module, spec: dict, device: str = "cpu", batch: int = 65536):
+    def __init__(self, net: torch.nn.Module, spec: dict, device: str = "cpu", batch: int = 65536,
+                 precision: str = "fp32"):
         self.spec = spec
         self.robots = tuple(spec["robots"])
         self.scale = float(spec["normaliser_litres"])
         self.device = device
         self.batch = batch
-        self.net = net.to(device).eval()
+        self.precision = precision
+        self.net, self.dtype = at_precision(net.to(device).eval(), precision)
 
     def column(self, robot: str) -> int:
         if robot not in self.robots:
@@ -187,13 +209,18 @@ class Predictor:
 
     @torch.no_grad()
     def __call__(self, x, robot: str | None = None) -> np.ndarray:
+        from .train import precision_mode
+
         j = None if robot is None else self.column(robot)
         x = check_pairs(x)
         out = []
-        for start in range(0, len(x), self.batch):
-            # float32 like training; the scale as sv.train.evaluate applies it, so accuracies reproduce
-            xb = torch.tensor(x[start:start + self.batch], dtype=torch.float32, device=self.device)
-            out.append((self.net(xb).reshape(len(xb), -1) * self.scale).cpu().numpy())
+        with precision_mode("tf32" if self.precision == "tf32" else "fp32"):
+            for start in range(0, len(x), self.batch):
+                # float32 like training (then the precision's dtype); the scale as sv.train.evaluate applies
+                # it, so fp32 accuracies reproduce
+                xb = torch.tensor(x[start:start + self.batch], dtype=torch.float32, device=self.device)
+                y = self.net(xb.to(self.dtype)).float()
+                out.append((y.reshape(len(xb), -1) * self.scale).cpu().numpy())
         y = np.concatenate(out).astype(np.float64)
         return y if j is None else y[:, j]
 
@@ -242,14 +269,16 @@ def local_model(uri: str, tracking_uri: str | None, dst: str) -> Path:
                           f"({' '.join(str(exc).split())[:200]})") from None
 
 
-def load(uri: str, device: str = "cpu", tracking_uri: str | None = None) -> Predictor:
-    """The trained net at ``uri`` (module docstring) as a ``Predictor`` on ``device`` (cpu, cuda, auto)."""
+def load(uri: str, device: str = "cpu", tracking_uri: str | None = None, precision: str = "fp32") -> Predictor:
+    """The trained net at ``uri`` (module docstring) as a ``Predictor`` on ``device`` (cpu, cuda, auto) at
+    ``precision`` (fp32, tf32, bf16)."""
     from .train import pick_device
 
+    check_precision(precision)
     device = pick_device(device)
     with tempfile.TemporaryDirectory(prefix="sv-model-") as tmp:  # a download is read into memory, then removed
         spec, state = _read_model_folder(local_model(str(uri), tracking_uri, tmp), f"--model {uri}")
-    return Predictor(build_net(spec, state), spec, device)
+    return Predictor(build_net(spec, state), spec, device, precision=precision)
 
 
 # ------------------------------------------------------------------ the MLflow Model

@@ -31,7 +31,6 @@ The last column is predictions/s divided by that rate.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import statistics
 import sys
@@ -44,9 +43,9 @@ import torch
 from sv.datasets import load
 from sv.datasets.generate import DataConfig
 from sv.sweep import DEFAULT_ESTIMATOR
+from sv.predict import PRECISIONS, at_precision
 from sv.train import TrainConfig, pick_device, precision_mode, train
 
-PRECISIONS = ("fp32", "tf32", "bf16")
 
 
 def sync(device: str) -> None:
@@ -103,14 +102,6 @@ def time_batch(net, host: np.ndarray, calls: int, device: str, repeats: int, dty
             rows.append({"B": B, "mode": mode, "calls": calls, "seconds": t, "per_s": B * calls / t,
                          "us_per_call": 1e6 * t / calls})
     return rows
-
-
-def at_precision(net, precision: str):
-    """(net, input dtype) that computes at ``precision``: bf16 is a bfloat16 copy, fp32/tf32 the net itself
-    (tf32 is a matmul flag, set around the timing by ``sv.train.precision_mode``)."""
-    if precision == "bf16":
-        return copy.deepcopy(net).to(torch.bfloat16), torch.bfloat16
-    return net, torch.float32
 
 
 def eval_accuracy(net, dtype, x: np.ndarray, y_litres: np.ndarray, scale: float, device: str) -> float:

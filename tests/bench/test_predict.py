@@ -18,6 +18,7 @@ import mlflow.pyfunc
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from sv_bench.cli import main
 
 from sv import predict
@@ -26,6 +27,7 @@ from sv.datasets.generate import DataConfig, generate
 from sv.datasets.store import INPUT_COLS
 from sv.datasets.synthetic import make_synthetic
 from sv.errors import DatasetError
+from sv.models import SVNet
 from sv.tracking import Tracker
 from tests.conftest import refused
 
@@ -100,6 +102,37 @@ def test_python_load_is_a_callable_in_litres(trained):
         mt(bad)
     with pytest.raises(DatasetError, match=r"c1_0 of row 0 is 90, beyond 2\*pi: looks like degrees"):
         mt(np.where(np.arange(14) == 0, 90.0, x[:1]))
+
+
+@pytest.mark.parametrize("name", ["baseline", "modern"])
+def test_bf16_and_tf32_predict_the_same_svs_within_their_rounding(trained, tmp_path, capsys, name):
+    """--precision: tf32 is fp32 on a CPU; bf16 (a bfloat16 copy of the net, input map included) moves each
+    SV by about bfloat16's 8-bit mantissa over the layers and the accuracy by a small fraction of a point."""
+    uri = f"runs:/{trained['runs'][name]}/model"
+    x = load(trained["ds"]).inputs("eval").astype(np.float64)
+    fp32 = predict.load(uri, tracking_uri=trained["store"])
+    bf16 = predict.load(uri, tracking_uri=trained["store"], precision="bf16")
+    assert fp32.dtype is torch.float32 and bf16.dtype is torch.bfloat16
+    assert all(p.dtype == torch.bfloat16 for p in bf16.net.parameters())
+    a, b = fp32(x), bf16(x)
+    rel = np.abs(b - a) / np.abs(a)
+    assert b.dtype == np.float64 and 0 < rel.max() < 0.05, rel.max()  # rounded, not another function
+    np.testing.assert_array_equal(predict.load(uri, tracking_uri=trained["store"], precision="tf32")(x), a)
+    out = tmp_path / "bf16.csv"
+    assert cli(["predict", "--model", uri, "--pairs", trained["ds"] / "eval.parquet", "--out", out,
+                "--precision", "bf16", "--tracking-uri", trained["store"]]) == 0
+    np.testing.assert_array_equal(pd.read_csv(out).filter(like="sv_").to_numpy(), b)
+    with pytest.raises(predict.ConfigError, match="--precision 'fp16': not one of fp32, tf32, bf16"):
+        predict.load(uri, tracking_uri=trained["store"], precision="fp16")
+
+
+def test_at_precision_copies_for_bf16_and_keeps_the_net_otherwise():
+    net = SVNet()
+    copy, dtype = predict.at_precision(net, "bf16")
+    assert dtype is torch.bfloat16 and copy is not net
+    assert all(p.dtype == torch.bfloat16 for p in copy.parameters())
+    assert all(p.dtype == torch.float32 for p in net.parameters())  # the fp32 net is untouched
+    assert predict.at_precision(net, "tf32") == (net, torch.float32) == predict.at_precision(net, "fp32")
 
 
 def test_registered_model_predicts_like_its_run(trained, tmp_path):

@@ -12,16 +12,6 @@ def _module():
     return importlib.import_module("sv_bench.perf.predict_throughput")
 
 
-def test_bf16_is_a_copy_and_fp32_tf32_are_the_net_itself():
-    m = _module()
-    net = SVNet()
-    copy, dtype = m.at_precision(net, "bf16")
-    assert dtype is torch.bfloat16 and copy is not net
-    assert all(p.dtype == torch.bfloat16 for p in copy.parameters())
-    assert all(p.dtype == torch.float32 for p in net.parameters())  # the timed fp32 net is untouched
-    assert m.at_precision(net, "tf32") == (net, torch.float32) and m.at_precision(net, "fp32") == (net, torch.float32)
-
-
 def test_eval_accuracy_is_sv_trains_definition_and_sees_the_precision():
     m = _module()
     torch.manual_seed(0)
