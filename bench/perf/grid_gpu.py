@@ -199,6 +199,9 @@ def run_path(path: str, grid: Grid, args, work: Path, gpu: str | None, stem: Pat
     times.to_csv(stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_run_times.csv"), index=False)
     tl_file = stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_timeline.csv")
     timeline(times).to_csv(tl_file, index=False)
+    # the store stays where it ran (a GPU machine is given back): each task's final accuracy travels with the JSON
+    acc_file = stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_accuracies.csv")
+    accuracy_table(final_accuracies(uri)).to_csv(acc_file, index=False)
     train_flops, eval_flops = count_flops(runs, tracker, g.data.n_eval)
     trained = [r for r in runs if r.params.get("kind") in TRAIN_KINDS]
     finished = sum(r.status == "FINISHED" for r in trained)
@@ -214,7 +217,7 @@ def run_path(path: str, grid: Grid, args, work: Path, gpu: str | None, stem: Pat
             "flops_fraction_with_eval": None if peak is None else (train_flops + eval_flops) / wall / peak,
             "selection": {str(k): list(v) for k, v in (res.selection or {}).items()},
             "outcomes": {s: res.count(s) for s in sorted({o.status for o in res.outcomes.values()})},
-            "store": uri, "timeline_csv": tl_file.name}
+            "store": uri, "timeline_csv": tl_file.name, "accuracies_csv": acc_file.name}
 
 
 def cut_path(csv: Path, runs: int, stem: Path) -> dict:
@@ -237,6 +240,12 @@ def cut_path(csv: Path, runs: int, stem: Path) -> dict:
 
 
 # ---------------------------------------------------------------- accuracy: new vs baseline, per task
+def accuracy_table(acc: dict) -> pd.DataFrame:
+    """``final_accuracies`` as rows: task (key less /prec=..), robot, kind, datasize, final eval accuracy (%)."""
+    rows = [(key, robot, kind, n, a) for (key, robot), (kind, n, a) in sorted(acc.items())]
+    return pd.DataFrame(rows, columns=["task", "robot", "kind", "datasize", "final_acc"])
+
+
 def final_accuracies(uri: str) -> dict[tuple[str, str], tuple[str, int, float]]:
     """{(task key less /prec=.., robot): (kind, datasize, final eval accuracy)} of the finished training runs."""
     tr = Tracker(uri)
@@ -514,6 +523,7 @@ def main(argv=None) -> int:
         if args.only in (path, "both"):
             result[path] = run_path(path, grid, args, args.work, gpu, stem)
     summarise(result)
+    new, base = result.get("new"), result.get("baseline")
     stores = [args.work / p / "mlflow.db" for p in PATHS]
     same_part = all((args.work / p / "part.json").exists() and json.loads((args.work / p / "part.json").read_text())
                     == part for p in PATHS)

@@ -1,8 +1,10 @@
-"""bench/perf/grid_gpu.py --cut-baseline: a path cut off by a time limit is recorded by what its store saw."""
+"""bench/perf/grid_gpu.py: a grid's run on a CPU end to end (what a GPU call runs), and --cut-baseline (a path
+cut off by a time limit, recorded by what its store saw)."""
 
 import json
 
 import pandas as pd
+import pytest
 
 from sv_bench.perf import grid_gpu
 
@@ -53,3 +55,22 @@ def test_a_cut_off_baseline_needs_the_new_paths_json(tmp_path, capsys):
     out.write_text(json.dumps({"new": {"seconds": 1.0, "runs": 1}}))
     assert grid_gpu.main(["--cut-baseline", str(bad), "--json", str(out)]) == 2
     assert "not a run-times CSV" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_one_path_on_the_tiny_grid_writes_the_json_and_each_tasks_accuracy(tmp_path, capsys):
+    """The new path alone, as a GPU call runs it (there with --device cuda): the JSON's keys, and the accuracies
+    CSV that carries each task's final accuracy off the machine (its store stays there)."""
+    out = tmp_path / "perf"
+    argv = ["--grid", "tiny", "--device", "cpu", "--epochs", "4", "--only", "new", "--workers", "1",
+            "--cpu-workers", "0", "--quiet", "--out", str(out), "--work", str(tmp_path / "work")]
+    assert grid_gpu.main(argv) == 0
+    res = json.loads((out / "grid_tiny_cpu.json").read_text())
+    assert res["part"]["name"] == "tiny-ep4" and res["gpu"] is None and res["precision"] == "fp32"
+    assert res["new"]["finished"] == res["new"]["runs"] == 15 and res["seconds_per_seed"] > 0
+    assert res["baseline_seconds_per_seed"] is None and res["accuracy_diff"] is None  # one path only
+    acc = pd.read_csv(out / res["new"]["accuracies_csv"])
+    assert len(acc) == 18  # 15 runs; the MT-Nets predict two robots each
+    assert set(acc["kind"]) == {"baseline", "mt", "transfer"} and acc["final_acc"].between(-1e3, 100).all()
+    assert not acc["task"].str.contains("/prec=").any()
+    assert "| new | fp32 |" in capsys.readouterr().out
