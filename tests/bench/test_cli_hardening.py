@@ -342,6 +342,7 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
                     ("range", "baxter", r"robot 'baxter' is not an output of this mt net \(it predicts kuka, wam\)")],
         "--out": OUT_FILE,
         "--device": DEVICE,
+        "--precision": [("type", "fp16", r"--precision: invalid choice: 'fp16'")],
         "--tracking-uri": READER_URI,
     },
     ("sv",): {
