@@ -37,12 +37,12 @@ import torch
 from .datasets.store import INPUT_COLS, atomic_write_bytes, sv_column
 from .errors import ConfigError, DatasetError
 from .models import InputMap, MTNet, SVNet
+from .protocols import PREDICT_PRECISIONS as PRECISIONS
 
 MODEL_PATH = "model"  # the run artifact folder holding the MLflow Model
 NET_FILE = "net.json"
 STATE_FILE = "model.pt"
 NET_FORMAT = 1
-PRECISIONS = ("fp32", "tf32", "bf16")  # of predictions (training has fp32 and tf32: sv.protocols.PRECISIONS)
 DEGREES_BOUND = 2 * math.pi  # a joint value beyond one turn is taken for degrees, not radians
 SUFFIXES = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
 # What the served model needs besides the Python standard library (explicit: inferring them imports and

@@ -111,6 +111,7 @@ PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PAPER, MODERN)}
 # The float precisions training takes (TrainConfig.precision): "tf32" = TF32 matmuls on CUDA. Here, not in sv.train,
 # so the CLI builds its parser without importing torch.
 PRECISIONS = ("fp32", "tf32")
+PREDICT_PRECISIONS = (*PRECISIONS, "bf16")  # predictions also: a bfloat16 copy of the net (sv.predict)
 ADAMW_BETAS = (0.9, 0.999)
 ADAMW_EPS = 1e-8  # torch.optim.AdamW's default
 

@@ -196,11 +196,9 @@ def run_path(path: str, grid: Grid, args, work: Path, gpu: str | None, stem: Pat
         torch.cuda.empty_cache()
     runs, tracker = store_runs(uri, g.name)
     times = run_times(runs)
-    times.to_csv(stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_run_times.csv"), index=False)
-    tl_file = stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_timeline.csv")
-    timeline(times).to_csv(tl_file, index=False)
+    tl_file = write_times(times, stem, path)
     # the store stays where it ran (a GPU machine is given back): each task's final accuracy travels with the JSON
-    acc_file = stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_accuracies.csv")
+    acc_file = side_file(stem, path, "accuracies")
     accuracy_table(final_accuracies(uri)).to_csv(acc_file, index=False)
     train_flops, eval_flops = count_flops(runs, tracker, g.data.n_eval)
     trained = [r for r in runs if r.params.get("kind") in TRAIN_KINDS]
@@ -225,18 +223,28 @@ def cut_path(csv: Path, runs: int, stem: Path) -> dict:
     how many of the grid's ``runs`` training runs had finished, and a lower bound on its wall time: the span
     from its first run's start to the last start or end the store recorded (the process ran longer)."""
     times = pd.read_csv(csv)
-    trained = times[times["task_key"].str.split("/").str[0].isin(TRAIN_KINDS)]
-    finished = int((trained["status"] == "FINISHED").sum())
+    kind = times["task_key"].str.split("/").str[0]
+    trained = kind.isin(TRAIN_KINDS)
+    done = times["status"] == "FINISHED"
     last = max(times["start_ms"].max(), times["end_ms"].max())
-    times.to_csv(stem.with_name(f"{stem.name}_baseline_run_times.csv"), index=False)
-    tl_file = stem.with_name(f"{stem.name}_baseline_timeline.csv")
-    timeline(times).to_csv(tl_file, index=False)
+    tl_file = write_times(times, stem, "baseline")
     return {"seconds": None, "seconds_at_least": float((last - times["start_ms"].min()) / 1000.0),
-            "cut_off": True, "precision": "fp32", "runs": runs, "finished": finished,
-            "unfinished_by_kind": {k: int(v) for k, v in
-                                   trained[trained["status"] != "FINISHED"]["task_key"].str.split("/").str[0]
-                                   .value_counts().items()},
+            "cut_off": True, "precision": "fp32", "runs": runs, "finished": int((trained & done).sum()),
+            "unfinished_by_kind": {k: int(v) for k, v in kind[trained & ~done].value_counts().items()},
             "timeline_csv": tl_file.name}
+
+
+def side_file(stem: Path, path: str, what: str) -> Path:
+    """``<stem>_<what>.csv`` for the new path, ``<stem>_baseline_<what>.csv`` for today's."""
+    return stem.with_name(f"{stem.name}{'' if path == 'new' else '_baseline'}_{what}.csv")
+
+
+def write_times(times: pd.DataFrame, stem: Path, path: str) -> Path:
+    """A path's run times and their per-group timeline beside the JSON; returns the timeline's file."""
+    times.to_csv(side_file(stem, path, "run_times"), index=False)
+    tl_file = side_file(stem, path, "timeline")
+    timeline(times).to_csv(tl_file, index=False)
+    return tl_file
 
 
 # ---------------------------------------------------------------- accuracy: new vs baseline, per task
