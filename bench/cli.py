@@ -521,6 +521,9 @@ def _add_run(sub) -> None:
     p.add_argument("--cpu-workers", type=nonneg_int, default=None, metavar="N",
                    help="--executor batched: run the reference fits in N processes of their own beside the training "
                         "groups (default 0: one at a time in the main process, ahead of the next group)")
+    p.add_argument("--worker-kind", choices=["process", "thread"], default=None,
+                   help="--executor batched with --workers N: train the N groups in worker processes (default) or in "
+                        "threads of this process (on a GPU their kernels then run side by side; see README)")
     p.add_argument("--kinds", type=text, default=None, metavar="KIND[,KIND]",
                    help="run only tasks of these kinds (data, baseline, mt, transfer, reference) and the dataset, "
                         "e.g. --kinds reference on a CPU for a grid trained on a GPU; stage 2 needs transfer")
@@ -539,10 +542,10 @@ def _cmd_run(args) -> int:
     grid = _grid(args)
     executor = None
     if (args.executor != "local" or args.address or args.time_limit is not None or args.max_batch is not None
-            or args.cpu_workers is not None):
+            or args.cpu_workers is not None or args.worker_kind is not None):
         executor = make_executor(args.executor, workers=args.workers, threads=args.threads, device=args.device,
                                  address=args.address, max_batch=args.max_batch, time_limit=args.time_limit,
-                                 cpu_workers=args.cpu_workers)
+                                 cpu_workers=args.cpu_workers, worker_kind=args.worker_kind)
     try:
         res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device,
                        tracking_uri=args.tracking_uri, experiment=args.experiment, robots_dir=args.robots_dir,

@@ -39,6 +39,7 @@ import copy
 import numbers
 import os
 import random
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -351,34 +352,78 @@ def train_tensors(dataset: Dataset, robots, n: int, device, reverse: bool) -> tu
     return (torch.cat([x, reversed_pairs(x)]), torch.cat([y, y])) if reverse else (x, y)
 
 
+class _ProcessFlag:
+    """A process-wide torch flag set for a block, by one thread or by several at once (the batched
+    executor's thread workers train groups concurrently in one process): the first block in saves the
+    flag and sets it, the last one out restores it, so one thread's exit cannot switch it off under
+    another. Blocks that overlap must want the same value (a ConfigError names both)."""
+
+    def __init__(self, name: str, get: Callable[[], object], put: Callable[[object], None],
+                 show: Callable[[object], str] = str):
+        self.name, self._get, self._put, self._show = name, get, put, show
+        self._lock = threading.Lock()
+        self._count, self._value, self._saved = 0, None, None
+
+    @contextlib.contextmanager
+    def held(self, value):
+        with self._lock:
+            if self._count and value != self._value:
+                raise ConfigError(f"{self.name} {self._show(value)} asked for while a block running at the same time "
+                                  f"holds {self._show(self._value)} (blocks at once in one process share it)")
+            if not self._count:
+                self._saved = self._get()
+                self._put(value)
+                self._value = value
+            self._count += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._count -= 1
+                if not self._count:
+                    self._put(self._saved)
+
+
+def _put_tf32(pair) -> None:
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = pair
+
+
+# (enabled, warn_only) of torch's deterministic algorithms; (matmul, cuDNN) TF32
+_DETERMINISTIC = _ProcessFlag(
+    "deterministic", lambda: (torch.are_deterministic_algorithms_enabled(),
+                              torch.is_deterministic_algorithms_warn_only_enabled()),
+    lambda pair: torch.use_deterministic_algorithms(pair[0], warn_only=pair[1]))
+_TF32 = _ProcessFlag("precision", lambda: (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32),
+                     _put_tf32, show=lambda pair: "tf32" if pair[0] else "fp32")
+
+
+@contextlib.contextmanager
+def deterministic_kernels():
+    """Deterministic kernels for the block (thread-safe: ``_ProcessFlag``); cuBLAS needs its workspace setting."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    with _DETERMINISTIC.held((True, True)):
+        yield
+
+
 @contextlib.contextmanager
 def _deterministic(seed: int):
-    """Seed everything and switch on deterministic kernels, restoring the global flag after."""
-    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # cuBLAS needs it for determinism
-    was = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    try:
+    """Seed everything and switch on deterministic kernels, restoring the global flag after. Seeding is
+    process-wide: threads that build nets at the same time hold ``sv.train_batched``'s lock around it."""
+    with deterministic_kernels():
+        random.seed(seed)
+        np.random.seed(seed)
+        torch.manual_seed(seed)
         yield
-    finally:
-        torch.use_deterministic_algorithms(was)
 
 
 @contextlib.contextmanager
 def precision_mode(precision: str):
     """Matmul precision for a block: "tf32" switches TF32 on for CUDA matmuls (and cuDNN), "fp32" off;
-    the global flags are restored after. CPU kernels ignore both flags."""
+    the global flags are restored after (thread-safe: ``_ProcessFlag``). CPU kernels ignore both flags."""
     if precision not in PRECISIONS:
         raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    on = precision == "tf32"
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = on
-    try:
+    with _TF32.held((precision == "tf32",) * 2):
         yield
-    finally:
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
 
 
 def divergence(train_loss: float, eval_loss: list[float], weights_finite: bool) -> str | None:

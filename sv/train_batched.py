@@ -37,6 +37,14 @@ trained in lock step:
   evaluation and one host sync. Retiring tasks rebuilds the stacks, so the graph is captured
   again. The eager path runs the same ``_step`` (gradients set to None instead of zeroed in
   place; GradNorm's Adam non-capturable): same numbers.
+* **Groups at once in one process** (the batched executor's thread workers). On CUDA each group
+  runs on its own stream (one per thread, ``_thread_stream``), so the kernels of several groups'
+  graphs run side by side on one card instead of time-slicing it as separate processes do. What is
+  process-wide is guarded: seeding and building the nets, and every capture, hold ``CUDA_LOCK``
+  (a capture must not see another thread's device synchronisation; captures use the thread-local
+  error mode so other threads may allocate meanwhile); the deterministic-kernels and TF32 flags
+  are held with ``sv.train``'s thread-safe blocks. ``batched_options(stop=event)``: a set event
+  ends every loop after its epoch (KeyboardInterrupt: the runs end KILLED).
 * **Protocols** (``sv.protocols``): a group shares its protocol. Under ``modern`` the inputs go
   through the group's ``sv.train.input_map`` once, on the host side of the loop (the stacks start at
   HL1), the loss is the relative error, AdamW is done by hand like Adagrad (per-task lr, torch's
@@ -59,6 +67,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import functools
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -77,6 +86,7 @@ from .train import (
     TrainResult,
     _deterministic,
     build_model,
+    deterministic_kernels,
     default_batch_size,
     divergence,
     eval_acc_key,
@@ -97,19 +107,27 @@ ADAGRAD_EPS = 1e-10  # torch.optim.Adagrad's default
 EVAL_CHUNK_ELEMS = 1 << 25  # bound on T * rows * width of one eval forward chunk (128 MiB of float32)
 GRAPH_WARMUP_STEPS = 3  # eager steps on a side stream before a CUDA-graph capture (PyTorch's recipe)
 
-# train_batched's cuda_graphs default for calls that cannot pass it (sv.runs.run_tasks_batched): batched_options.
+# train_batched's defaults for calls that cannot pass them (sv.runs.run_tasks_batched): batched_options.
 _CUDA_GRAPHS: contextvars.ContextVar[bool | None] = contextvars.ContextVar("sv_cuda_graphs", default=None)
+_STOP: contextvars.ContextVar[threading.Event | None] = contextvars.ContextVar("sv_stop", default=None)
+
+# Held by whatever touches process-wide CUDA state while groups may train in other threads: seeding and
+# building nets, graph captures, and (the executor) any other device work such as a dataset made on the GPU.
+CUDA_LOCK = threading.RLock()
+_STREAMS = threading.local()  # this thread's stream per device
 
 
 @contextlib.contextmanager
-def batched_options(*, cuda_graphs: bool | None = None):
+def batched_options(*, cuda_graphs: bool | None = None, stop: threading.Event | None = None):
     """Defaults for every ``train_batched`` call in the block that does not pass them (e.g. through
-    ``sv.runs.run_tasks_batched``). ``cuda_graphs`` None: on for CUDA."""
-    token = _CUDA_GRAPHS.set(cuda_graphs)
+    ``sv.runs.run_tasks_batched``). ``cuda_graphs`` None: on for CUDA. ``stop``: once set, each
+    loop raises KeyboardInterrupt after its current epoch (a caller that cannot kill a thread stops it so)."""
+    tokens = _CUDA_GRAPHS.set(cuda_graphs), _STOP.set(stop)
     try:
         yield
     finally:
-        _CUDA_GRAPHS.reset(token)
+        _CUDA_GRAPHS.reset(tokens[0])
+        _STOP.reset(tokens[1])
 
 
 def rows(cfg: TrainConfig) -> int:
@@ -290,6 +308,30 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
     if not cfgs:
         return []
     cfgs, sources = _resolve_all(cfgs, dataset, sources)
+    device = cfgs[0].device
+    if torch.device(device).type != "cuda":
+        return _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs)
+    # this thread's stream on the group's device: every tensor of the group is made and used on it; synchronised
+    # before the nets are handed back (the caller reads them on its own stream)
+    stream = _thread_stream(device)
+    with torch.cuda.device(device), torch.cuda.stream(stream):
+        try:
+            return _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs)
+        finally:
+            stream.synchronize()
+
+
+def _thread_stream(device) -> torch.cuda.Stream:
+    """This thread's stream on ``device`` (groups in other threads run on theirs, side by side)."""
+    streams = _STREAMS.__dict__.setdefault("streams", {})
+    key = torch.device(device)
+    if key not in streams:
+        streams[key] = torch.cuda.Stream(key)
+    return streams[key]
+
+
+def _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs) -> list[TrainResult]:
+    """``train_batched`` of resolved configs, on the current stream."""
     keys = {group_key(c) for c in cfgs}
     if len(keys) != 1:
         raise ConfigError("configs of one batch must share shape, steps per epoch, device and precision "
@@ -318,16 +360,14 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
 
     tasks = []
     for i, (cfg, src) in enumerate(zip(cfgs, sources)):
-        with _deterministic(cfg.seed):  # the same init as sv.train.train
+        with CUDA_LOCK, _deterministic(cfg.seed):  # the same init as sv.train.train (the global RNG: locked)
             model = build_model(cfg, src, inputs, output_bias(cfg, dataset, scale)).to(device)
         tasks.append(_Task(i, cfg, model, [robots.index(r) for r in cfg.train_robots],
                            torch.Generator().manual_seed(cfg.seed), {}, []))
     is_mt = cfgs[0].kind == "mt"
     graphs = _use_graphs(cuda_graphs, device)
-    # deterministic kernels, as sv.train.train; the group's precision (part of the group key); graphs replay
-    # on the current device's stream
-    with _deterministic(cfgs[0].seed), precision_mode(cfgs[0].precision), \
-            torch.cuda.device(device) if torch.device(device).type == "cuda" else contextlib.nullcontext():
+    # deterministic kernels, as sv.train.train; the group's precision (part of the group key)
+    with deterministic_kernels(), precision_mode(cfgs[0].precision):
         _loop(tasks, x, y, x_eval, y_eval, scale, steps, is_mt, device, on_epoch, graphs, val)
 
     results = []
@@ -576,23 +616,19 @@ def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _
         batch.step += 1
 
 
-@functools.cache
-def _side_stream(device: torch.device) -> torch.cuda.Stream:
-    """One side stream per device for warm-ups and captures (each stream gets its own cuBLAS workspace)."""
-    return torch.cuda.Stream(device)
-
-
 def _capture(step: Callable[[], None], warmup: int, device):
-    """Run ``warmup`` real steps eagerly on a side stream, then capture one more (not run) into a CUDA graph."""
-    side = _side_stream(torch.device(device))
-    side.wait_stream(torch.cuda.current_stream(device))
-    with torch.cuda.stream(side):
+    """Run ``warmup`` real steps eagerly, then capture one more (not run) into a CUDA graph, all on the group's
+    stream (``train_batched`` runs a CUDA group on its thread's stream, never the default one), so its cuBLAS
+    workspace is there before the capture. One capture at a time in the process (``CUDA_LOCK``): entering
+    ``torch.cuda.graph`` synchronises the device, which would break another thread's capture; "thread_local"
+    lets other threads allocate while this one captures."""
+    stream = torch.cuda.current_stream(device)
+    with CUDA_LOCK:
         for _ in range(warmup):
             step()
-    torch.cuda.current_stream(device).wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph, stream=side):  # the warm-up's stream: its cuBLAS workspace is already there
-        step()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"):
+            step()
     return graph
 
 
@@ -634,7 +670,10 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
     perm = _draw_perms(live, batch.width, pin, half)
     graph = None
     epoch = 0
+    stop = _STOP.get()
     while live:
+        if epoch and stop is not None and stop.is_set():  # after a whole epoch, logged
+            raise KeyboardInterrupt("stopped")
         epoch += 1
         T = len(live)
         batch.start_epoch(perm)

@@ -131,14 +131,15 @@ def executor_class(name: str) -> type:
 
 def make_executor(name: str = "local", *, workers: int | None = None, threads: int = 1, device: str = "auto",
                   address: str | None = None, max_batch: int | None = None, time_limit: float | None = None,
-                  cpu_workers: int | None = None):
+                  cpu_workers: int | None = None, worker_kind: str | None = None):
     """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``RayExecutor``; ``address`` None
     starts a local Ray instance) or ``batched`` (``BatchedExecutor``: ready tasks of one shape trained
     together, for a GPU; at most ``max_batch`` at once; ``workers`` groups at once, each in a worker
     process, where ``workers`` > 1; default 1: in this process).
     ``time_limit`` (seconds from now; local and batched): no task or group is started after it, the
     rest get status ``stopped`` and run on the next invocation. ``cpu_workers`` (batched): processes for
-    the reference fits beside the groups (``BatchedExecutor``). The caller closes it."""
+    the reference fits beside the groups; ``worker_kind`` (batched): ``process`` (default) or ``thread``, what
+    the ``workers`` groups train in (``BatchedExecutor``). The caller closes it."""
     if time_limit is not None and not time_limit > 0:
         raise ConfigError(f"--time-limit must be > 0 seconds, got {time_limit}")
     check_workers(workers, threads)
@@ -148,6 +149,8 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
         raise ConfigError("--max-batch is for --executor batched")
     if cpu_workers is not None and name != "batched":
         raise ConfigError("--cpu-workers is for --executor batched")
+    if worker_kind is not None and name != "batched":
+        raise ConfigError("--worker-kind is for --executor batched")
     if cpu_workers is not None and cpu_workers < 0:
         raise ConfigError(f"--cpu-workers must be >= 0, got {cpu_workers}")
     if address and name != "ray":
@@ -162,4 +165,4 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
         return cls(address=address, workers=workers, threads=threads,
                    gpus_per_task=1.0 if device.startswith("cuda") else 0.0)
     return cls(max_batch=max_batch or 16, threads=threads, deadline=deadline, workers=workers or 1,
-               cpu_workers=cpu_workers or 0)
+               cpu_workers=cpu_workers or 0, worker_kind=worker_kind or "process")

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import threading
 import time
 
-from sv.errors import failure_reason
+from sv.errors import ConfigError, failure_reason
 from sv.runs import run_tasks_batched
-from sv.train_batched import batched_options, group_key
+from sv.train_batched import CUDA_LOCK, batched_options, group_key
 
 from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
@@ -16,6 +18,34 @@ from .base import Ledger, torch_threads
 from .procs import SpawnPool, collect
 
 SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
+WORKER_KINDS = ("process", "thread")
+
+
+class ThreadWorkers:
+    """``SpawnPool``'s interface over threads of this process (``worker_kind="thread"``): groups on one GPU then
+    share one CUDA context, each on its own stream, so their kernels run side by side instead of the card
+    time-slicing between processes. A thread cannot be killed: ``kill`` sets ``stop``, which every group's loop
+    reads after each epoch (``sv.train_batched.batched_options``)."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.stop = threading.Event()
+        self._pool: cf.ThreadPoolExecutor | None = None
+
+    def get(self) -> cf.ThreadPoolExecutor:
+        if self._pool is None:
+            self.stop.clear()
+            self._pool = cf.ThreadPoolExecutor(self.workers, thread_name_prefix="sv-group")
+        return self._pool
+
+    def close(self, wait: bool = True) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=wait, cancel_futures=True)
+            self._pool = None
+
+    def kill(self) -> None:
+        self.stop.set()
+        self.close(wait=True)  # the loops end after their epoch; their runs end KILLED
 
 
 def _task_group_key(task, device: str, mix_batch_sizes: bool = True) -> tuple:
@@ -47,6 +77,14 @@ class BatchedExecutor:
     Which tasks share a group then depends on which groups end first; a task's numbers
     depend on its group only within float tolerance (see tests/sv/test_train_batched.py).
 
+    ``worker_kind="thread"``: the ``workers`` groups train in threads of this process instead
+    (``ThreadWorkers``): on a GPU their graphs' kernels then run side by side on one card (one CUDA
+    context, a stream per thread) where processes take turns on it; launches are few with graphs, so
+    the threads hardly contend for the interpreter. Meant for CUDA with ``cuda_graphs``; on the CPU
+    eager groups share the interpreter and the cores. While groups train in threads, data tasks run
+    holding ``sv.train_batched.CUDA_LOCK`` (a dataset made by Warp on the GPU must not synchronise the
+    device under another thread's graph capture).
+
     ``cuda_graphs``: each group's training step replayed from a CUDA graph (``sv.train_batched``;
     None: on for a CUDA device; never on the CPU).
 
@@ -57,7 +95,10 @@ class BatchedExecutor:
     """
 
     def __init__(self, max_batch: int | None = 16, threads: int = 1, deadline: float | None = None, workers: int = 1,
-                 cuda_graphs: bool | None = None, mix_batch_sizes: bool = True, cpu_workers: int = 0):
+                 cuda_graphs: bool | None = None, mix_batch_sizes: bool = True, cpu_workers: int = 0,
+                 worker_kind: str = "process"):
+        if worker_kind not in WORKER_KINDS:
+            raise ConfigError(f"worker_kind must be one of {', '.join(WORKER_KINDS)}, got {worker_kind!r}")
         self.max_batch = max_batch
         self.threads = threads
         self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
@@ -65,7 +106,9 @@ class BatchedExecutor:
         self.cuda_graphs = cuda_graphs
         self.mix_batch_sizes = mix_batch_sizes
         self.cpu_workers = cpu_workers
-        self._procs = SpawnPool(workers, threads)  # for workers > 1
+        self.worker_kind = worker_kind
+        # for workers > 1
+        self._procs = ThreadWorkers(workers) if worker_kind == "thread" else SpawnPool(workers, threads)
         self._side = SpawnPool(cpu_workers, threads)  # for cpu_workers > 0
 
     def close(self, wait: bool = True) -> None:
@@ -102,6 +145,9 @@ class BatchedExecutor:
         running: dict[cf.Future, tuple[list, float]] = {}  # training groups in worker processes
         side: dict[cf.Future, tuple[list, float]] = {}  # reference fits in the cpu_workers processes
         options = {"cuda_graphs": self.cuda_graphs}
+        in_threads = self.workers > 1 and isinstance(self._procs, ThreadWorkers)
+        if in_threads:
+            options["stop"] = self._procs.stop
         try:
             with torch_threads(self.threads):
                 while book.pending or running or side:
@@ -119,7 +165,8 @@ class BatchedExecutor:
                     if single:  # data tasks (and plain fns) one at a time, here
                         t = single[0]
                         book.pending.remove(t)
-                        book.finish(t, fn(t, book.deps(t)))
+                        with CUDA_LOCK if in_threads and running else contextlib.nullcontext():
+                            book.finish(t, fn(t, book.deps(t)))
                         continue
                     while ready and (self.workers <= 1 or len(running) < self.workers):
                         group = self._next_group(ready, ctx.device)

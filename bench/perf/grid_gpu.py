@@ -73,7 +73,7 @@ from sv.protocols import PROTOCOLS
 from sv.tracking import Tracker
 from sv.train import PRECISIONS, pick_device
 
-from ..executors.batched import BatchedExecutor
+from ..executors.batched import WORKER_KINDS, BatchedExecutor
 from ..grids import Grid, get
 from ..run import run_grid
 from .grid_timeline import timeline
@@ -138,7 +138,7 @@ def part_grid(grid: Grid, epochs: int | None, precision: str) -> Grid:
 def executor_opts(path: str, args) -> dict:
     if path == "new":
         return {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
-                "cpu_workers": args.cpu_workers}
+                "cpu_workers": args.cpu_workers, "worker_kind": args.worker_kind}
     return {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
 
 
@@ -421,7 +421,8 @@ def print_table(result: dict) -> None:
         if not r:
             continue
         ex = r["executor"]
-        desc = (f"workers {ex['workers']}, max batch {ex['max_batch']}, graphs {ex['cuda_graphs']}, "
+        desc = (f"workers {ex['workers']} ({ex.get('worker_kind', 'process')}es), max batch {ex['max_batch']}, "
+                f"graphs {ex['cuda_graphs']}, "
                 f"mixed bs {ex['mix_batch_sizes']}")
         if r.get("cut_off"):
             print(f"| {path} | {r['precision']} | {desc} | > {r['seconds_at_least']:.1f} (cut off) | "
@@ -487,6 +488,8 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=None, help="a part of the grid: every task this many epochs")
     ap.add_argument("--workers", type=int, default=1, help="new path: groups trained at once (processes)")
     ap.add_argument("--max-batch", type=int, default=None, help="new path: tasks per group (default: no cap)")
+    ap.add_argument("--worker-kind", choices=WORKER_KINDS, default="process",
+                    help="new path: the --workers groups train in processes or in threads of one process")
     ap.add_argument("--cpu-workers", type=int, default=4,
                     help="new path: processes for the reference fits beside the groups (0: ahead of them, as today)")
     ap.add_argument("--baseline-workers", type=int, default=4)

@@ -276,6 +276,8 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
                "--cpu-workers": [("type", "x", "--cpu-workers " + INT),
                                  ("range", "-1", r"--cpu-workers must be >= 0, got -1"),
                                  ("range", "2", r"--cpu-workers is for --executor batched")],
+               "--worker-kind": [("type", "fiber", r"--worker-kind: invalid choice: 'fiber'"),
+                                 ("range", "thread", r"--worker-kind is for --executor batched")],
                "--kinds": [("type", "", "--kinds " + EMPTY),
                            ("range", "svm", r"--kinds: unknown task kind\(s\) svm"),
                            ("range", "transfer", r"--kinds transfer: transfer tasks need mt tasks; add them")],

@@ -228,9 +228,10 @@ def test_run_tasks_batched_logs_like_run_task(ds):
     assert state.keys() == SVNet().state_dict().keys()
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_tiny_grid_with_batched_executor(tmp_path, workers):
-    """workers=2: groups trained at once in two worker processes; the same runs and numbers."""
+@pytest.mark.parametrize("workers,kind", [(1, "process"), (2, "process"), (2, "thread")])
+def test_tiny_grid_with_batched_executor(tmp_path, workers, kind):
+    """workers=2: groups trained at once in two worker processes, or two threads of this process; the same
+    runs and numbers."""
     import json
     from collections import Counter
 
@@ -243,7 +244,7 @@ def test_tiny_grid_with_batched_executor(tmp_path, workers):
     grid = get("tiny")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     res = run_grid(grid, tracking_uri=uri, data_dir=tmp_path / "data", progress=False,
-                   executor=BatchedExecutor(workers=workers))
+                   executor=BatchedExecutor(workers=workers, worker_kind=kind))
     data_id = grid.data_id(None)
     tasks = [*grid.stage1(1, data_id), *grid.stage2({2: (1, 1)}, 1, data_id)]
     assert res.count("finished") == len(tasks), {k: o.reason for k, o in res.outcomes.items() if not o.ok}
@@ -439,3 +440,66 @@ def _data_of(task):
     data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
     assert data.key == task.needs[0]
     return data
+
+
+def test_groups_in_threads_match_one_at_a_time(ds):
+    """Two groups trained at once in two threads (the executor's thread workers): each gets the numbers it
+    gets alone (net init under the lock, flags held by both), and the flags are restored after both."""
+    import concurrent.futures as cf
+
+    a = [TrainConfig("baseline", target="kuka", seed=1, **FAST), TrainConfig("baseline", target="wam", seed=2, **FAST)]
+    b = [TrainConfig("mt", robots=("kuka", "wam"), sl=1, seed=3, **FAST)]
+    alone = [train_batched(a, ds), train_batched(b, ds)]
+    was = torch.are_deterministic_algorithms_enabled()
+    with cf.ThreadPoolExecutor(2) as pool:
+        both = [f.result() for f in [pool.submit(train_batched, a, ds), pool.submit(train_batched, b, ds)]]
+    for ref, got in zip(alone, both):
+        for r, g in zip(ref, got):
+            assert_same(r, g, rtol=0, atol=0)
+    assert torch.are_deterministic_algorithms_enabled() == was
+
+
+def test_process_flags_are_held_until_the_last_thread_leaves():
+    """sv.train's precision and deterministic blocks entered by two threads: the first one out must not
+    switch the flag off under the other; a thread wanting the other precision meanwhile is a ConfigError."""
+    import threading
+
+    from sv.train import _TF32, deterministic_kernels, precision_mode
+
+    entered, release = threading.Event(), threading.Event()
+    seen = {}
+
+    def other():
+        with precision_mode("tf32"), deterministic_kernels():
+            entered.set()
+            release.wait(10)
+            seen["tf32"] = torch.backends.cuda.matmul.allow_tf32
+            seen["det"] = torch.are_deterministic_algorithms_enabled()
+
+    before = (torch.backends.cuda.matmul.allow_tf32, torch.are_deterministic_algorithms_enabled())
+    t = threading.Thread(target=other)
+    with precision_mode("tf32"), deterministic_kernels():
+        t.start()
+        assert entered.wait(10)
+        with pytest.raises(ConfigError, match=r"precision fp32 asked for while a block running at the same time holds tf32"):
+            with precision_mode("fp32"):
+                pass
+    release.set()  # this thread left first: the other one still holds both flags
+    t.join(10)
+    assert seen == {"tf32": True, "det": True}
+    assert (torch.backends.cuda.matmul.allow_tf32, torch.are_deterministic_algorithms_enabled()) == before
+    assert _TF32._count == 0
+
+
+def test_stop_event_ends_a_group_after_its_epoch(ds):
+    """batched_options(stop=...): how the executor stops groups in threads it cannot kill."""
+    import threading
+
+    from sv.train_batched import batched_options
+
+    stop, epochs = threading.Event(), []
+    stop.set()
+    with batched_options(stop=stop), pytest.raises(KeyboardInterrupt):
+        train_batched([TrainConfig("baseline", target="kuka", **FAST)], ds,
+                      on_epoch=lambda i, epoch, metrics: epochs.append(epoch))
+    assert epochs == [1]
