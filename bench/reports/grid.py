@@ -234,8 +234,10 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
     counts = raw["status"].value_counts().to_dict()
     approx = [r for r in (data_row.get("approximate_robots", "") or "").split(",") if r and r != "none"]
     tuned_args = tuned_cli(tuned_options[0], tuned_options[1] if tuned_rows is not None else None)
+    precision_arg = "" if grid.precision == "fp32" else f" --precision {grid.precision}"
     lines = [f"# sv-bench report: grid `{grid.name}`" + (" with tuned baselines" if tuned_rows is not None else ""), "",
-             f"Written by `sv-bench report --grid {grid.name} --seeds {seeds}{tuned_args}` (sv-bench {__version__}) from the "
+             f"Written by `sv-bench report --grid {grid.name}{precision_arg} --seeds {seeds}{tuned_args}` (sv-bench "
+             f"{__version__}) from the "
              f"MLflow runs at `{tracker_uri}` (experiment `{experiment}`). Every number below is computed by "
              f"`bench/tables.py` from [`{RAW_FILE}`]({RAW_FILE}) and [`{SPEC_FILE}`]({SPEC_FILE}); "
              "`sv_bench.tables.recompute(<this folder>)` rebuilds the table CSVs exactly.", ""]
@@ -255,6 +257,7 @@ def _markdown(grid, seeds, tracker_uri, experiment, raw, tables, figs, data_row,
         ["training", f"{spec['epochs']} epochs; {get_protocol(grid.protocol).summary(spec.get('steps_per_epoch') or 100)}"
                      f"{'' if spec.get('steps_per_epoch') or grid.protocol != 'paper' else ' (the paper)'}; "
                      f"seeds 0..{seeds - 1}"
+                     f"{'' if grid.precision == 'fp32' else f'; matmuls at {grid.precision} on CUDA'}"
                      f"{'' if tuned_rows is None else f'; except {len(tuned_rows)} tuned baseline(s), below'}"],
         ["MT-Nets", f"SL in {spec['sls']}; source sets of {spec['n_sources']} robots"],
         ["data sizes", f"full {spec['full_size']} (paper 100k); reduced {spec['small_sizes']} (paper 100, 1000)"],

@@ -204,15 +204,17 @@ def test_tiny_grid_end_to_end_matches_expected_values(tiny_store, tmp_path):
     assert_matches_expected(values)
 
 
-def test_committed_full_report_is_the_whole_paper_grid():
-    """reports/full (the GPU run) holds one finished run for every task of the full grid, >= 3 seeds, CAD arms."""
+@pytest.mark.parametrize("name,precision,seeds", [("full", "fp32", 3), ("full-tf32", "tf32", 5)])
+def test_committed_full_report_is_the_whole_paper_grid(name, precision, seeds):
+    """reports/full and reports/full-tf32 (GPU runs) hold one finished run for every task of the full grid at
+    their precision (the task keys carry it), with at least their seeds, CAD arms."""
     import pandas as pd
 
-    folder = ROOT / "reports" / "full"
+    folder = ROOT / "reports" / name
     if not (folder / RAW_FILE).is_file():
-        pytest.skip("no reports/full yet (bench/gpu_full_grid.sh writes it on a GPU machine)")
-    grid, spec = get("full"), json.loads((folder / SPEC_FILE).read_text())
-    assert spec["grid"] == "full" and spec["seeds"] >= 3
+        pytest.skip(f"no reports/{name} yet (a GPU run writes it)")
+    grid, spec = get("full").variant(precision=precision), json.loads((folder / SPEC_FILE).read_text())
+    assert spec["grid"] == "full" and spec["seeds"] >= seeds and spec.get("precision", "fp32") == precision
     assert (spec["data"]["n_train"], spec["full_size"], spec["epochs"]) == (100_000, grid.full_size, grid.epochs)
     raw = read_raw(folder / RAW_FILE)
     sel = pd.read_csv(folder / "selection.csv")
