@@ -10,7 +10,7 @@ import sys
 
 from sv import __version__
 from sv.errors import ConfigError, SVBenchError
-from sv.protocols import PRECISIONS, PREDICT_PRECISIONS, PROTOCOLS
+from sv.protocols import PRECISIONS, PROTOCOLS
 
 PROG = "sv-bench"
 
@@ -290,7 +290,7 @@ def _add_predict(sub) -> None:
     p.add_argument("--robot", type=text, default=None, help="only this robot's output of the net (default: all)")
     p.add_argument("--out", type=text, default=None, metavar="FILE", help=_OUT_HELP)
     p.add_argument("--device", type=torch_device, default="cpu", help="cpu (default), auto, cuda or cuda:N")
-    p.add_argument("--precision", choices=list(PREDICT_PRECISIONS), default="fp32",
+    p.add_argument("--precision", choices=list(PRECISIONS), default="fp32",
                    help="fp32 (default: the run's own numbers), tf32 (CUDA matmuls) or bf16 (a bfloat16 copy of "
                         "the net: faster on GPUs and on CPUs with AVX-512 BF16, about 0.01 points of accuracy)")
     p.add_argument("--tracking-uri", type=text, default=None,

@@ -37,7 +37,7 @@ import torch
 from .datasets.store import INPUT_COLS, atomic_write_bytes, sv_column
 from .errors import ConfigError, DatasetError
 from .models import InputMap, MTNet, SVNet
-from .protocols import PREDICT_PRECISIONS as PRECISIONS
+from .protocols import PRECISIONS
 
 MODEL_PATH = "model"  # the run artifact folder holding the MLflow Model
 NET_FILE = "net.json"

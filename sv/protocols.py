@@ -108,10 +108,10 @@ MODERN = Protocol("modern", optimiser="adamw", lr=1e-3, loss="relative", input_m
                   min_batch=10, max_batch=1000, weight_decay=1e-2, warmup=0.05, output_bias=True, reversed_pairs=True,
                   revision=2)
 PROTOCOLS: dict[str, Protocol] = {p.name: p for p in (PAPER, MODERN)}
-# The float precisions training takes (TrainConfig.precision): "tf32" = TF32 matmuls on CUDA. Here, not in sv.train,
-# so the CLI builds its parser without importing torch.
-PRECISIONS = ("fp32", "tf32")
-PREDICT_PRECISIONS = (*PRECISIONS, "bf16")  # predictions also: a bfloat16 copy of the net (sv.predict)
+# The float precisions training and prediction take (TrainConfig.precision, sv.predict): "tf32" = TF32 matmuls on
+# CUDA; "bf16" = the matmuls in bfloat16 (training: autocast over float32 weights; prediction: a bfloat16 copy of
+# the net). Here, not in sv.train, so the CLI builds its parser without importing torch.
+PRECISIONS = ("fp32", "tf32", "bf16")
 ADAMW_BETAS = (0.9, 0.999)
 ADAMW_EPS = 1e-8  # torch.optim.AdamW's default
 

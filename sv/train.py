@@ -29,7 +29,10 @@ Definitions used everywhere in sv-bench:
   is the eval accuracy of the epoch with the best validation accuracy (``TrainResult.best_epoch``).
 * **Precision** (``TrainConfig.precision``): ``fp32`` (the default) is IEEE float32 throughout;
   ``tf32`` lets CUDA matmuls use TF32 tensor cores (inputs rounded to a 10-bit mantissa, float32
-  accumulation; ``precision_mode``). On the CPU both are float32.
+  accumulation; ``precision_mode``; on the CPU it is float32); ``bf16`` runs the forward pass under
+  bfloat16 autocast (``autocast``: matmuls on bfloat16 copies of the float32 weights, float32
+  accumulation, activations in bfloat16, on CUDA and on the CPU); losses, gradients' master copies,
+  the optimiser and the accuracy stay float32 (predictions are cast to float32 before the loss).
 """
 
 from __future__ import annotations
@@ -324,10 +327,12 @@ def build_model(cfg: TrainConfig, source: MTNet | None = None, inputs: InputMap 
 
 
 @torch.no_grad()
-def evaluate(model: nn.Module, x: torch.Tensor, y_litres: torch.Tensor, scale: float) -> tuple[list[float], list[float]]:
-    """Per-robot eval MSE (litres^2) and accuracy (percent, module docstring)."""
+def evaluate(model: nn.Module, x: torch.Tensor, y_litres: torch.Tensor, scale: float,
+             precision: str = "fp32") -> tuple[list[float], list[float]]:
+    """Per-robot eval MSE (litres^2) and accuracy (percent, module docstring); the forward pass at ``precision``."""
     model.eval()
-    pred = model(x).reshape(len(x), -1) * scale
+    with autocast(precision, x.device):
+        pred = model(x).reshape(len(x), -1).float() * scale
     mse = ((pred - y_litres) ** 2).mean(dim=0)
     acc = 100.0 * (1.0 - ((pred - y_litres).abs() / y_litres).mean(dim=0))
     return mse.tolist(), acc.tolist()
@@ -416,9 +421,18 @@ def _deterministic(seed: int):
         yield
 
 
+def autocast(precision: str, device) -> contextlib.AbstractContextManager:
+    """The forward pass's block at ``precision``: bfloat16 autocast for "bf16" (without its cast cache, which a
+    CUDA graph must not hold across replays), else nothing (fp32 and tf32 are float32 tensors)."""
+    if precision != "bf16":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, cache_enabled=False)
+
+
 @contextlib.contextmanager
 def precision_mode(precision: str):
-    """Matmul precision for a block: "tf32" switches TF32 on for CUDA matmuls (and cuDNN), "fp32" off;
+    """Matmul precision for a block: "tf32" switches TF32 on for CUDA matmuls (and cuDNN), "fp32" and "bf16"
+    off (bf16's matmuls are bfloat16 under ``autocast``; what it leaves in float32 stays IEEE float32);
     the global flags are restored after (thread-safe: ``_ProcessFlag``). CPU kernels ignore both flags."""
     if precision not in PRECISIONS:
         raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -502,7 +516,9 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
             loss_sum = torch.zeros((), device=cfg.device)  # summed on device: no sync per step
             for k, start in enumerate(range(0, n, bs)):
                 idx = perm[start:start + bs]
-                losses = losses_of(model(x[idx]).reshape(len(idx), -1), y[idx], cfg.protocol)  # per robot
+                with autocast(cfg.precision, x.device):
+                    pred = model(x[idx]).reshape(len(idx), -1)
+                losses = losses_of(pred.float(), y[idx], cfg.protocol)  # per robot, in float32
                 opt.zero_grad(set_to_none=True)
                 if gn is None:
                     losses.sum().backward()
@@ -516,9 +532,9 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
                     gn.step()
                 loss_sum += losses.detach().mean() * len(idx)
             train_loss = loss_sum.item() / n * (scale**2 if proto.loss == "mse" else 1.0)
-            eval_loss, eval_acc = evaluate(model, x_eval, y_eval, scale)
+            eval_loss, eval_acc = evaluate(model, x_eval, y_eval, scale, cfg.precision)
             metrics = {"train_loss": train_loss}
-            val_acc = evaluate(model, x_val, y_val, scale)[1] if validate else []
+            val_acc = evaluate(model, x_val, y_val, scale, cfg.precision)[1] if validate else []
             for j, robot in enumerate(robots):
                 metrics[eval_loss_key(robot)] = eval_loss[j]
                 metrics[eval_acc_key(robot)] = eval_acc[j]

@@ -85,6 +85,7 @@ from .train import (
     TrainConfig,
     TrainResult,
     _deterministic,
+    autocast,
     build_model,
     deterministic_kernels,
     default_batch_size,
@@ -384,8 +385,9 @@ def _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs) -> list[TrainRes
 
 
 @torch.no_grad()
-def _evaluate(stack: _Stack, x_eval, y_eval, cols, scale) -> tuple[torch.Tensor, torch.Tensor]:
-    """(T, R) eval MSE (litres^2) and accuracy per task and robot (sv.train.evaluate's formulas), on the device."""
+def _evaluate(stack: _Stack, x_eval, y_eval, cols, scale, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T, R) eval MSE (litres^2) and accuracy per task and robot (sv.train.evaluate's formulas, its forward
+    pass at ``precision``), on the device."""
     T, n = stack.n_tasks, len(x_eval)
     width = max(p.shape[-1] for p in stack.params)
     chunk = max(1, EVAL_CHUNK_ELEMS // max(1, T * width * stack.n_robots))
@@ -394,7 +396,9 @@ def _evaluate(stack: _Stack, x_eval, y_eval, cols, scale) -> tuple[torch.Tensor,
     for start in range(0, n, chunk):
         xb = x_eval[start:start + chunk]
         truth = y_eval[start:start + chunk][:, cols].permute(1, 0, 2)  # (T, rows, R)
-        pred = stack.forward(xb) * scale
+        with autocast(precision, xb.device):
+            pred = stack.forward(xb)
+        pred = pred.float() * scale
         sq += ((pred - truth) ** 2).sum(dim=1)
         rel += ((pred - truth).abs() / truth).sum(dim=1)
     return sq / n, 100.0 * (1.0 - rel / n)
@@ -412,6 +416,7 @@ class _Batch:
         bs = [t.cfg.batch_size for t in live]
         self.bs = torch.tensor(bs, device=device)
         self.protocol = live[0].cfg.protocol
+        self.precision = live[0].cfg.precision  # part of the group key
         self.n = torch.tensor([rows(t.cfg) for t in live], device=device)
         self.cols = torch.tensor([t.cols for t in live], device=device)  # (T, R) label columns
         self.ar = torch.arange(max(bs), device=device)
@@ -602,7 +607,9 @@ def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _
     cnt = torch.minimum((batch.n - start).clamp_min(0), batch.bs)  # (T,) rows of this batch per task
     pos = (start[:, None] + batch.ar).clamp_max(batch.width - 1)  # positions past a task's rows are masked
     idx = torch.gather(batch.perm, 1, pos)
-    pred = stack.forward(x[idx])  # (T, B, R)
+    with autocast(batch.precision, x.device):
+        pred = stack.forward(x[idx])  # (T, B, R)
+    pred = pred.float()  # the loss in float32 (sv.train's)
     truth = torch.gather(y[idx], 2, batch.cols[:, None, :].expand(T, B, R))
     if batch.ragged:  # elementwise losses (losses_of over one row), masked, averaged over each task's rows
         err = losses_of(pred[..., None], truth[..., None], batch.protocol, dim=-1)
@@ -686,14 +693,14 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
                 graph.replay()
             else:
                 _step(stack, batch, x, y, opt)
-        eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, batch.cols, scale)
+        eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, batch.cols, scale, batch.precision)
         # One packed tensor, one sync: [loss sums T | eval loss T*R | eval acc T*R | finite T | GradNorm T*R |
         # val acc T*R, improved T]
         parts = [batch.loss_sum, eval_loss.flatten(), eval_acc.flatten(), stack.finite().float()]
         if opt.gn is not None:
             parts.append(opt.gn.weights.detach().flatten())
         if best is not None:
-            val_acc = _evaluate(stack, val[0], val[1], batch.cols, scale)[1]
+            val_acc = _evaluate(stack, val[0], val[1], batch.cols, scale, batch.precision)[1]
             parts += [val_acc.flatten(), best.update(val_acc)]
         packed = torch.cat(parts)
         perm = _draw_perms(live, batch.width, pin, half)  # next epoch's order, on the host while the device works

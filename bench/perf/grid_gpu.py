@@ -2,6 +2,7 @@
 
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf                  # full grid, both paths
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf --only new --precision tf32
+    python -m sv_bench.perf.grid_gpu --device cuda --only new --workers 4 --worker-kind thread --precision bf16
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf --only baseline  # adds today's path
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf --epochs 20      # a part: 20 epochs
     python -m sv_bench.perf.grid_gpu --grid tiny --device cpu --out /tmp/grid-perf      # smoke check on a CPU
@@ -10,16 +11,17 @@
 ``--check`` (no grid, no store): on a synthetic dataset, (1) a mixed-batch-size SVNet group and an
 MT-Net group, each with a task that retires early, trained with CUDA graphs and eagerly: the largest
 relative difference of their curves (and against ``sv.train.train``), and how often a graph was
-captured; exit status 1 if a run fails or, at fp32, graphs and eager differ by more than 1e-4 (at tf32
+captured; exit status 1 if a run fails or, at fp32, graphs and eager differ by more than 1e-4 (at tf32 or bf16
 the difference is shown, not judged: kernels chosen under capture may round differently); (2) per-step times (ms, the
 epoch's evaluation included; median over epochs 2..) of groups shaped like the grid's, eager vs graphs.
 
 Paths (``sv_bench.run.run_grid``, both stages, seed 0, each in a fresh SQLite store under ``--work``):
 
-* **new**: ``BatchedExecutor(workers=1, max_batch=None, cuda_graphs=True, mix_batch_sizes=True, cpu_workers=4)``:
-  groups of one shape and steps per epoch whatever their batch sizes, each step replayed from a CUDA graph, at
-  ``--precision``, the reference fits in ``--cpu-workers`` processes beside the groups (they ran ahead of the
-  training, about 90 s of a 203 s seed, in the first H200 measurement);
+* **new**: ``BatchedExecutor(workers=--workers, worker_kind=--worker-kind, max_batch=None, cuda_graphs=True,
+  mix_batch_sizes=True, cpu_workers=4)``: groups of one shape and steps per epoch whatever their batch sizes, each
+  step replayed from a CUDA graph, at ``--precision``, ``--workers`` groups at once in processes or (``--worker-kind
+  thread``) threads of one process, the reference fits in ``--cpu-workers`` processes beside the groups (they ran
+  ahead of the training, about 90 s of a 203 s seed, in the first H200 measurement);
 * **baseline**: today's ``sv-bench run --executor batched --max-batch 48 --workers 4`` (one batch size per
   group, eager steps), float32.
 
@@ -39,7 +41,9 @@ separately (``eval_flops``) and is not in ``flops_fraction``. Biases, activation
 updates are not counted. Epochs are those trained (a diverged run: until it failed).
 
 Peaks are NVIDIA's datasheet figures, dense (without sparsity): H100 SXM and H200 SXM: FP32 67 TFLOP/s,
-TF32 tensor core 495 (989 with sparsity); H100 PCIe: 51 and 378 (756); H100 NVL / H200 NVL: 60 and 418 (835).
+TF32 tensor core 495 (989 with sparsity), BF16 tensor core 989; H100 PCIe: 51, 378 and 756; H100 NVL / H200 NVL:
+60, 418 and 835. At bf16 the counted FLOPs are all taken at the BF16 peak, though autocast leaves the
+elementwise work in float32 where it must.
 ``flops_fraction`` = counted training FLOPs / wall seconds / peak at the path's precision (float32 for
 today's path); None on a card not in the table, or a CPU.
 
@@ -80,10 +84,10 @@ from .grid_timeline import timeline
 
 # (substring of torch.cuda.get_device_name, {precision: dense FLOP/s}); first match wins (NVIDIA datasheets)
 PEAKS = (
-    ("H100 PCIe", {"fp32": 51e12, "tf32": 378e12}),
-    ("NVL", {"fp32": 60e12, "tf32": 417.5e12}),
-    ("H100", {"fp32": 67e12, "tf32": 494.5e12}),
-    ("H200", {"fp32": 67e12, "tf32": 494.5e12}),
+    ("H100 PCIe", {"fp32": 51e12, "tf32": 378e12, "bf16": 756e12}),
+    ("NVL", {"fp32": 60e12, "tf32": 417.5e12, "bf16": 835e12}),
+    ("H100", {"fp32": 67e12, "tf32": 494.5e12, "bf16": 989.4e12}),
+    ("H200", {"fp32": 67e12, "tf32": 494.5e12, "bf16": 989.4e12}),
 )
 PATHS = ("new", "baseline")
 TRAIN_KINDS = ("baseline", "mt", "transfer")

@@ -503,3 +503,23 @@ def test_stop_event_ends_a_group_after_its_epoch(ds):
         train_batched([TrainConfig("baseline", target="kuka", **FAST)], ds,
                       on_epoch=lambda i, epoch, metrics: epochs.append(epoch))
     assert epochs == [1]
+
+
+def test_bf16_trains_under_autocast_on_both_paths(ds):
+    """precision="bf16": the forward pass in bfloat16 (autocast), losses and weights in float32; the stacked
+    path and sv.train.train agree as at fp32, to bfloat16's tolerance, and the numbers differ from fp32's."""
+    from sv.train import autocast
+
+    a, b = torch.randn(4, 8), torch.randn(8, 3)
+    with autocast("bf16", "cpu"):
+        assert torch.mm(a, b).dtype == torch.bfloat16
+    with autocast("fp32", "cpu"):
+        assert torch.mm(a, b).dtype == torch.float32
+    for kind, extra in (("baseline", {"target": "kuka"}), ("mt", {"robots": ("kuka", "wam"), "sl": 1})):
+        cfg = TrainConfig(kind, seed=1, precision="bf16", **extra, **FAST)
+        ref, got = train(cfg, ds), train_batched([cfg], ds)[0]
+        assert ref.ok and got.ok
+        assert all(p.dtype == torch.float32 for p in got.model.parameters())
+        assert_same(ref, got, rtol=2e-2, atol=2e-2)
+        fp32 = train(TrainConfig(kind, seed=1, **extra, **FAST), ds)
+        assert fp32.curves["train_loss"] != ref.curves["train_loss"]
