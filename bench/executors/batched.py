@@ -27,6 +27,8 @@ class ThreadWorkers:
     time-slicing between processes. A thread cannot be killed: ``kill`` sets ``stop``, which every group's loop
     reads after each epoch (``sv.train_batched.batched_options``)."""
 
+    kind = "thread"
+
     def __init__(self, workers: int):
         self.workers = workers
         self.stop = threading.Event()

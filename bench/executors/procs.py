@@ -10,6 +10,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures.process import BrokenProcessPool  # imported here: cf.process exists only once imported
 
 import torch
 
@@ -46,6 +47,8 @@ class SpawnPool:
     """A spawn ``ProcessPoolExecutor`` started on first use and kept across ``run`` calls (a grid's two
     stages share it: workers keep their open tracking store and dataset)."""
 
+    kind = "process"
+
     def __init__(self, workers: int, threads: int):
         self.workers, self.threads = workers, threads
         self._pool: cf.ProcessPoolExecutor | None = None
@@ -79,11 +82,11 @@ def collect(finished: Iterable[cf.Future], running: dict, pool: SpawnPool, done:
         item = running.pop(fut)
         try:
             result = fut.result()
-        except cf.process.BrokenProcessPool as exc:
+        except BrokenProcessPool as exc:
             broken = True
             failed(item, failure_reason(exc, "worker process died: "))
         except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument or result
-            failed(item, failure_reason(exc, "worker process failed: "))
+            failed(item, failure_reason(exc, f"worker {getattr(pool, 'kind', 'process')} failed: "))
         else:
             done(item, result)
     if broken:

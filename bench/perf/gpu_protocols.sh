@@ -3,7 +3,8 @@
 #   bash bench/perf/gpu_protocols.sh GRID OUT SEEDS PRECISION LIMIT [TRUE_SV]
 # trains the grid's training tasks (data, baselines, MT-Nets, transfers: the reference fits are CPU work, run
 # beside the report with `sv-bench run --kinds data,reference`) on the committed dataset with the batched
-# executor (SV_WORKERS groups at once, default 4, of at most SV_MAX_BATCH tasks, default 64), for at most LIMIT seconds (exit 3: rerun the same command to resume; what finished
+# executor (SV_WORKERS groups at once, default 4, in threads of one process (SV_WORKER_KIND=process: processes),
+# of at most SV_MAX_BATCH tasks, default 100000: no cap), for at most LIMIT seconds (exit 3: rerun the same command to resume; what finished
 # is reported anyway), then writes the report (OUT/GRID-report.tgz, with raw_runs.csv), the runs' start/end times (OUT/GRID-run_times.csv) and,
 # with TRUE_SV (a .npz from `sv-bench analyze --engine-only`), the network analysis of the full-data baselines.
 # Store: $HOME/svstore/mlflow.db (kept while the machine is). Run from the repository root.
@@ -19,7 +20,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >>
 t0=$(date +%s.%N)
 echo "$(date +%T) sv-bench run --grid $grid --seeds $seeds --precision $prec (limit $limit s)" >>"$log"
 python -m sv_bench.cli run --grid "$grid" --seeds "$seeds" --precision "$prec" ${data:+--data "$data"} --executor batched \
-  --workers "${SV_WORKERS:-4}" --max-batch "${SV_MAX_BATCH:-64}" --device "$device" --kinds data,baseline,mt,transfer --max-attempts 2 --time-limit "$limit" \
+  --workers "${SV_WORKERS:-4}" --worker-kind "${SV_WORKER_KIND:-thread}" --max-batch "${SV_MAX_BATCH:-100000}" --device "$device" --kinds data,baseline,mt,transfer --max-attempts 2 --time-limit "$limit" \
   --quiet --tracking-uri "$uri" 2>&1 | tail -n 40 >>"$log"
 rc=${PIPESTATUS[0]}
 t1=$(date +%s.%N)

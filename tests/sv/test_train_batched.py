@@ -523,3 +523,63 @@ def test_bf16_trains_under_autocast_on_both_paths(ds):
         assert_same(ref, got, rtol=2e-2, atol=2e-2)
         fp32 = train(TrainConfig(kind, seed=1, **extra, **FAST), ds)
         assert fp32.curves["train_loss"] != ref.curves["train_loss"]
+
+
+class _ThreadExecutor(BatchedExecutor):
+    """Thread workers whose wam group raises and whose other groups finish (or, SV_TEST_WAIT_STOP set, wait
+    for the stop event the executor sets when it is interrupted)."""
+
+    events: list = []
+
+    @staticmethod
+    def _train_group(group, outcomes, ctx):
+        from sv.train_batched import _STOP
+        from sv_bench.outcomes import Outcome
+
+        if group[0].target == "wam":
+            raise RuntimeError("no wam today")
+        stop = _STOP.get()
+        _ThreadExecutor.events.append(("started", group[0].target, stop is not None))
+        if group[0].target == "kuka" and stop is not None and stop.wait(0) is False and _ThreadExecutor.hold:
+            assert stop.wait(30), "the executor never set the stop event"
+            raise KeyboardInterrupt("stopped")
+        return [Outcome(t.key, "finished", f"run-{t.target}", None) for t in group]
+
+    hold = False
+
+
+def test_thread_workers_fail_a_raising_group_alone_and_stop_on_interrupt():
+    """worker_kind="thread": an exception in one group fails that group only (with its reason); a Ctrl-C in
+    the executor sets the stop event the groups' loops read, and the executor waits for them to end."""
+    tasks, done, fn = _worker_inputs(("kuka", "wam", "sawyer"))
+    ex = _ThreadExecutor(max_batch=1, workers=2, worker_kind="thread")
+    try:
+        out = ex.run(tasks, fn, done=done)
+    finally:
+        ex.close()
+    status = {t.target: out[t.key].status for t in tasks}
+    assert status == {"kuka": "finished", "wam": "failed", "sawyer": "finished"}
+    assert out[tasks[1].key].reason.startswith("worker thread failed: ") and "no wam today" in out[tasks[1].key].reason
+    assert all(has_stop for _, _, has_stop in _ThreadExecutor.events)
+
+    # Ctrl-C (here: raised by on_done when sawyer ends) while kuka's group runs: the executor sets the stop
+    # event, which kuka's group waits for, and returns only once that thread has ended.
+    def interrupt(task, outcome):
+        if task.target == "sawyer":
+            raise KeyboardInterrupt
+
+    _ThreadExecutor.hold, _ThreadExecutor.events = True, []
+    ex = _ThreadExecutor(max_batch=1, workers=2, worker_kind="thread")
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ex.run([tasks[0], tasks[2]], fn, done=done, on_done=interrupt)
+    finally:
+        _ThreadExecutor.hold = False
+        ex.close()
+    assert ex._procs.stop.is_set() and ex._procs._pool is None
+    assert sorted(e[1] for e in _ThreadExecutor.events) == ["kuka", "sawyer"]
+
+
+def test_worker_kind_is_checked():
+    with pytest.raises(ConfigError, match="worker_kind must be one of process, thread, got 'fiber'"):
+        BatchedExecutor(worker_kind="fiber")
