@@ -411,7 +411,7 @@ def _grid_common(p, command: str) -> None:
     p.add_argument("--protocol", choices=list(PROTOCOLS), default=None,
                    help="protocol of the grid's nets (sv/protocols.py; default: the grid's): modern = the <grid>-modern grid")
     p.add_argument("--precision", choices=list(PRECISIONS), default=None,
-                   help="matmul precision of the grid's nets (default: the grid's, fp32); tf32: TF32 on CUDA")
+                   help="matmul precision of the grid's nets (default: the grid's, fp32); tf32: TF32 on CUDA; bf16: bfloat16 autocast")
 
 
 def _grid(args):

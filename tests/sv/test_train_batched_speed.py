@@ -160,8 +160,8 @@ def test_cuda_graphs_option_and_its_default():
 
 
 def test_precision_option(ds):
-    with pytest.raises(ConfigError, match="precision"):
-        TrainConfig("baseline", target="kuka", precision="bf16")
+    with pytest.raises(ConfigError, match="precision must be one of fp32, tf32, bf16, got precision='fp16'"):
+        TrainConfig("baseline", target="kuka", precision="fp16")
     cfg = TrainConfig("baseline", target="kuka", datasize=40, batch_size=4, epochs=2, device="cpu")
     tf32 = TrainConfig("baseline", target="kuka", datasize=40, batch_size=4, epochs=2, device="cpu", precision="tf32")
     assert cfg.resolve(ds).params()["precision"] == "fp32" and tf32.resolve(ds).params()["precision"] == "tf32"
