@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import threading
 import time
 
 from sv.errors import ConfigError, failure_reason
@@ -15,39 +14,10 @@ from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
 from ..tasks import TRAIN_KINDS
 from .base import Ledger, torch_threads
-from .procs import SpawnPool, collect
+from .procs import SpawnPool, ThreadWorkers, collect
 
 SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
 WORKER_KINDS = ("process", "thread")
-
-
-class ThreadWorkers:
-    """``SpawnPool``'s interface over threads of this process (``worker_kind="thread"``): groups on one GPU then
-    share one CUDA context, each on its own stream, so their kernels run side by side instead of the card
-    time-slicing between processes. A thread cannot be killed: ``kill`` sets ``stop``, which every group's loop
-    reads after each epoch (``sv.train_batched.batched_options``)."""
-
-    kind = "thread"
-
-    def __init__(self, workers: int):
-        self.workers = workers
-        self.stop = threading.Event()
-        self._pool: cf.ThreadPoolExecutor | None = None
-
-    def get(self) -> cf.ThreadPoolExecutor:
-        if self._pool is None:
-            self.stop.clear()
-            self._pool = cf.ThreadPoolExecutor(self.workers, thread_name_prefix="sv-group")
-        return self._pool
-
-    def close(self, wait: bool = True) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=wait, cancel_futures=True)
-            self._pool = None
-
-    def kill(self) -> None:
-        self.stop.set()
-        self.close(wait=True)  # the loops end after their epoch; their runs end KILLED
 
 
 def _task_group_key(task, device: str, mix_batch_sizes: bool = True) -> tuple:

@@ -1,4 +1,5 @@
-"""Worker processes that die with the invocation (Linux ``PR_SET_PDEATHSIG``, a watchdog elsewhere), in a spawn pool."""
+"""Worker pools: processes that die with the invocation (Linux ``PR_SET_PDEATHSIG``, a watchdog elsewhere), in a
+spawn pool, or threads of this process."""
 
 from __future__ import annotations
 
@@ -43,26 +44,42 @@ def _worker_init(threads: int, parent_pid: int) -> None:
     torch.set_num_threads(threads)
 
 
-class SpawnPool:
-    """A spawn ``ProcessPoolExecutor`` started on first use and kept across ``run`` calls (a grid's two
+class _LazyPool:
+    """A ``concurrent.futures`` executor made on first use (``_make``) and kept across ``run`` calls (a grid's two
     stages share it: workers keep their open tracking store and dataset)."""
 
-    kind = "process"
+    kind = ""
 
-    def __init__(self, workers: int, threads: int):
-        self.workers, self.threads = workers, threads
-        self._pool: cf.ProcessPoolExecutor | None = None
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._pool: cf.Executor | None = None
 
-    def get(self) -> cf.ProcessPoolExecutor:
+    def _make(self) -> cf.Executor:
+        raise NotImplementedError
+
+    def get(self) -> cf.Executor:
         if self._pool is None:
-            self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                                initializer=_worker_init, initargs=(self.threads, os.getpid()))
+            self._pool = self._make()
         return self._pool
 
     def close(self, wait: bool = True) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=wait, cancel_futures=True)
             self._pool = None
+
+
+class SpawnPool(_LazyPool):
+    """Spawn worker processes (``_worker_init``: they die with the invocation)."""
+
+    kind = "process"
+
+    def __init__(self, workers: int, threads: int):
+        super().__init__(workers)
+        self.threads = threads
+
+    def _make(self) -> cf.ProcessPoolExecutor:
+        return cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                      initializer=_worker_init, initargs=(self.threads, os.getpid()))
 
     def kill(self) -> None:
         """Stop now (Ctrl-C): SIGTERM the workers; their open runs are marked stale by the next run."""
@@ -73,7 +90,28 @@ class SpawnPool:
             self.close(wait=False)
 
 
-def collect(finished: Iterable[cf.Future], running: dict, pool: SpawnPool, done: Callable, failed: Callable) -> None:
+class ThreadWorkers(_LazyPool):
+    """Threads of this process (``BatchedExecutor(worker_kind="thread")``): groups on one GPU then share one CUDA
+    context, each on its own stream, so their kernels run side by side instead of the card time-slicing between
+    processes. A thread cannot be killed: ``kill`` sets ``stop``, which every group's loop reads after each
+    epoch (``sv.train_batched.batched_options``), and waits for the threads."""
+
+    kind = "thread"
+
+    def __init__(self, workers: int):
+        super().__init__(workers)
+        self.stop = threading.Event()
+
+    def _make(self) -> cf.ThreadPoolExecutor:
+        self.stop.clear()
+        return cf.ThreadPoolExecutor(self.workers, thread_name_prefix="sv-group")
+
+    def kill(self) -> None:
+        self.stop.set()
+        self.close(wait=True)  # the loops end after their epoch; their runs end KILLED
+
+
+def collect(finished: Iterable[cf.Future], running: dict, pool: _LazyPool, done: Callable, failed: Callable) -> None:
     """Hand the ``finished`` futures of one pool to ``done(item, result)`` (``running``: future -> item, popped);
     a future that raised goes to ``failed(item, reason)``. A dead worker (``BrokenProcessPool``) takes the whole
     pool: its other running items fail too and the pool is closed (``get`` starts a fresh one)."""
@@ -86,7 +124,7 @@ def collect(finished: Iterable[cf.Future], running: dict, pool: SpawnPool, done:
             broken = True
             failed(item, failure_reason(exc, "worker process died: "))
         except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable argument or result
-            failed(item, failure_reason(exc, f"worker {getattr(pool, 'kind', 'process')} failed: "))
+            failed(item, failure_reason(exc, f"worker {pool.kind} failed: "))
         else:
             done(item, result)
     if broken:
