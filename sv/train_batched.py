@@ -32,7 +32,7 @@ trained in lock step:
   step (``_step``: batch gather driven by a device-side step counter, forward, masked loss,
   backward / GradNorm, Adagrad, loss sum) reads and writes only static tensors (``_Batch``,
   the stacks, the optimiser state). After ``GRAPH_WARMUP_STEPS`` real steps run eagerly on a
-  side stream, one step is captured (``_capture``) and replayed for the rest of every epoch;
+  non-default stream (the group's), one step is captured (``_capture``) and replayed for the rest of every epoch;
   per epoch, outside the graph, the next permutation is copied into the static buffer, then
   evaluation and one host sync. Retiring tasks rebuilds the stacks, so the graph is captured
   again. The eager path runs the same ``_step`` (gradients set to None instead of zeroed in
@@ -106,7 +106,7 @@ from .train import (
 
 ADAGRAD_EPS = 1e-10  # torch.optim.Adagrad's default
 EVAL_CHUNK_ELEMS = 1 << 25  # bound on T * rows * width of one eval forward chunk (128 MiB of float32)
-GRAPH_WARMUP_STEPS = 3  # eager steps on a side stream before a CUDA-graph capture (PyTorch's recipe)
+GRAPH_WARMUP_STEPS = 3  # eager steps on the group's stream before a CUDA-graph capture (PyTorch's recipe)
 
 # train_batched's defaults for calls that cannot pass them (sv.runs.run_tasks_batched): batched_options.
 _CUDA_GRAPHS: contextvars.ContextVar[bool | None] = contextvars.ContextVar("sv_cuda_graphs", default=None)
