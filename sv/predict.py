@@ -214,7 +214,7 @@ class Predictor:
         j = None if robot is None else self.column(robot)
         x = check_pairs(x)
         out = []
-        with precision_mode("tf32" if self.precision == "tf32" else "fp32"):
+        with precision_mode(self.precision):  # bf16: TF32 off; the bfloat16 copy does the rest
             for start in range(0, len(x), self.batch):
                 # float32 like training (then the precision's dtype); the scale as sv.train.evaluate applies
                 # it, so fp32 accuracies reproduce

@@ -117,7 +117,7 @@ class BatchedExecutor:
         running: dict[cf.Future, tuple[list, float]] = {}  # training groups in worker processes
         side: dict[cf.Future, tuple[list, float]] = {}  # reference fits in the cpu_workers processes
         options = {"cuda_graphs": self.cuda_graphs}
-        in_threads = self.workers > 1 and isinstance(self._procs, ThreadWorkers)
+        in_threads = self.workers > 1 and self.worker_kind == "thread"
         if in_threads:
             options["stop"] = self._procs.stop
         try:

@@ -185,7 +185,7 @@ def main() -> int:
     rows, accuracy = [], {}
     for precision in precisions:
         model, dtype = at_precision(net, precision)
-        with precision_mode("tf32" if precision == "tf32" else "fp32"):
+        with precision_mode(precision):
             accuracy[precision] = eval_accuracy(model, dtype, x_eval, y_eval, res.normaliser_litres, device)
             print(f"measured: eval accuracy at {precision}: {accuracy[precision]:.4f} %", file=sys.stderr, flush=True)
             for B in (int(s) for s in args.sizes.split(",")):
