@@ -131,6 +131,9 @@ def _add_data(sub) -> None:
     p.add_argument("--robots-dir", default=None, help="folder of CAD robots (default: $SV_BENCH_ROBOTS_DIR or built-in)")
     p.add_argument("--data-dir", default=None, help="where datasets are stored (default ./sv-data)")
     p.add_argument("--out", default=None, help="explicit dataset folder (default: <data-dir>/<config hash>)")
+    p.add_argument("--reuse", action="append", type=text, default=[], metavar="DIR",
+                   help="a finished dataset whose labels of the same robots, pairs and engine are taken as they are "
+                        "(repeatable; e.g. data/paper when adding an arm: only the new arm's SVs are computed)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_data, interrupted="rerun the same command to resume (finished parts are kept)")
 
@@ -140,7 +143,7 @@ def _cmd_data(args) -> int:
 
     cfg = DataConfig.from_cli(args)
     path = generate(cfg, robots_dir=args.robots_dir, data_dir=args.data_dir, out=args.out,
-                    device=args.device, progress=not args.quiet, package_path=args.package_path)
+                    device=args.device, progress=not args.quiet, package_path=args.package_path, reuse=args.reuse)
     print(path)
     return 0
 

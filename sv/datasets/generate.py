@@ -53,7 +53,7 @@ from ..sweep import (
     robot_shapes,
 )
 from ..trajectories import sample_pairs
-from .store import INPUT_COLS, META_FILE, read_meta, verify, write_dataset
+from .store import INPUT_COLS, META_FILE, load, read_meta, verify, write_dataset
 
 PART = 1000  # pairs per resumable part
 RANGE_POLICIES = ("common", "strict", "urdf", "file")
@@ -295,6 +295,27 @@ def shapeless_warnings(robots: list[Robot]) -> list[str]:
     return out
 
 
+def robot_identity(robot: Robot) -> dict:
+    """What of a robot its labels depend on (the dataset key's part; meta.json's robot_info holds it too)."""
+    return {"sources": robot.sources, "approximate": robot.approximate, "geometry": robot.geometry_source,
+            "chain": [robot.root, robot.tip]}
+
+
+def dataset_key(record: dict, robots: dict, ranges) -> str:
+    """The hash of everything that determines a dataset's numbers, with today's engine: config record,
+    robot identities (``robot_identity``), sampling ranges (radians) and the engine's version and solids."""
+    identity = {
+        "config": record,
+        "robots": robots,
+        "ranges_rad": [[repr(float(v)) for v in row] for row in ranges],
+        "engine": {"version": ENGINE_VERSION, "solids": SOLID_ALGORITHM,
+                   # only for another estimator than the default: count datasets keep their keys
+                   **({} if record.get("estimator", DEFAULT_ESTIMATOR) == DEFAULT_ESTIMATOR else
+                      {"estimator_revision": ESTIMATOR_REVISIONS[record["estimator"]]})},
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
 @dataclass
 class Plan:
     config: DataConfig
@@ -315,17 +336,7 @@ def plan(cfg: DataConfig, robots_dir=None, package_path=None) -> Plan:
         raise ConfigError(f"--robots: two robots are named {dup!r} (one sv_{dup} column); name one with name=path.urdf:root:tip")
     ranges, notes = sampling_ranges(robots, cfg.ranges, cfg.joint_ranges_deg)
     warnings = range_warnings(robots, ranges) + shapeless_warnings(robots)
-    identity = {
-        "config": cfg.record(),
-        "robots": {r.name: {"sources": r.sources, "approximate": r.approximate, "geometry": r.geometry_source,
-                            "chain": [r.root, r.tip]} for r in robots},
-        "ranges_rad": [[repr(float(v)) for v in row] for row in ranges],
-        "engine": {"version": ENGINE_VERSION, "solids": SOLID_ALGORITHM,
-                   # only for another estimator than the default: count datasets keep their keys
-                   **({} if cfg.estimator == DEFAULT_ESTIMATOR else
-                      {"estimator_revision": ESTIMATOR_REVISIONS[cfg.estimator]})},
-    }
-    key = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+    key = dataset_key(cfg.record(), {r.name: robot_identity(r) for r in robots}, ranges)
     info = {
         "key": key,
         "synthetic": False,
@@ -351,6 +362,93 @@ VOXEL_RULES = {
                 "signed distance at its centre (link grids at h/4); fixed grid phase",
 }
 COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
+
+
+IDENTITY_FIELDS = ("sources", "approximate", "geometry", "chain")  # robot_identity's keys, also in robot_info
+# What labels depend on besides the robot and the pairs (the pairs are compared value by value), with the
+# value a record leaves out (DataConfig.record drops defaults).
+LABEL_FIELDS = {"h": None, "step_fraction": None, "geometry": None, "estimator": DEFAULT_ESTIMATOR,
+                "link_division": None}
+
+
+@dataclass(frozen=True)
+class Reuse:
+    """Labels a finished dataset already holds for a plan: {(robot, split): its first rows' SVs}."""
+
+    source: Path
+    content_hash: str
+    labels: dict
+
+    @property
+    def robots(self) -> list[str]:
+        return sorted({robot for robot, _ in self.labels})
+
+
+def plan_reuse(p: Plan, sources) -> list[Reuse]:
+    """What finished datasets (``--reuse DIR``) can give this plan, checked before any work.
+
+    A robot's labels are reused when the source made them from the same robot (URDF and mesh hashes, chain,
+    geometry), with today's engine (the source's key recomputes), the same label settings (h, steps, geometry,
+    estimator) and the same pairs (compared value by value: seed and sampling ranges). Adding an arm to
+    data/paper then computes only the new arm's column, with the same numbers as a full generation. A source
+    that cannot serve is a one-line DatasetError naming why.
+    """
+    cfg, out, taken = p.config, [], set()
+    wanted = {r.name: robot_identity(r) for r in p.robots}
+    for src in sources:
+        folder = Path(src)
+        where = f"--reuse {folder}"
+        if not folder.is_dir():
+            raise DatasetError(f"{where}: no such dataset folder")
+        meta = verify(folder)
+        if meta.get("synthetic"):
+            raise DatasetError(f"{where}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
+        record = meta.get("config") or {}
+        held = {name: {k: info.get(k) for k in IDENTITY_FIELDS} for name, info in (meta.get("robot_info") or {}).items()}
+        try:
+            same_engine = dataset_key(record, held, meta["sampling_ranges_rad"]) == meta.get("key")
+        except (KeyError, TypeError, ValueError):
+            same_engine = False
+        if not same_engine:
+            raise DatasetError(f"{where}: made by another engine version or estimator revision (its key does not "
+                               "recompute with this sv-bench's engine), so its labels cannot be reused")
+        for name, default in LABEL_FIELDS.items():
+            have, want = record.get(name, default), getattr(cfg, name)
+            if have != want:
+                raise DatasetError(f"{where}: {name} is {have!r} there, {want!r} here; its labels cannot be reused")
+        shared = [name for name in wanted if name in held and name not in taken]
+        if not shared:
+            raise DatasetError(f"{where}: holds none of the robots still to compute "
+                               f"({', '.join(n for n in wanted if n not in taken)}; it has {', '.join(held)})")
+        for name in shared:
+            if held[name] != wanted[name]:
+                what = next(k for k in IDENTITY_FIELDS if held[name][k] != wanted[name][k])
+                raise DatasetError(f"{where}: robot {name!r} there differs in its {what} (another URDF, mesh, chain "
+                                   "or geometry); leave it out of --robots or regenerate it")
+        ds = load(folder)
+        labels = {}
+        for split, frame, n in (("train", ds.train, cfg.n_train), ("eval", ds.eval, cfg.n_eval)):
+            m = min(n, len(frame))
+            stored = frame[list(INPUT_COLS)].to_numpy(dtype=np.float64)[:m]
+            if not np.array_equal(stored, sample_pairs(m, p.ranges, cfg.seed, split)):
+                raise DatasetError(f"{where}: its {split} pairs differ from this dataset's (another seed or sampling "
+                                   "range: a robot here narrows the common range?); its labels cannot be reused")
+            labels.update({(name, split): ds.labels(split, name, m) for name in shared})
+        out.append(Reuse(folder, meta["content_hash"], labels))
+        taken.update(shared)
+    return out
+
+
+def _seed_parts(p: Plan, folder: Path, reuse: list[Reuse]) -> None:
+    """Write the reused labels as finished parts (those not already there): the sweep then skips them."""
+    sizes = {"train": p.config.n_train, "eval": p.config.n_eval}
+    for r in reuse:
+        for (robot, split), values in r.labels.items():
+            for start in range(0, sizes[split], PART):
+                n = min(PART, sizes[split] - start)
+                path = _part_path(folder, p.key, robot, split, start)
+                if start + n <= len(values) and _load_part(path, n) is None:
+                    _save_part(path, values[start:start + n])
 
 
 def pinned(cfg: DataConfig, folder) -> tuple[Path, dict]:
@@ -413,13 +511,15 @@ def _load_part(path: Path, n: int) -> np.ndarray | None:
 
 
 def generate(cfg: DataConfig, *, robots_dir=None, data_dir=None, out=None, device=None, progress=True,
-             cache_dir=None, package_path=None) -> Path:
+             cache_dir=None, package_path=None, reuse=()) -> Path:
     """Make (or find) the dataset for ``cfg`` and return its folder.
 
     ``package_path``: folders that resolve URDFs' package:// mesh URIs (default: settings.package_path()).
+    ``reuse``: finished dataset folders whose labels of the same robots, pairs and engine are taken as they are
+    (``plan_reuse``); only the other robots' swept volumes are computed. The result is the same dataset.
     """
     try:
-        return _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, package_path)
+        return _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, package_path, reuse)
     except OSError as exc:  # disk full, permissions...: finished parts stay, nothing looks complete
         where = exc.filename or (out or settings.data_dir(data_dir))
         raise DatasetError(f"{where}: cannot write the dataset ({exc.strerror or exc}); "
@@ -437,7 +537,7 @@ def _finished(folder: Path, key: str) -> Path | None:
     return folder
 
 
-def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, package_path) -> Path:
+def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, package_path, reuse) -> Path:
     p = plan(cfg, robots_dir, package_path)
     device = resolve_device(device)  # a bad --device fails before any work or output
     if not out and (found := find_committed(p.key)) is not None:
@@ -445,6 +545,7 @@ def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, packa
     folder = Path(out) if out else settings.data_dir(data_dir) / f"sv-{p.key[:16]}"
     if (done := _finished(folder, p.key)) is not None:
         return done  # cached: same config, nothing to do
+    reused = plan_reuse(p, reuse)
     cache = settings.cache_dir(cache_dir)
     settings.check_output_folder(folder, "--out" if out else "dataset folder")
     settings.check_output_folder(cache, "cache folder")
@@ -455,12 +556,17 @@ def _generate(cfg, robots_dir, data_dir, out, device, progress, cache_dir, packa
     engines = _engines(p, sweep_cfg, cache, shapes, progress)  # refuses an h at which a robot vanishes
     notes = p.warnings + link_warnings(engines, shapes, cfg.h)
     _announce(p, notes)
+    for r in reused:
+        print(f"sv-bench: reusing the labels of {', '.join(r.robots)} from {r.source} (content hash "
+              f"{r.content_hash[:16]}): the same robots, pairs and engine", file=sys.stderr)
     folder.mkdir(parents=True, exist_ok=True)
     with _exclusive(folder):
         if (done := _finished(folder, p.key)) is not None:
             return done  # another run finished it while this one waited
+        _seed_parts(p, folder, reused)
         _sweep_parts(p, folder, engines, progress)
-        return _assemble(p, folder, engines, notes, time.perf_counter() - t0)
+        provenance = {"reused": {r.content_hash: r.robots for r in reused}} if reused else {}
+        return _assemble(p, folder, engines, notes, time.perf_counter() - t0, provenance)
 
 
 def _describe(cfg: DataConfig) -> str:
@@ -590,7 +696,7 @@ def _progress_hooks(bar, label: str) -> dict:
     return {"progress": bar.update, "step_progress": steps}
 
 
-def _assemble(p: Plan, folder: Path, engines: dict, notes: list[str], seconds: float) -> Path:
+def _assemble(p: Plan, folder: Path, engines: dict, notes: list[str], seconds: float, provenance: dict) -> Path:
     cfg = p.config
     sizes = {"train": cfg.n_train, "eval": cfg.n_eval}
     splits = {}
@@ -607,7 +713,7 @@ def _assemble(p: Plan, folder: Path, engines: dict, notes: list[str], seconds: f
     info = dict(p.info)
     if notes:  # only when there is something to say: other datasets' metadata stays as it was
         info["notes"] = list(notes)
-    provenance = {"device": next(iter(engines.values())).device, "generation_seconds": round(seconds, 3)}
+    provenance = {"device": next(iter(engines.values())).device, "generation_seconds": round(seconds, 3), **provenance}
     write_dataset(folder, splits, info, provenance)
     shutil.rmtree(folder / ".parts", ignore_errors=True)  # this run holds the folder's lock: no other writer
     return folder

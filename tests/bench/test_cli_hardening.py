@@ -237,6 +237,8 @@ OPTIONS: dict[tuple[str, ...], dict[str, list]] = {
                          ("range", "{tmp}/nowhere", r"robots folder .*nowhere does not exist")],
         "--data-dir": [("path", "{afile}/sub", r"afile"), ("path", "{ro}/sub", r"sub")],
         "--out": [("path", "{afile}/sub", r"afile"), ("path", "{ro}/sub", r"sub")],
+        "--reuse": [("type", "", "--reuse " + EMPTY), ("range", "{tmp}/nowhere", r"--reuse .*nowhere: no such dataset folder"),
+                    ("range", "{afile}", r"--reuse .*afile: no such dataset folder")],
     },
     ("train", "baseline"): {**TRAIN_OPTS, "--robot": [("type", "", "--robot " + EMPTY),
                                                       ("range", "ur5", r"robot 'ur5' is not in dataset")]},

@@ -181,3 +181,58 @@ def test_committed_dataset_is_found_by_its_key(tmp_path, monkeypatch):
 
     monkeypatch.setattr(gen.SweptVolumeEngine, "volumes", lambda *a, **k: pytest.fail("recomputed"))
     assert generate(cfg, robots_dir="builtin", device="cpu", progress=False).resolve() == shipped.resolve()
+
+
+def test_reuse_computes_only_the_missing_robots_and_gives_the_same_dataset(tmp_path, monkeypatch, capsys):
+    # Adding an arm to a finished dataset (e.g. data/paper): the shared robots' labels are taken as they are,
+    # only the new arm is swept, and the result is the dataset a full generation makes (the same content hash).
+    import sv.datasets.generate as gen
+
+    old = _gen(tmp_path / "old")  # kuka, wam
+    full = _gen(tmp_path / "full", robots=("kuka", "wam", "sawyer"))
+    swept = []
+    real = gen.SweptVolumeEngine.volumes
+    monkeypatch.setattr(gen.SweptVolumeEngine, "volumes",
+                        lambda self, p, **kw: swept.append(self.robot.name) or real(self, p, **kw))
+    cfg = DataConfig(**{**SMALL, "robots": ("kuka", "wam", "sawyer")})
+    new = generate(cfg, robots_dir="builtin", out=tmp_path / "new", device="cpu", progress=False, reuse=[old])
+    assert set(swept) == {"sawyer"}  # the two reused robots are never swept
+    a, b = (json.loads((f / "meta.json").read_text()) for f in (new, full))
+    assert a["content_hash"] == b["content_hash"] and a["key"] == b["key"]
+    assert a["provenance"]["reused"] == {load(old).content_hash: ["kuka", "wam"]}
+    pd.testing.assert_frame_equal(load(new).train, load(full).train)
+    assert "reusing the labels of kuka, wam" in capsys.readouterr().err
+    # A longer source serves a shorter dataset's first pairs (pair i is the same whatever the size).
+    swept.clear()
+    short = generate(DataConfig(**{**SMALL, "n_train": 6}), robots_dir="builtin", out=tmp_path / "short",
+                     device="cpu", progress=False, reuse=[new])
+    assert swept == [] and np.array_equal(load(short).labels("train", "wam"), load(full).labels("train", "wam", 6))
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"h": 0.06}, "h is 0.05 there, 0.06 here"),
+    ({"seed": 1}, "its train pairs differ"),
+    ({"robots": ("sawyer",)}, "holds none of the robots still to compute"),
+])
+def test_reuse_refuses_another_dataset_in_one_line(tmp_path, capsys, change, match):
+    old = _gen(tmp_path / "old")
+    capsys.readouterr()  # its warnings
+    args = {**SMALL, **change}
+    code, out = _cli(capsys, "data", "--robots", ",".join(args["robots"]), "--train", str(args["n_train"]),
+                     "--eval", str(args["n_eval"]), "--h", str(args["h"]), "--seed", str(args.get("seed", 0)),
+                     "--robots-dir", "builtin", "--device", "cpu", "--quiet", "--reuse", str(old),
+                     "--out", str(tmp_path / "new"))
+    assert code == 2
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"sv-bench: error: --reuse {old}:") and match in lines[0], lines
+    assert not (tmp_path / "new").exists()  # refused before any work
+
+
+def test_reuse_refuses_a_robot_made_from_other_files(tmp_path):
+    arm = write_urdf(tmp_path / "arm.urdf", [{"geometry": '<box size="0.05 0.05 0.2"/>', "xyz": "0 0 0.1"}] * 7)
+    spec = f"{arm}:base:l7"
+    cfg = DataConfig(robots=(spec,), n_train=3, n_eval=2, h=0.05)
+    old = generate(cfg, out=tmp_path / "old", device="cpu", progress=False)
+    write_urdf(arm, [{"geometry": '<box size="0.06 0.05 0.2"/>', "xyz": "0 0 0.1"}] * 7)  # the arm's file changed
+    with pytest.raises(DatasetError, match="robot 'arm' there differs in its sources"):
+        generate(cfg, out=tmp_path / "new", device="cpu", progress=False, reuse=[old])
