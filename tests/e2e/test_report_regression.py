@@ -224,3 +224,29 @@ def test_committed_full_report_is_the_whole_paper_grid(name, precision, seeds):
     assert sorted(raw["task_key"]) == sorted(t.key for t in tasks)
     assert set(raw["status"]) == {"finished"}
     assert set(raw["approximate_robots"]) <= {"", "none"}, "full report made with built-in robot approximations"
+
+
+def test_committed_five_arm_report_is_its_whole_grid_with_the_xarm7_as_target():
+    """reports/five-arms (a GPU run of reports/five-arms/grid.toml): one finished run for every task of its grid
+    at its precision, CAD arms, and the xArm7, a targets-only arm, is a transfer target at every data size and in
+    no MT-Net's sources."""
+    import pandas as pd
+
+    from sv_bench.grid_files import load_grid
+
+    folder = ROOT / "reports" / "five-arms"
+    spec = json.loads((folder / SPEC_FILE).read_text())
+    grid = load_grid(folder / "grid.toml").variant(precision=spec["precision"])
+    raw = read_raw(folder / RAW_FILE)
+    # The dataset's identity needs the xArm7's meshes (example-robot-data); the report's data task names it.
+    (data_key,) = raw.loc[raw["kind"] == "data", "task_key"]
+    data_id = data_key.rsplit("=", 1)[1]
+    sel = pd.read_csv(folder / "selection.csv")
+    selection = {int(r.n_src): (int(r.sl), int(r.hl)) for r in sel.itertuples()}
+    tasks = grid.stage1(spec["seeds"], data_id) + grid.stage2(selection, spec["seeds"], data_id)
+    assert sorted(raw["task_key"]) == sorted(t.key for t in tasks)
+    assert set(raw["status"]) == {"finished"}
+    assert set(raw["approximate_robots"].fillna("")) <= {"", "none"}, "made with built-in robot approximations"
+    transfers = raw[raw["kind"] == "transfer"]
+    assert set(transfers.loc[transfers["target"] == "xarm7", "datasize"].astype(int)) == {100, 1000, 100_000}
+    assert not raw.loc[raw["kind"].isin(["mt", "transfer"]), "sources"].str.contains("xarm7").any()
