@@ -2,7 +2,8 @@
 
     python -m sv_bench.perf.precision_accuracy REPORT_A REPORT_B [--json FILE]
 
-REPORT_A and REPORT_B are report folders (``raw_runs.csv``) of the same grid and dataset, trained at two
+REPORT_A and REPORT_B are report folders (``raw_runs.csv``), or the per-task accuracy CSVs of
+``sv_bench.perf.grid_gpu`` (``*_accuracies.csv``: task, robot, kind, datasize, final_acc), of the same grid and dataset, trained at two
 precisions (e.g. reports/full-fp32 in float32, reports/full in TF32). Tasks pair by key with ``/prec=..``
 removed (same kind, robots, layers, data size, seed); per task kind and data size the final eval accuracies
 give the paired difference B - A (MT-Nets: the mean over their robots), its 95 % CI and the paired t-test's
@@ -42,8 +43,25 @@ def _finals(folder: Path) -> dict[str, tuple[str, str, float, str]]:
     return out
 
 
+def _finals_csv(path: Path) -> dict[str, tuple[str, str, float, str]]:
+    """The same from a grid_gpu accuracies CSV (one row per task and robot: MT-Nets averaged over their robots)."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    out = {}
+    for task, rows in df.groupby("task", sort=False):
+        prec = m.group(0).split("=", 1)[1] if (m := _PREC.search(task)) else "not in its keys"
+        key = _PREC.sub("", task).rsplit("/data=", 1)[0]
+        out[key] = (rows["kind"].iloc[0], str(rows["datasize"].iloc[0]), float(rows["final_acc"].mean()), prec)
+    return out
+
+
+def _read(source: Path) -> dict[str, tuple[str, str, float, str]]:
+    return _finals_csv(source) if source.suffix == ".csv" else _finals(source)
+
+
 def compare(a: Path, b: Path) -> list[dict]:
-    fa, fb = _finals(a), _finals(b)
+    fa, fb = _read(a), _read(b)
     common = sorted(set(fa) & set(fb))
     if not common:
         raise SystemExit(f"sv-bench: error: {a} and {b} have no finished training task in common")
@@ -66,11 +84,12 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = p.parse_args(argv)
     for f in (args.a, args.b):
-        if not (f / RAW_FILE).is_file():
-            print(f"sv-bench: error: {f / RAW_FILE}: no such file (a report folder)", file=sys.stderr)
+        need = f if f.suffix == ".csv" else f / RAW_FILE
+        if not need.is_file():
+            print(f"sv-bench: error: {need}: no such file (a report folder or an accuracies CSV)", file=sys.stderr)
             return 2
     rows = compare(args.a, args.b)
-    precisions = sorted({v[3] for v in _finals(args.a).values()}), sorted({v[3] for v in _finals(args.b).values()})
+    precisions = sorted({v[3] for v in _read(args.a).values()}), sorted({v[3] for v in _read(args.b).values()})
     print(f"B - A final eval accuracy (pp): A = {args.a} {precisions[0]}, B = {args.b} {precisions[1]}")
     for r in rows:
         print(f"{r['kind']:9s} n={r['datasize']:<7d} pairs {r['pairs']:3d}  mean {r['mean_diff_pp']:+7.3f}  "
