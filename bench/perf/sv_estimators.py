@@ -384,16 +384,21 @@ def main() -> int:
     hs = sorted((float(h) for h in args.hs.split(",")), reverse=True)
     device = resolve_device(args.device)
     out = {}
+
+    def save() -> None:  # after each part: a run cut off in the CAD part keeps the shapes and the peer
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=2))
+
     if not args.skip_shapes:
         _shapes_part(out, hs, args, device)
+        save()
     if os.environ.get("SV_BENCH_ROBOTS_DIR"):
         out["cad"] = cad(hs, os.environ["SV_BENCH_ROBOTS_DIR"], device, args.pairs, args.robots.split(","), args.cache_dir,
                          args.cad_reference_h, args.cad_reference_cache, args.repeats)
         out["cad_meta"] = {"reference": f"h={args.cad_reference_h}" if args.cad_reference_h else f"h={min(hs)}",
                            "device": device, "pairs": args.pairs}
         _cad_tables(out, args.plot)
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    save()
     return 0
 
 
