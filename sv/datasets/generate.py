@@ -398,11 +398,7 @@ def plan_reuse(p: Plan, sources) -> list[Reuse]:
     for src in sources:
         folder = Path(src)
         where = f"--reuse {folder}"
-        if not folder.is_dir():
-            raise DatasetError(f"{where}: no such dataset folder")
-        meta = verify(folder)
-        if meta.get("synthetic"):
-            raise DatasetError(f"{where}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
+        meta = _finished_sv_dataset(folder, where)
         record = meta.get("config") or {}
         held = {name: {k: info.get(k) for k in IDENTITY_FIELDS} for name, info in (meta.get("robot_info") or {}).items()}
         try:
@@ -451,6 +447,18 @@ def _seed_parts(p: Plan, folder: Path, reuse: list[Reuse]) -> None:
                     _save_part(path, values[start:start + n])
 
 
+def _finished_sv_dataset(folder: Path, where: str) -> dict:
+    """The verified metadata of a finished swept-volume dataset given by path, or a one-line DatasetError."""
+    if folder.is_file():
+        raise DatasetError(f"{where}: is a file, not a dataset folder")
+    if not folder.is_dir():
+        raise DatasetError(f"{where}: no such folder")
+    meta = verify(folder)
+    if meta.get("synthetic"):
+        raise DatasetError(f"{where}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
+    return meta
+
+
 def pinned(cfg: DataConfig, folder) -> tuple[Path, dict]:
     """A finished dataset given by path (``--data``), checked to be ``cfg``'s: (folder, verified metadata).
 
@@ -459,13 +467,7 @@ def pinned(cfg: DataConfig, folder) -> tuple[Path, dict]:
     task keys equal those of a run that generated (or found) the same dataset.
     """
     folder = Path(folder)
-    if folder.is_file():
-        raise DatasetError(f"--data {folder}: is a file, not a dataset folder")
-    if not folder.is_dir():
-        raise DatasetError(f"--data {folder}: no such folder")
-    meta = verify(folder)
-    if meta.get("synthetic"):
-        raise DatasetError(f"--data {folder}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
+    meta = _finished_sv_dataset(folder, f"--data {folder}")
     recorded = meta.get("config") or {}
     for name, want in cfg.record().items():
         have = recorded.get(name)
