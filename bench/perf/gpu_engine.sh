@@ -26,10 +26,11 @@ if [[ $robots == *.tar.xz ]]; then
 fi
 export SV_BENCH_ROBOTS_DIR=$robots
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; python -c "import warp; print('warp', warp.__version__)"; } >>"$log" 2>&1
-step() {  # step NAME LIMIT_S COMMAND...: run with a limit, log its start, end and status
-  local name=$1 limit=$2; shift 2
+step() {  # step NAME LIMIT_S COMMAND...: run with a limit, log its start, end and status; its output in one file
+  local name=$1 limit=$2; shift 2  # (at most 8 files come back: log.txt, steps.txt and the six JSONs)
   echo "$name start $SECONDS (limit $limit s)" >>"$log"
-  timeout "$limit" "$@" >"$out/$name.txt" 2>&1
+  echo "=== $name" >>"$out/steps.txt"
+  timeout "$limit" "$@" >>"$out/steps.txt" 2>&1
   echo "$name end $SECONDS rc $?" >>"$log"
 }
 step cuda_vs_cpu 240 python -m sv_bench.perf.cuda_vs_cpu --robots-dir "$robots" --data data/paper --n "$n" $live \
