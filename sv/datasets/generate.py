@@ -295,6 +295,9 @@ def shapeless_warnings(robots: list[Robot]) -> list[str]:
     return out
 
 
+IDENTITY_FIELDS = ("sources", "approximate", "geometry", "chain")  # robot_identity's keys, also in robot_info
+
+
 def robot_identity(robot: Robot) -> dict:
     """What of a robot its labels depend on (the dataset key's part; meta.json's robot_info holds it too)."""
     return {"sources": robot.sources, "approximate": robot.approximate, "geometry": robot.geometry_source,
@@ -364,7 +367,6 @@ VOXEL_RULES = {
 COMMITTED_DIR = Path("data")  # datasets shipped with the repository (e.g. data/paper), relative to the cwd
 
 
-IDENTITY_FIELDS = ("sources", "approximate", "geometry", "chain")  # robot_identity's keys, also in robot_info
 # What labels depend on besides the robot and the pairs (the pairs are compared value by value), with the
 # value a record leaves out (DataConfig.record drops defaults).
 LABEL_FIELDS = {"h": None, "step_fraction": None, "geometry": None, "estimator": DEFAULT_ESTIMATOR,
@@ -398,7 +400,7 @@ def plan_reuse(p: Plan, sources) -> list[Reuse]:
     for src in sources:
         folder = Path(src)
         where = f"--reuse {folder}"
-        meta = _finished_sv_dataset(folder, where)
+        meta = _finished_sv_dataset(folder, where, read=read_meta)  # load() below verifies every byte, once
         record = meta.get("config") or {}
         held = {name: {k: info.get(k) for k in IDENTITY_FIELDS} for name, info in (meta.get("robot_info") or {}).items()}
         try:
@@ -447,13 +449,14 @@ def _seed_parts(p: Plan, folder: Path, reuse: list[Reuse]) -> None:
                     _save_part(path, values[start:start + n])
 
 
-def _finished_sv_dataset(folder: Path, where: str) -> dict:
-    """The verified metadata of a finished swept-volume dataset given by path, or a one-line DatasetError."""
+def _finished_sv_dataset(folder: Path, where: str, read=verify) -> dict:
+    """The metadata (``read``: verified, by default) of a finished swept-volume dataset given by path, or a
+    one-line DatasetError."""
     if folder.is_file():
         raise DatasetError(f"{where}: is a file, not a dataset folder")
     if not folder.is_dir():
         raise DatasetError(f"{where}: no such folder")
-    meta = verify(folder)
+    meta = read(folder)
     if meta.get("synthetic"):
         raise DatasetError(f"{where}: a synthetic dataset (sv.datasets.synthetic), not swept volumes")
     return meta
