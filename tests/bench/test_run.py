@@ -137,14 +137,28 @@ def test_kill_dash_nine_mid_grid_then_rerun(tiny_store_copy, tmp_path):
     log = open(tmp_path / "run1.log", "w")
     t0 = time.time()
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=os.environ.copy())
+    mid_grid = lambda counts, runs: counts["FINISHED"] >= 2 and any(r.status == "RUNNING" for r in runs)  # noqa: E731
     while proc.poll() is None and time.time() - t0 < 400:  # the event, or the grid ended (asserted below)
         time.sleep(0.05)
-        counts, runs = _counts(tr, before)
-        if counts["FINISHED"] >= 2 and any(r.status == "RUNNING" for r in runs):
+        if not mid_grid(*_counts(tr, before)):
+            continue
+        # A run seen RUNNING may finish before the kill lands (tiny tasks take a fraction of a second), so
+        # freeze the invocation and its workers and look again: the kill then meets the state it was aimed at.
+        os.killpg(proc.pid, signal.SIGSTOP)
+        try:
+            seen = mid_grid(*_counts(tr, before))
+        except Exception:  # a frozen writer may hold SQLite's lock: thaw and try again
+            seen = False
+        if seen:
             break
+        os.killpg(proc.pid, signal.SIGCONT)
     assert proc.poll() is None, f"the grid ended before it could be killed:\n{(tmp_path / 'run1.log').read_text()}"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    try:  # the workers go on as if never frozen, until their parent's death reaches them
+        os.killpg(proc.pid, signal.SIGCONT)
+    except ProcessLookupError:  # it already has
+        pass
     _, runs = _counts(tr, before)
     orphaned = {r.run_id for r in runs if r.status == "RUNNING"}
     assert orphaned
