@@ -504,7 +504,7 @@ def _cmd_tasks(args) -> int:
 def _add_run(sub) -> None:
     p = sub.add_parser("run", help="run a grid (resumable: finished tasks are skipped)")
     _grid_common(p, "run")
-    p.add_argument("--workers", type=positive_int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process)")
+    p.add_argument("--workers", type=positive_int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process; 4 under --executor auto on CUDA)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads per task (default 1; results do not depend on --workers)")
     p.add_argument("--device", type=torch_device, default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
     p.add_argument("--data-dir", type=text, default=None,
@@ -514,19 +514,24 @@ def _add_run(sub) -> None:
     p.add_argument("--reclaim", action="store_true",
                    help="treat every RUNNING run of this grid as stale (e.g. left by a killed run on another host)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--executor", choices=["local", "ray", "batched"], default="local",
-                   help="local: worker processes on this machine (default); ray: Ray tasks (bench/executors/ray.py); "
-                        "batched: same-shape tasks trained together in one process (bench/executors/batched.py, for a GPU)")
+    p.add_argument("--executor", choices=["auto", "local", "ray", "batched"], default="auto",
+                   help="auto (default): batched with the GPU settings on a CUDA device, else local; local: worker "
+                        "processes on this machine; ray: Ray tasks (bench/executors/ray.py); batched: same-shape tasks "
+                        "trained together in one process (bench/executors/batched.py, for a GPU)")
     p.add_argument("--address", type=text, default=None,
                    help="Ray cluster address (auto, host:6379, ray://host:10001); default: start a local Ray instance")
     p.add_argument("--max-batch", type=positive_int, default=None,
-                   help="--executor batched: at most this many tasks trained together (default 16; more on a big GPU)")
+                   help="--executor batched: at most this many tasks trained together (default 16; 100000 under --executor auto on CUDA)")
     p.add_argument("--cpu-workers", type=nonneg_int, default=None, metavar="N",
                    help="--executor batched: run the reference fits in N processes of their own beside the training "
-                        "groups (default 0: one at a time in the main process, ahead of the next group)")
+                        "groups (default 0: one at a time in the main process, ahead of the next group; a quarter of the cores, at most 4, "
+                        "under --executor auto on CUDA)")
     p.add_argument("--worker-kind", choices=["process", "thread"], default=None,
                    help="--executor batched with --workers N: train the N groups in worker processes (default) or in "
-                        "threads of this process (on a GPU their kernels then run side by side; see README)")
+                        "threads of this process (on a GPU their kernels then run side by side; see README; thread under --executor auto)")
+    p.add_argument("--reuse", action="append", type=text, default=[], metavar="DIR",
+                   help="the data task takes a finished dataset's labels of the same robots, pairs and engine as they "
+                        "are (repeatable; as sv-bench data --reuse, e.g. data/paper for a grid that adds an arm)")
     p.add_argument("--kinds", type=text, default=None, metavar="KIND[,KIND]",
                    help="run only tasks of these kinds (data, baseline, mt, transfer, reference) and the dataset, "
                         "e.g. --kinds reference on a CPU for a grid trained on a GPU; stage 2 needs transfer")
@@ -538,23 +543,28 @@ def _add_run(sub) -> None:
 
 
 def _cmd_run(args) -> int:
-    from .executors.base import make_executor
+    from .executors.base import auto_executor, make_executor
     from .outcomes import GRID_STATUSES
     from .run import run_grid
 
     grid = _grid(args)
     executor = None
-    if (args.executor != "local" or args.address or args.time_limit is not None or args.max_batch is not None
+    name = auto_executor(args.device) if args.executor == "auto" else args.executor
+    if (name != "local" or args.address or args.time_limit is not None or args.max_batch is not None
             or args.cpu_workers is not None or args.worker_kind is not None):
         executor = make_executor(args.executor, workers=args.workers, threads=args.threads, device=args.device,
                                  address=args.address, max_batch=args.max_batch, time_limit=args.time_limit,
                                  cpu_workers=args.cpu_workers, worker_kind=args.worker_kind)
+    if args.executor == "auto" and name == "batched" and not args.quiet:
+        print(f"sv-bench: CUDA: --executor batched --workers {executor.workers} --worker-kind {executor.worker_kind} "
+              f"--max-batch {executor.max_batch} --cpu-workers {executor.cpu_workers} (--executor auto's GPU "
+              "settings; --executor local for one task per process)", file=sys.stderr)
     try:
         res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device,
                        tracking_uri=args.tracking_uri, experiment=args.experiment, robots_dir=args.robots_dir,
                        data_dir=args.data_dir, threads=args.threads, max_attempts=args.max_attempts,
                        reclaim=args.reclaim, progress=not args.quiet, executor=executor, data=args.data,
-                       tuned=args.tuned, tune_storage=args.tune_storage,
+                       tuned=args.tuned, tune_storage=args.tune_storage, reuse=args.reuse,
                        kinds=None if args.kinds is None else [k.strip() for k in args.kinds.split(",") if k.strip()])
     finally:
         if executor is not None:

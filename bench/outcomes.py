@@ -53,3 +53,4 @@ class Context:
     threads: int = 1
     progress: bool = False  # the data task's own progress bar (it runs alone: nothing else is ready)
     data_path: str | None = None  # a dataset pinned with --data: used instead of generating
+    reuse: tuple[str, ...] = ()  # finished datasets whose labels the data task takes (--reuse; checked up front)

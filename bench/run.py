@@ -204,7 +204,7 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
              experiment: str | None = None, robots_dir=None, data_dir=None, threads: int = 1,
              max_attempts: int = DEFAULT_MAX_ATTEMPTS, reclaim: bool = False, progress: bool = True,
              executor: Executor | None = None, data=None, tuned=(), tune_storage: str | None = None,
-             kinds: Sequence[str] | None = None) -> GridRun:
+             kinds: Sequence[str] | None = None, reuse: Sequence = ()) -> GridRun:
     """Run both stages of ``grid`` (``grids.Grid``); see the module docstring.
 
     ``tuned``/``tune_storage``: Optuna baseline studies (names, or ``auto``) and their storage
@@ -214,6 +214,9 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
 
     ``data``: a finished dataset folder to train on (``--data``, e.g. data/paper) instead of
     generating; it must have been made with the grid's data config (``sv.datasets.generate.pinned``).
+
+    ``reuse``: finished dataset folders whose labels of the same robots, pairs and engine the data task takes as
+    they are (``sv-bench run --reuse``, as ``sv-bench data --reuse``); checked before anything is written.
 
     ``kinds``: run only the tasks of these kinds (and the dataset), e.g. ``("reference",)`` on a CPU for a
     grid whose nets were trained elsewhere; every task run must have its dependencies among them. Stage 2
@@ -228,6 +231,9 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
     pick_device(device)  # a bad device fails before anything is written
     if data is None:  # where a generated dataset goes: a path through a file or a read-only folder fails now
         settings.check_output_folder(settings.data_dir(data_dir), "--data-dir")
+    reuse = tuple(str(r) for r in reuse)
+    if reuse:
+        check_reuse(grid, reuse, robots_dir, data)
     workers = workers or default_workers(device)
     own = executor is None
     executor = executor or LocalExecutor(workers=workers, threads=threads)
@@ -256,7 +262,7 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
         parent.set_tags({"sv_tuned": tuned_tag(session.tuning)})
     ctx = Context(tracker.uri, tracker.experiment, grid.name, parent.run_id,
                   None if robots_dir is None else str(robots_dir), None if data_dir is None else str(data_dir),
-                  device, threads, progress, session.data)
+                  device, threads, progress, session.data, reuse)
     fn = functools.partial(execute, ctx=ctx)
     outcomes: dict[str, Outcome] = {}
 
@@ -293,6 +299,16 @@ def run_grid(grid, *, seeds: int = 1, workers: int | None = None, device: str = 
         if own:
             executor.close()
     return _end_grid(parent, result, t0)
+
+
+def check_reuse(grid, reuse: Sequence[str], robots_dir, data) -> None:
+    """``--reuse`` refused in one line before anything is written: beside ``--data``, or a source whose labels
+    are not the ones this grid's dataset would get (``sv.datasets.generate.plan_reuse``)."""
+    from sv.datasets.generate import plan, plan_reuse
+
+    if data is not None:
+        raise ConfigError("--reuse is for a grid that makes its dataset; --data trains on a finished one as it is")
+    plan_reuse(plan(grid.data, grid.robots_source(robots_dir)), reuse)
 
 
 def only_kinds(tasks: Sequence[Task], kinds: Sequence[str] | None) -> list[Task]:

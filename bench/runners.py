@@ -66,7 +66,8 @@ def _run_data(task: Task, ctx: Context, deps: Mapping[str, Outcome]) -> Outcome:
         if ctx.data_path:
             path = pinned(cfg, ctx.data_path)[0]
         else:
-            path = generate(cfg, robots_dir=ctx.robots_dir, data_dir=ctx.data_dir, device=device, progress=ctx.progress)
+            path = generate(cfg, robots_dir=ctx.robots_dir, data_dir=ctx.data_dir, device=device, progress=ctx.progress,
+                            reuse=ctx.reuse)
         meta = read_meta(path)
         run.set_tags({"dataset_path": str(path.resolve()), "dataset_hash": meta["content_hash"],
                       "approximate_robots": ",".join(meta.get("approximate_robots", [])) or "none"})

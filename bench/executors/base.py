@@ -32,6 +32,7 @@ from typing import Protocol
 import torch
 
 from sv.errors import REASON_LIMIT, ConfigError
+from sv.train import pick_device
 
 from ..outcomes import STOPPED_REASON, Outcome, Status
 from ..tasks import Task, check_graph
@@ -122,6 +123,21 @@ def default_workers(device: str = "auto") -> int:
     return max(1, min(os.cpu_count() or 1, 8))
 
 
+# ``--executor auto`` on a CUDA device: the settings measured fastest for the paper's grid (reports/performance.md,
+# 2026-12-21: the groups in 4 threads of one process, each on its own stream; every ready task of one shape in one
+# group; the reference fits in processes of their own beside them, a core of four each so training keeps its cores).
+GPU_DEFAULTS = {"workers": 4, "worker_kind": "thread", "max_batch": 100_000}
+
+
+def gpu_cpu_workers() -> int:
+    return max(0, min(4, (os.cpu_count() or 1) // 4))
+
+
+def auto_executor(device: str) -> str:
+    """What ``--executor auto`` runs: ``batched`` on a CUDA device (the GPU path), ``local`` elsewhere."""
+    return "batched" if pick_device(device).startswith("cuda") else "local"
+
+
 def executor_class(name: str) -> type:
     if name not in EXECUTORS:
         raise ConfigError(f"unknown executor {name!r}; known: {', '.join(EXECUTORS)}")
@@ -133,24 +149,34 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
                   address: str | None = None, max_batch: int | None = None, time_limit: float | None = None,
                   cpu_workers: int | None = None, worker_kind: str | None = None):
     """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``RayExecutor``; ``address`` None
-    starts a local Ray instance) or ``batched`` (``BatchedExecutor``: ready tasks of one shape trained
+    starts a local Ray instance), ``batched`` (``BatchedExecutor``: ready tasks of one shape trained
     together, for a GPU; at most ``max_batch`` at once; ``workers`` groups at once, each in a worker
-    process, where ``workers`` > 1; default 1: in this process).
+    process, where ``workers`` > 1; default 1: in this process) or ``auto`` (``auto_executor``: batched with
+    ``GPU_DEFAULTS`` where an option is not given on a CUDA device, else local).
     ``time_limit`` (seconds from now; local and batched): no task or group is started after it, the
     rest get status ``stopped`` and run on the next invocation. ``cpu_workers`` (batched): processes for
     the reference fits beside the groups; ``worker_kind`` (batched): ``process`` (default) or ``thread``, what
     the ``workers`` groups train in (``BatchedExecutor``). The caller closes it."""
+    auto = name == "auto"
+    if auto:
+        name = auto_executor(device)
+        if name == "batched":
+            workers = workers or GPU_DEFAULTS["workers"]
+            worker_kind = worker_kind or GPU_DEFAULTS["worker_kind"]
+            max_batch = max_batch or GPU_DEFAULTS["max_batch"]
+            cpu_workers = gpu_cpu_workers() if cpu_workers is None else cpu_workers
+    why = " (--executor auto runs local without a CUDA device)" if auto else ""
     if time_limit is not None and not time_limit > 0:
         raise ConfigError(f"--time-limit must be > 0 seconds, got {time_limit}")
     check_workers(workers, threads)
     if max_batch is not None and max_batch < 1:
         raise ConfigError(f"--max-batch must be >= 1, got {max_batch}")
     if max_batch is not None and name != "batched":
-        raise ConfigError("--max-batch is for --executor batched")
+        raise ConfigError(f"--max-batch is for --executor batched{why}")
     if cpu_workers is not None and name != "batched":
-        raise ConfigError("--cpu-workers is for --executor batched")
+        raise ConfigError(f"--cpu-workers is for --executor batched{why}")
     if worker_kind is not None and name != "batched":
-        raise ConfigError("--worker-kind is for --executor batched")
+        raise ConfigError(f"--worker-kind is for --executor batched{why}")
     if cpu_workers is not None and cpu_workers < 0:
         raise ConfigError(f"--cpu-workers must be >= 0, got {cpu_workers}")
     if address and name != "ray":

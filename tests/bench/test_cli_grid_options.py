@@ -144,3 +144,75 @@ def test_progress_weighs_a_pinned_dataset_as_one_unit():
     generated, pinned = _Progress([], False, "x"), _Progress([], False, "x", pinned_data=True)
     assert pinned._cost(data) == 1 < generated._cost(data)
     assert pinned._cost(tasks[1]) == generated._cost(tasks[1])  # training tasks are weighed alike
+
+
+def test_executor_auto_is_the_gpu_path_on_cuda_and_local_elsewhere(tmp_path, capsys, monkeypatch):
+    """`sv-bench run` without --executor: today's local processes on the CPU; on a CUDA device the batched
+    executor with the settings measured fastest (reports/performance.md), each overridable, and one line saying so."""
+    import types
+
+    import torch
+
+    import sv_bench.run
+    from sv_bench.cli import main
+    from sv_bench.executors.base import GPU_DEFAULTS, auto_executor, gpu_cpu_workers
+    from sv_bench.executors.batched import BatchedExecutor
+    from sv_bench.executors.local import LocalExecutor
+
+    assert auto_executor("cpu") == "local"
+    with make_executor("auto", device="cpu") as ex:
+        assert isinstance(ex, LocalExecutor)
+    rc = main(["run", "--grid", "tiny", "--device", "cpu", "--max-batch", "4", "--tracking-uri", f"sqlite:///{tmp_path}/a.db"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--max-batch is for --executor batched (--executor auto runs local without a CUDA device)" in err
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # what auto sees on a GPU machine; nothing runs
+    assert auto_executor("auto") == auto_executor("cuda") == "batched"
+    with make_executor("auto") as ex:
+        assert isinstance(ex, BatchedExecutor)
+        assert (ex.workers, ex.worker_kind, ex.max_batch) == tuple(GPU_DEFAULTS.values())
+        assert ex.cpu_workers == gpu_cpu_workers()
+    with make_executor("auto", workers=2, worker_kind="process", max_batch=8, cpu_workers=0) as ex:
+        assert (ex.workers, ex.worker_kind, ex.max_batch, ex.cpu_workers) == (2, "process", 8, 0)
+    seen = {}
+
+    def fake_run_grid(grid, **kw):  # the CLI's choice of executor, without training anything
+        seen["executor"] = kw["executor"]
+        return types.SimpleNamespace(outcomes={}, count=lambda s: 0, seconds=0.0, parent_run_id="-", stale_marked=[],
+                                     selection=None)
+
+    monkeypatch.setattr(sv_bench.run, "run_grid", fake_run_grid)
+    assert main(["run", "--grid", "tiny", "--workers", "3", "--tracking-uri", f"sqlite:///{tmp_path}/b.db"]) == 0
+    err = capsys.readouterr().err
+    assert isinstance(seen["executor"], BatchedExecutor) and seen["executor"].workers == 3
+    assert "--executor batched --workers 3 --worker-kind thread --max-batch 100000" in err
+    assert main(["run", "--grid", "tiny", "--executor", "local", "--tracking-uri", f"sqlite:///{tmp_path}/c.db"]) == 0
+    assert seen["executor"] is None  # local: run_grid's own worker processes, as before
+
+
+def test_run_reuse_takes_a_finished_datasets_labels_and_gives_the_same_dataset(tiny_store, tmp_path, monkeypatch,
+                                                                               capsys):
+    """`sv-bench run --reuse DIR`: the grid's data task sweeps nothing the source holds and makes the dataset a
+    full generation makes (same key and content hash); refused up front beside --data or for another config."""
+    import sv.datasets.generate as gen
+    from sv.errors import ConfigError
+
+    grid = get("tiny")
+    monkeypatch.setattr(gen.SweptVolumeEngine, "volumes", lambda *a, **k: pytest.fail("swept a reused robot"))
+    uri = f"sqlite:///{tmp_path}/m.db"
+    res = run_grid(grid, tracking_uri=uri, data_dir=tmp_path / "data", progress=False, kinds=["data"],
+                   reuse=[tiny_store.dataset])
+    assert res.count("finished") == 1
+    run = next(r for r in Tracker(uri).find_runs({}, status=None) if r.tags.get("task_key", "").startswith("data"))
+    made = Path(run.tags["dataset_path"])
+    a, b = (json.loads((f / "meta.json").read_text()) for f in (made, tiny_store.dataset))
+    assert made.parent == tmp_path / "data" and a["content_hash"] == b["content_hash"] and a["key"] == b["key"]
+    assert a["provenance"]["reused"] == {b["content_hash"]: list(grid.data.robots)}
+    with pytest.raises(ConfigError, match="--reuse is for a grid that makes its dataset; --data trains on"):
+        run_grid(grid, tracking_uri=f"sqlite:///{tmp_path}/x.db", progress=False, data=tiny_store.dataset,
+                 reuse=[tiny_store.dataset])
+    other = get("smoke")  # another h and other robots: its labels are not the tiny grid's
+    with pytest.raises(DatasetError, match=r"--reuse .*: "):
+        run_grid(other, tracking_uri=f"sqlite:///{tmp_path}/y.db", data_dir=tmp_path / "d2", progress=False,
+                 reuse=[tiny_store.dataset])
+    assert not (tmp_path / "x.db").exists() and not (tmp_path / "y.db").exists() and not (tmp_path / "d2").exists()
