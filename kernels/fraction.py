@@ -14,7 +14,7 @@ volume varies continuously with the poses (no whole layers appear at once).
 """
 
 import warp as wp
-from sv_kernels.occupancy import column_span, column_start, link_window, sample_trilinear
+from sv_kernels.occupancy import column_ks, column_start, link_distance, link_window
 
 
 @wp.kernel
@@ -49,18 +49,12 @@ def min_distance_sweep(
     for i in range(w.first[0], w.last[0] + 1):
         for j in range(w.first[1], w.last[1] + 1):
             a = column_start(w, origin, h, i, j)
-            span = column_span(a, w.dz, w.box_lo, w.box_hi, w.first[2], w.last[2])
-            t0 = span[0]
-            t1 = span[1]
-            if t0 > t1:
-                continue
-            for k in range(int(wp.ceil(t0)), int(wp.floor(t1)) + 1):
+            ks = column_ks(w, a)
+            for k in range(ks[0], ks[1] + 1):
                 idx = cell0 + (i * dims[1] + j) * dims[2] + k
                 if dist[idx] <= -half:
                     continue  # already wholly inside: its fraction cannot grow
-                p = a + w.dz * float(k)
-                u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
-                d = sample_trilinear(sdf, base, n, u)
+                d = link_distance(sdf, base, n, lo_l, pitch, a + w.dz * float(k))
                 if d < h:
                     wp.atomic_min(dist, idx, wp.max(d, -half))
 

@@ -119,6 +119,23 @@ def column_start(w: LinkWindow, origin: wp.vec3, h: float, i: int, j: int) -> wp
     return wp.transform_point(w.Tinv, origin + wp.vec3((float(i) + 0.5) * h, (float(j) + 0.5) * h, 0.5 * h))
 
 
+@wp.func
+def column_ks(w: LinkWindow, a: wp.vec3) -> wp.vec2i:
+    """(first, last) k of the column a + k * w.dz (from column_start) inside the link grid's voxel-centre box;
+    last < first when there is none."""
+    span = column_span(a, w.dz, w.box_lo, w.box_hi, w.first[2], w.last[2])
+    if span[0] > span[1]:
+        return wp.vec2i(0, -1)  # also guards the int conversion: otherwise span lies in [k0, k1]
+    return wp.vec2i(int(wp.ceil(span[0])), int(wp.floor(span[1])))
+
+
+@wp.func
+def link_distance(sdf: wp.array(dtype=wp.float32), base: int, n: wp.vec3i, lo_l: wp.vec3, pitch: float,
+                  p: wp.vec3) -> float:
+    """The link's signed distance (trilinear in its grid: n x pitch from lo_l) at the link-frame point p."""
+    return sample_trilinear(sdf, base, n, (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5))
+
+
 @wp.kernel
 def mark_sweep(
     poses: wp.array2d(dtype=wp.transformd),  # (S, L) link frames in the world (root) frame
@@ -149,20 +166,14 @@ def mark_sweep(
     for i in range(w.first[0], w.last[0] + 1):
         for j in range(w.first[1], w.last[1] + 1):
             a = column_start(w, origin, h, i, j)
-            span = column_span(a, w.dz, w.box_lo, w.box_hi, w.first[2], w.last[2])
-            t0 = span[0]
-            t1 = span[1]
-            if t0 > t1:
-                continue  # also guards the int conversion: t0, t1 now lie in [k0, k1]
-            for k in range(int(wp.ceil(t0)), int(wp.floor(t1)) + 1):
+            ks = column_ks(w, a)
+            for k in range(ks[0], ks[1] + 1):
                 idx = (i * dims[1] + j) * dims[2] + k
                 word = word0 + (idx >> 5)
                 bit = wp.uint32(1) << wp.uint32(idx & 31)
                 if (bits[word] & bit) != wp.uint32(0):
                     continue  # set by an earlier step: a load is cheaper than 8 samples
-                p = a + w.dz * float(k)
-                u = (p - lo_l) / pitch - wp.vec3(0.5, 0.5, 0.5)
-                if sample_trilinear(sdf, base, n, u) <= 0.0:
+                if link_distance(sdf, base, n, lo_l, pitch, a + w.dz * float(k)) <= 0.0:
                     old = wp.atomic_or(bits, word, bit)
                     if (old & bit) == wp.uint32(0):
                         wp.atomic_add(counts, b, 1)
