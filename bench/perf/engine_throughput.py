@@ -1,6 +1,7 @@
 """Swept-volume engine throughput: SV samples per second per robot and device, peak memory.
 
     python -m sv_bench.perf.engine_throughput --robots-dir ROBOTS --n 200 --devices cpu,cuda [--estimator fraction]
+        [--link-division D]
 
 For each robot the engine is built once (link voxelisation, cached), warmed up
 on a few pairs (kernel compile), then timed on N Table I pairs, ``--repeats``
@@ -23,12 +24,24 @@ import numpy as np
 
 from sv.robots.catalogue import PAPER_ROBOTS, resolve
 from sv.robots.limits import TABLE_I
-from sv.sweep import DEFAULT_ESTIMATOR, DEFAULT_H, ESTIMATORS, SweepConfig, SweptVolumeEngine, warp_runtime
+from sv.sweep import (
+    DEFAULT_ESTIMATOR,
+    DEFAULT_H,
+    ESTIMATORS,
+    LINK_DIVISIONS,
+    SweepConfig,
+    SweptVolumeEngine,
+    warp_runtime,
+)
 from sv.trajectories import sample_pairs
 
 
 def peak_host_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def link_pitch_division(cfg: SweepConfig) -> int:
+    return cfg.link_division or LINK_DIVISIONS[cfg.estimator]
 
 
 def main() -> int:
@@ -39,6 +52,8 @@ def main() -> int:
     ap.add_argument("--h", type=float, default=DEFAULT_H)
     ap.add_argument("--devices", default="cpu")
     ap.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=ESTIMATORS)
+    ap.add_argument("--link-division", type=int, default=None,
+                    help="link grids at h / D (default: the estimator's, sv.sweep.LINK_DIVISIONS)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--json", default=None)
@@ -51,7 +66,8 @@ def main() -> int:
         robot = resolve(name, robots_dir=args.robots_dir)
         for device in args.devices.split(","):
             t0 = time.perf_counter()
-            engine = SweptVolumeEngine(robot, SweepConfig(h=args.h, device=device, estimator=args.estimator), cache_dir=args.cache_dir)
+            cfg = SweepConfig(h=args.h, device=device, estimator=args.estimator, link_division=args.link_division)
+            engine = SweptVolumeEngine(robot, cfg, cache_dir=args.cache_dir)
             build = time.perf_counter() - t0
             engine.volumes(pairs[:4])  # compile + warm-up
             if device.startswith("cuda"):
@@ -68,6 +84,7 @@ def main() -> int:
             dev_peak = wp.get_mempool_used_mem_high(device) / 2**20 if device.startswith("cuda") else None
             rows.append({
                 "robot": name, "device": device, "h": args.h, "estimator": args.estimator, "pairs": args.n,
+                "link_division": link_pitch_division(cfg), "link_grid_mib": int(engine._staged.sdf.shape[0]) * 4 / 2**20,
                 "sv_per_s": args.n / med, "median_s": med, "min_s": min(times), "max_s": max(times),
                 "build_s": build, "mean_steps": float(engine.intervals(pairs).mean() + 1),
                 "chunk": engine.chunk, "bound_mib": engine.memory_bound() / 2**20,

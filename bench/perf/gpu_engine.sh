@@ -1,21 +1,25 @@
 #!/usr/bin/env bash
 # One GPU call for the engine's measurements, packed into OUT as it goes (each step writes its JSON and log when it ends):
 #   bash bench/perf/gpu_engine.sh OUT ROBOTS [BUDGET_S]
-# (1) [tests]: the engine on CUDA against the CPU and against data/paper's stored CUDA labels, 100 eval pairs per arm
-#     (`python -m sv_bench.perf.cuda_vs_cpu --live`) -> OUT/cuda_vs_cpu_live.json;
-# (2) [engine-accuracy]: the engine's SV/s on CUDA, Table I pairs per CAD arm at h = 0.02 (200 count, 100 fraction)
-#     (`python -m sv_bench.perf.engine_throughput`) -> OUT/engine_cuda_count.json, OUT/engine_cuda_fraction.json;
-# (3) the closed-form shapes, the built-in arm's SV/s and the Warp peer (`warp.geometry.swept_volume_field`) on CUDA
+# (1) [engine-accuracy]: the engine's SV/s on CUDA, the same Table I pairs per CAD arm at h = 0.02 for count, fraction
+#     (link grids h/4, its default) and fraction with h/3 link grids (2.4x less link-grid memory; 0.42 % mean error
+#     against the h = 0.005 references on the CPU where h/4 has 0.29 %: reports/performance.md)
+#     (`python -m sv_bench.perf.engine_throughput`) -> OUT/engine_cuda_count.json, engine_cuda_fraction.json,
+#     engine_cuda_fraction_h3.json;
+# (2) the closed-form shapes, the built-in arm's SV/s and the Warp peer (`warp.geometry.swept_volume_field`) on CUDA
 #     -> OUT/sv_estimators_cuda.json, then the same on this machine's CPU, so that the peer's CPU and GPU figures
 #     come from the same run -> OUT/sv_estimators_cpu.json;
-# (4) in what is left of BUDGET_S (default 570), the CAD curve on CUDA against the committed h = 0.005 references
-#     -> OUT/sv_estimators_cuda_cad.json.
+# (3) in what is left of BUDGET_S (default 570), the CAD curve on CUDA (both link divisions of the fraction) against
+#     the committed h = 0.005 references -> OUT/sv_estimators_cuda_cad.json.
+# SV_LIVE=1 first runs [tests]' check of the engine on CUDA against the CPU and data/paper's stored CUDA labels
+# (`python -m sv_bench.perf.cuda_vs_cpu --live`, 100 eval pairs per arm; done on an H200 on 2026-12-22) -> OUT/cuda_vs_cpu_live.json
+# in place of the h/3 throughput (at most 8 files come back).
 # ROBOTS: the CAD robots folder, or a .tar.xz of it (unpacked into $HOME/robots). Needs warp-lang (CUDA), trimesh,
 # yourdfpy and pycollada importable (staged wheels) besides torch, numpy, pandas, pyarrow and scipy.
-# A dry run on a machine without CUDA: SV_DEVICE=cpu SV_PAIRS=4 SV_HS=0.04 (no live CUDA side; fewer pairs, one h).
+# A dry run on a machine without CUDA: SV_DEVICE=cpu SV_PAIRS=2 SV_HS=0.04 SV_SHAPE_HS=0.04 (fewer pairs, one h).
 set -u
 out=$1; robots=$2; budget=${3:-570}
-dev=${SV_DEVICE:-cuda}; n=${SV_PAIRS:-100}; hs=${SV_HS:-0.04,0.02,0.01}
+dev=${SV_DEVICE:-cuda}; n=${SV_PAIRS:-200}; hs=${SV_HS:-0.04,0.03,0.02}; shape_hs=${SV_SHAPE_HS:-0.04,0.02,0.01}
 live=--live; [ "$dev" = cpu ] && live=""
 source "$(dirname "$0")/shim.sh"
 export PYTHONUNBUFFERED=1
@@ -33,24 +37,31 @@ step() {  # step NAME LIMIT_S COMMAND...: run with a limit, log its start, end a
   timeout "$limit" "$@" >>"$out/steps.txt" 2>&1
   echo "$name end $SECONDS rc $?" >>"$log"
 }
-step cuda_vs_cpu 240 python -m sv_bench.perf.cuda_vs_cpu --robots-dir "$robots" --data data/paper --n "$n" $live \
-  --json "$out/cuda_vs_cpu_live.json"
-for est in count fraction; do  # fraction: 100 pairs (its link grids take 10-30 s an arm to build on an H200)
-  pairs=$n; [ "$est" = count ] && pairs=$((2 * n))
-  step "engine_cuda_$est" 120 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$pairs" \
-    --devices "$dev" --estimator "$est" --json "$out/engine_cuda_$est.json"
-done
+if [ "${SV_LIVE:-0}" = 1 ]; then
+  step cuda_vs_cpu 240 python -m sv_bench.perf.cuda_vs_cpu --robots-dir "$robots" --data data/paper --n 100 $live \
+    --json "$out/cuda_vs_cpu_live.json"
+fi
+# The same pairs for every variant (a GPU's rate depends on the threads a launch has). The fraction's link grids take
+# 10-30 s an arm to build on an H200 at h/4; the rate excludes the build, the JSON has it (build_s).
+step engine_cuda_count 150 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
+  --devices "$dev" --estimator count --json "$out/engine_cuda_count.json"
+step engine_cuda_fraction 200 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
+  --devices "$dev" --estimator fraction --json "$out/engine_cuda_fraction.json"
+if [ "${SV_LIVE:-0}" != 1 ]; then
+  step engine_cuda_fraction_h3 150 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
+    --devices "$dev" --estimator fraction --link-division 3 --json "$out/engine_cuda_fraction_h3.json"
+fi
 # The shapes and the peer on CUDA, then on this machine's CPU (the peer's two devices in one run), each on its own:
-# the CAD curve comes last, with what is left of BUDGET_S (at h = 0.01 it took over 230 s on an H200: the fraction's
-# link grids are h/4 = 2.5 mm), so that a cut-off curve takes nothing else with it.
-step sv_estimators_cuda 150 env -u SV_BENCH_ROBOTS_DIR python -m sv_bench.perf.sv_estimators --device "$dev" --hs "$hs" \
+# the CAD curve comes last, with what is left of BUDGET_S (h = 0.01 is left out: it took over 230 s on an H200, the
+# fraction's link grids being h/4 = 2.5 mm there), so that a cut-off curve takes nothing else with it.
+step sv_estimators_cuda 150 env -u SV_BENCH_ROBOTS_DIR python -m sv_bench.perf.sv_estimators --device "$dev" --hs "$shape_hs" \
   --pairs 5 --json "$out/sv_estimators_cuda.json"
 step sv_estimators_cpu 150 env -u SV_BENCH_ROBOTS_DIR python -m sv_bench.perf.sv_estimators --device cpu \
   --hs 0.04,0.02 --json "$out/sv_estimators_cpu.json"
 left=$((budget - SECONDS))
 if [ "$left" -gt 30 ]; then
   step sv_estimators_cuda_cad "$left" python -m sv_bench.perf.sv_estimators --device "$dev" --hs "$hs" --pairs 5 \
-    --skip-shapes --cad-reference-h 0.005 --cad-reference-cache reports/perf/sv_estimators_cad_reference.json \
+    --fraction-divisions 4,3 --skip-shapes --cad-reference-h 0.005 --cad-reference-cache reports/perf/sv_estimators_cad_reference.json \
     --json "$out/sv_estimators_cuda_cad.json"
 fi
 echo "end $SECONDS" >>"$log"

@@ -8,7 +8,8 @@
    poses: its exact-mesh signed distance at our voxel centres (counted, and as fractions) and its
    marching-cubes mesh's volume.
 4. With $SV_BENCH_ROBOTS_DIR: the CAD arms, each h against h = min(hs) (or --cad-reference-h), both
-   estimators, and the accuracy-per-speed curve over the arms (table; --plot draws it).
+   estimators (``--fraction-divisions 4,3``: fraction with link grids at h/4 and h/3, rows "fraction" and
+   "fraction h/3"), and the accuracy-per-speed curve over the arms (table; --plot draws it).
 Prints Markdown tables.
 """
 
@@ -207,10 +208,21 @@ def _reference(name, robot, pairs, ref_h, device, cache_dir, ref_cache: Path | N
     return ref
 
 
-def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None, ref_cache=None, repeats=1) -> list[dict]:
-    """Each estimator at each h against a reference: ``ref_h`` (fraction with h/2 link grids, which fit in
-    memory at a tiny h), else the estimator itself at the smallest h. Also SV/s of each run (the median of
-    ``repeats`` timed passes over the pairs, after one warm-up pair)."""
+def variants(divisions=None) -> list[tuple[str, str, int | None]]:
+    """(label, estimator, link division) of the CAD runs: count, then fraction at each link division of
+    ``divisions`` (None: its default, LINK_DIVISIONS, labelled by the plain name; others "fraction h/D")."""
+    out = [("count", "count", None)]
+    for d in divisions or [None]:
+        plain = d is None or d == LINK_DIVISIONS["fraction"]
+        out.append(("fraction" if plain else f"fraction h/{d}", "fraction", None if plain else d))
+    return out
+
+
+def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None, ref_cache=None, repeats=1,
+        divisions=None) -> list[dict]:
+    """Each estimator (``variants(divisions)``) at each h against a reference: ``ref_h`` (fraction with h/2 link
+    grids, which fit in memory at a tiny h), else the estimator itself at the smallest h. Also SV/s of each run
+    (the median of ``repeats`` timed passes over the pairs, after one warm-up pair)."""
     pairs = sample_pairs(n, TABLE_I, seed=PAIRS_SEED)
     rows = []
     for name in robots:
@@ -221,10 +233,11 @@ def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None, ref_cache=None
             print(f"{name} reference h = {ref_h}: done", file=sys.stderr, flush=True)
             rows.append({"robot": name, "estimator": "fraction, link grids h/2 (reference)", "h": ref_h,
                          "mean_sv_l": float(ref.mean()), "mean_rel_diff": 0.0, "max_rel_diff": 0.0, "mean_signed": 0.0})
-        for est in ESTIMATORS:
+        for label, est, division in variants(divisions):
             sv, rate = {}, {}
             for h in hs:
-                engine = SweptVolumeEngine(robot, SweepConfig(h=h, device=device, estimator=est), cache_dir)
+                cfg = SweepConfig(h=h, device=device, estimator=est, link_division=division)
+                engine = SweptVolumeEngine(robot, cfg, cache_dir)
                 engine.volumes(pairs[:1])  # solids made, kernels compiled: the rate is the sweep's
                 times = []
                 for _ in range(repeats):
@@ -232,14 +245,19 @@ def cad(hs, robots_dir, device, n, robots, cache_dir, ref_h=None, ref_cache=None
                     sv[h] = engine.volumes(pairs)
                     times.append(time.perf_counter() - t0)
                 rate[h] = len(pairs) / float(np.median(times))
-            print(f"{name} {est}: done", file=sys.stderr, flush=True)
+            print(f"{name} {label}: done", file=sys.stderr, flush=True)
             base = ref if ref is not None else sv[min(hs)]
             for h in hs:
                 rel = (sv[h] - base) / base
-                rows.append({"robot": name, "estimator": est, "h": h, "mean_sv_l": float(sv[h].mean()),
+                rows.append({"robot": name, "estimator": label, "h": h, "mean_sv_l": float(sv[h].mean()),
                              "mean_rel_diff": float(np.abs(rel).mean()), "max_rel_diff": float(np.abs(rel).max()),
                              "mean_signed": float(rel.mean()), "sv_per_s": rate[h]})
     return rows
+
+
+def _labels(rows: list[dict]) -> list[str]:
+    """The timed estimator labels of ``rows`` in first-seen order ("count", "fraction", "fraction h/3", ...)."""
+    return list(dict.fromkeys(r["estimator"] for r in rows if "sv_per_s" in r))
 
 
 def curve(rows: list[dict]) -> list[dict]:
@@ -247,7 +265,7 @@ def curve(rows: list[dict]) -> list[dict]:
     reference and their SV/s (pairs over total seconds: the arms' harmonic mean)."""
     out = []
     timed = [r for r in rows if "sv_per_s" in r]
-    for est in ESTIMATORS:
+    for est in _labels(timed):
         for h in sorted({r["h"] for r in timed if r["estimator"] == est}, reverse=True):
             sel = [r for r in timed if r["estimator"] == est and r["h"] == h]
             out.append({"estimator": est, "h": h, "arms": len(sel),
@@ -267,7 +285,7 @@ def plot_curve(rows: list[dict], points: list[dict], path: Path, title: str) -> 
     panels = [(a, [r for r in rows if r["robot"] == a and "sv_per_s" in r], "mean_rel_diff") for a in arms]
     panels.append(("mean of the arms", points, "mean_abs_err"))
     for ax, (label, sel, key) in zip(axes, panels):
-        for i, est in enumerate(ESTIMATORS):
+        for i, est in enumerate(_labels(rows)):
             pts = sorted((r for r in sel if r["estimator"] == est), key=lambda r: r["sv_per_s"])
             if not pts:
                 continue
@@ -313,15 +331,16 @@ def limits(rows: list[dict]) -> list[dict]:
     out = []
     for arm in dict.fromkeys(r["robot"] for r in rows):
         ref = [r["mean_sv_l"] for r in rows if r["robot"] == arm and "sv_per_s" not in r]
-        for est in ESTIMATORS:
+        for est in _labels(rows):
             by_h = {r["h"]: r["mean_sv_l"] for r in rows if r["robot"] == arm and r["estimator"] == est}
             small = min(by_h, default=None)
             coarse = next((h for h in by_h if math.isclose(h, 2 * small)), None) if small else None
             if coarse is None:
                 continue
-            k = 2 ** order[est]
+            k = 2 ** order[est.split()[0]]
             lim = (k * by_h[small] - by_h[coarse]) / (k - 1)
-            out.append({"robot": arm, "estimator": est, "from_h": [small, coarse], "order": order[est], "limit_l": lim,
+            out.append({"robot": arm, "estimator": est, "from_h": [small, coarse], "order": order[est.split()[0]],
+                        "limit_l": lim,
                         "vs_reference": (lim - ref[0]) / ref[0] if ref else None})
     return out
 
@@ -369,6 +388,8 @@ def main() -> int:
                     help="CAD reference: fraction at this h with h/2 link grids (default: each estimator's smallest h)")
     ap.add_argument("--cad-reference-cache", type=Path, default=None,
                     help="JSON of the reference's per-pair SVs, read if it has them, else added to (minutes per arm)")
+    ap.add_argument("--fraction-divisions", default=None, metavar="D[,D]",
+                    help="CAD: fraction with link grids at h/D for each D (default: its own, h/4)")
     ap.add_argument("--repeats", type=int, default=1, help="CAD SV/s: median of this many timed passes")
     ap.add_argument("--plot", type=Path, default=None, help="CAD: the error against SV/s curve (PNG)")
     ap.add_argument("--json", default=None)
@@ -394,7 +415,8 @@ def main() -> int:
         save()
     if os.environ.get("SV_BENCH_ROBOTS_DIR"):
         out["cad"] = cad(hs, os.environ["SV_BENCH_ROBOTS_DIR"], device, args.pairs, args.robots.split(","), args.cache_dir,
-                         args.cad_reference_h, args.cad_reference_cache, args.repeats)
+                         args.cad_reference_h, args.cad_reference_cache, args.repeats,
+                         None if not args.fraction_divisions else [int(d) for d in args.fraction_divisions.split(",")])
         out["cad_meta"] = {"reference": f"h={args.cad_reference_h}" if args.cad_reference_h else f"h={min(hs)}",
                            "device": device, "pairs": args.pairs}
         _cad_tables(out, args.plot)

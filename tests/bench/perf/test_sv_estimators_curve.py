@@ -76,3 +76,32 @@ def test_limits_extrapolate_each_estimator_by_its_order():
     assert got[("a", "count")]["limit_l"] == pytest.approx(101.0) and got[("a", "count")]["from_h"] == [0.01, 0.02]
     assert got[("a", "count")]["vs_reference"] == pytest.approx(0.01)
     assert got[("a", "fraction")]["limit_l"] == pytest.approx(100.0)  # (4 * 99 - 96) / 3
+
+
+def test_fraction_divisions_are_their_own_curves_and_runs(monkeypatch):
+    """--fraction-divisions 4,3: the default division keeps the plain name, another one is a labelled variant, each
+    engine built with its own link division, each a line of the curve and its own h = 0 limit."""
+    m = _module()
+    assert m.variants(None) == [("count", "count", None), ("fraction", "fraction", None)]
+    assert m.variants([4, 3]) == [("count", "count", None), ("fraction", "fraction", None),
+                                  ("fraction h/3", "fraction", 3)]
+    built = []
+
+    class FakeEngine:
+        def __init__(self, robot, config, cache_dir=None):
+            built.append((config.estimator, config.link_division, config.h))
+            self.scale = 1.0 + (config.link_division or 0) * 0.01 + config.h
+
+        def volumes(self, pairs):
+            return np.full(len(pairs), self.scale)
+
+    monkeypatch.setattr(m, "SweptVolumeEngine", FakeEngine)
+    monkeypatch.setattr(m, "resolve", lambda name, robots_dir=None: name)
+    rows = m.cad([0.04, 0.02], None, "cpu", 2, ["kuka"], None, divisions=[4, 3])
+    assert set(built) == {("count", None, 0.02), ("count", None, 0.04), ("fraction", 3, 0.02),
+                          ("fraction", 3, 0.04), ("fraction", None, 0.02), ("fraction", None, 0.04)}
+    assert {r["estimator"] for r in m.curve(rows)} == {"count", "fraction", "fraction h/3"}
+    lims = {r["estimator"]: r for r in m.limits(rows)}
+    assert lims["fraction h/3"]["order"] == 2 and lims["count"]["order"] == 1
+    got = next(r for r in rows if r["estimator"] == "fraction h/3" and r["h"] == 0.02)
+    assert got["mean_sv_l"] == pytest.approx(1.05)  # its own engine's numbers (division 3), against h = 0.02's own
