@@ -236,9 +236,15 @@ def footprint(robot: Robot, config: SweepConfig, device: str, shapes: dict[str, 
         return _footprint(robot, config, device, shapes, pairs_per_call, max_travel)
 
 
+def link_division(config) -> int:
+    """Link-grid voxels per world voxel edge for ``config`` (a SweepConfig): LINK_DIVISIONS[estimator] unless it says
+    otherwise."""
+    return config.link_division or LINK_DIVISIONS[config.estimator]
+
+
 def link_pitch(config) -> float:
-    """The link grids' pitch for ``config`` (a SweepConfig): h / LINK_DIVISIONS[estimator] unless it says otherwise."""
-    return config.h / (config.link_division or LINK_DIVISIONS[config.estimator])
+    """The link grids' pitch for ``config``: h / link_division(config)."""
+    return config.h / link_division(config)
 
 
 def link_margin(config) -> int:
@@ -249,7 +255,7 @@ def link_margin(config) -> int:
     the inside matters, the default 2)."""
     if config.estimator == "count":
         return MARGIN
-    return max(MARGIN, (config.link_division or LINK_DIVISIONS[config.estimator]) + 1)
+    return max(MARGIN, link_division(config) + 1)
 
 
 def _footprint(robot, config, device, shapes, pairs_per_call, max_travel) -> Footprint:
@@ -554,7 +560,12 @@ class SweptVolumeEngine:
         """Upper bound on the engine's working memory in bytes (device and, on CPU, host)."""
         grid = self.chunk * self.grid.trajectory_bytes(self.config.estimator)
         steps = self.max_steps * (self._link_joint.shape[0] * POSE_BYTES + 12)
-        return grid + steps + int(self._staged.sdf.shape[0]) * 4 + self.chunk * 2 * self.robot.dof * 8
+        return grid + steps + self.link_grid_bytes + self.chunk * 2 * self.robot.dof * 8
+
+    @property
+    def link_grid_bytes(self) -> int:
+        """Bytes of the staged link signed-distance grids (float32), every moving link's."""
+        return int(self._staged.sdf.shape[0]) * 4
 
 
 def _thickest(shapes: dict[str, LinkShape]) -> str:

@@ -28,9 +28,9 @@ from sv.sweep import (
     DEFAULT_ESTIMATOR,
     DEFAULT_H,
     ESTIMATORS,
-    LINK_DIVISIONS,
     SweepConfig,
     SweptVolumeEngine,
+    link_division,
     warp_runtime,
 )
 from sv.trajectories import sample_pairs
@@ -38,10 +38,6 @@ from sv.trajectories import sample_pairs
 
 def peak_host_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def link_pitch_division(cfg: SweepConfig) -> int:
-    return cfg.link_division or LINK_DIVISIONS[cfg.estimator]
 
 
 def main() -> int:
@@ -84,7 +80,7 @@ def main() -> int:
             dev_peak = wp.get_mempool_used_mem_high(device) / 2**20 if device.startswith("cuda") else None
             rows.append({
                 "robot": name, "device": device, "h": args.h, "estimator": args.estimator, "pairs": args.n,
-                "link_division": link_pitch_division(cfg), "link_grid_mib": int(engine._staged.sdf.shape[0]) * 4 / 2**20,
+                "link_division": link_division(cfg), "link_grid_mib": engine.link_grid_bytes / 2**20,
                 "sv_per_s": args.n / med, "median_s": med, "min_s": min(times), "max_s": max(times),
                 "build_s": build, "mean_steps": float(engine.intervals(pairs).mean() + 1),
                 "chunk": engine.chunk, "bound_mib": engine.memory_bound() / 2**20,
