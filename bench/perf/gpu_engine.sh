@@ -2,7 +2,7 @@
 # One GPU call for the engine's measurements, packed into OUT as it goes (each step writes its JSON and log when it ends):
 #   bash bench/perf/gpu_engine.sh OUT ROBOTS [BUDGET_S]
 # (1) [engine-accuracy]: the engine's SV/s on CUDA, the same Table I pairs per CAD arm at h = 0.02 for count, fraction
-#     (link grids h/4, its default) and fraction with h/3 link grids (2.4x less link-grid memory; 0.42 % mean error
+#     (link grids h/4, its default) and fraction with h/3 link grids (2.2x less link-grid memory; 0.42 % mean error
 #     against the h = 0.005 references on the CPU where h/4 has 0.29 %: reports/performance.md)
 #     (`python -m sv_bench.perf.engine_throughput`) -> OUT/engine_cuda_count.json, engine_cuda_fraction.json,
 #     engine_cuda_fraction_h3.json;
