@@ -52,10 +52,14 @@ def min_distance_sweep(
             ks = column_ks(w, a)
             for k in range(ks[0], ks[1] + 1):
                 idx = cell0 + (i * dims[1] + j) * dims[2] + k
-                if dist[idx] <= -half:
+                cur = dist[idx]
+                if cur <= -half:
                     continue  # already wholly inside: its fraction cannot grow
                 d = link_distance(sdf, base, n, lo_l, pitch, a + w.dz * float(k))
-                if d < h:
+                # The atomic only where it can lower the minimum: the stored value only falls, so one read
+                # earlier is an upper bound and skipping on it changes nothing, while the steps of one
+                # trajectory contend for the same voxels on a GPU.
+                if d < h and d < cur:
                     wp.atomic_min(dist, idx, wp.max(d, -half))
 
 
