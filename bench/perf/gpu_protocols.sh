@@ -24,12 +24,15 @@ log=$out/$stem-run.txt
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >>"$log" 2>&1
 t0=$(date +%s.%N)
 echo "$(date +%T) sv-bench run --grid $grid --seeds $seeds --precision $prec (limit $limit s)" >>"$log"
-snap=${SV_SNAPSHOT_S:-60}; db=${uri#sqlite:///}
+snap=${SV_SNAPSHOT_S:-60}; db=${uri#sqlite:///}  # db = uri where the store is not a SQLite file
+refresh() {  # OUT's run times and, for a SQLite store, its snapshot
+  python -m sv_bench.perf.run_times "$uri" "$out/$stem-run_times.csv"
+  [ "$db" = "$uri" ] || python -m sv_bench.perf.store_snapshot "$db" "$out/$stem-store.db.gz"
+}
 if [ "$snap" -gt 0 ] && [ "$db" != "$uri" ]; then
   ( trap 'exit 0' TERM  # after the snapshot in hand, if any
     while sleep "$snap"; do
-      [ -f "$db" ] && python -m sv_bench.perf.store_snapshot "$db" "$out/$stem-store.db.gz" >/dev/null 2>>"$log" \
-        && python -m sv_bench.perf.run_times "sqlite:///$db" "$out/$stem-run_times.csv" >/dev/null 2>>"$log"
+      [ ! -f "$db" ] || refresh >/dev/null 2>>"$log"
     done ) 2>/dev/null &
   snapper=$!
 fi
@@ -40,8 +43,7 @@ rc=${PIPESTATUS[0]}
 [ -z "${snapper:-}" ] || { kill "$snapper"; pkill -x -P "$snapper" sleep 2>/dev/null; wait "$snapper"; } 2>/dev/null
 t1=$(date +%s.%N)
 echo "$(date +%T) run exit $rc after $(python -c "print(round($t1 - $t0, 1))") s" >>"$log"
-python -m sv_bench.perf.run_times "$uri" "$out/$stem-run_times.csv" >>"$log" 2>&1
-[ "$db" = "$uri" ] || python -m sv_bench.perf.store_snapshot "$db" "$out/$stem-store.db.gz" >>"$log" 2>&1
+refresh >>"$log" 2>&1
 # A run cut off by LIMIT (exit 3) is still reported: its README counts the tasks with no run as missing.
 [ "$rc" -eq 0 ] || [ "$rc" -eq 3 ] || exit "$rc"
 rep=$HOME/svreports/$stem
