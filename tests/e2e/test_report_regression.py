@@ -94,6 +94,31 @@ def test_committed_report_tables_recompute_exactly(folder):
         assert (folder / fig).is_file()
 
 
+COMPARISONS = sorted(p.parent for p in ROOT.glob("reports/*/protocols.csv"))
+_WRITTEN_BY = re.compile(r"sv-bench compare-protocols (\S+) (\S+) --out (\S+)`")
+
+
+@pytest.mark.parametrize("folder", COMPARISONS, ids=[p.name for p in COMPARISONS])
+def test_committed_protocol_comparisons_recompute_from_their_reports(folder):
+    """reports/protocols* (`sv-bench compare-protocols`): the two CSVs equal a recomputation from the two report
+    folders its README names, whose raw_runs.csv still has the hash it cites (a re-run report invalidates it)."""
+    import hashlib
+
+    from sv_bench.reports.protocols import CLAIMS_FILE, PROTOCOLS_FILE, Side, compare_claims, compare_frame
+    from sv_bench.tables import format_table, to_csv_text
+
+    readme = (folder / "README.md").read_text()
+    paper_dir, modern_dir, out = _WRITTEN_BY.search(readme).groups()
+    assert ROOT / out == folder
+    sides = []
+    for name in (paper_dir, modern_dir):
+        raw_file = ROOT / name / RAW_FILE
+        assert f"sha256 `{hashlib.sha256(raw_file.read_bytes()).hexdigest()[:16]}`" in readme, f"{name} changed"
+        sides.append(Side.of(read_raw(raw_file), json.loads((ROOT / name / SPEC_FILE).read_text())))
+    assert (folder / PROTOCOLS_FILE).read_text() == to_csv_text(format_table(compare_frame(*sides)))
+    assert (folder / CLAIMS_FILE).read_text() == to_csv_text(format_table(compare_claims(*sides)))
+
+
 def test_there_is_a_committed_report():
     if not REPORTS:
         pytest.skip("no reports/*/raw_runs.csv yet (run `sv-bench run --grid smoke && sv-bench report --grid smoke`)")
@@ -204,17 +229,20 @@ def test_tiny_grid_end_to_end_matches_expected_values(tiny_store, tmp_path):
     assert_matches_expected(values)
 
 
-@pytest.mark.parametrize("name,precision,seeds", [("full", "fp32", 3), ("full-tf32", "tf32", 5)])
-def test_committed_full_report_is_the_whole_paper_grid(name, precision, seeds):
-    """reports/full and reports/full-tf32 (GPU runs) hold one finished run for every task of the full grid at
-    their precision (the task keys carry it), with at least their seeds, CAD arms."""
+@pytest.mark.parametrize("name,grid_name,precision,seeds", [
+    ("full", "full", "fp32", 3), ("full-tf32", "full", "tf32", 5), ("full-modern", "full-modern", "tf32", 5)])
+def test_committed_full_report_is_the_whole_paper_grid(name, grid_name, precision, seeds):
+    """reports/full, reports/full-tf32 and reports/full-modern (GPU runs) hold one finished run for every task of
+    their full grid (paper or modern protocol) at their precision (the task keys carry it), with at least their
+    seeds, CAD arms."""
     import pandas as pd
 
     folder = ROOT / "reports" / name
     if not (folder / RAW_FILE).is_file():
         pytest.skip(f"no reports/{name} yet (a GPU run writes it)")
-    grid, spec = get("full").variant(precision=precision), json.loads((folder / SPEC_FILE).read_text())
-    assert spec["grid"] == "full" and spec["seeds"] >= seeds and spec.get("precision", "fp32") == precision
+    grid, spec = get(grid_name).variant(precision=precision), json.loads((folder / SPEC_FILE).read_text())
+    assert spec["grid"] == grid_name and spec["seeds"] >= seeds and spec.get("precision", "fp32") == precision
+    assert spec.get("protocol", "paper") == grid.protocol
     assert (spec["data"]["n_train"], spec["full_size"], spec["epochs"]) == (100_000, grid.full_size, grid.epochs)
     raw = read_raw(folder / RAW_FILE)
     sel = pd.read_csv(folder / "selection.csv")
