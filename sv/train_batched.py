@@ -111,6 +111,7 @@ GRAPH_WARMUP_STEPS = 3  # eager steps on the group's stream before a CUDA-graph 
 # train_batched's defaults for calls that cannot pass them (sv.runs.run_tasks_batched): batched_options.
 _CUDA_GRAPHS: contextvars.ContextVar[bool | None] = contextvars.ContextVar("sv_cuda_graphs", default=None)
 _STOP: contextvars.ContextVar[threading.Event | None] = contextvars.ContextVar("sv_stop", default=None)
+_COMPILE_OPTIMISER: contextvars.ContextVar[bool] = contextvars.ContextVar("sv_compile_optimiser", default=False)
 
 # Held by whatever touches process-wide CUDA state while groups may train in other threads: seeding and
 # building nets, graph captures, and (the executor) any other device work such as a dataset made on the GPU.
@@ -119,16 +120,19 @@ _STREAMS = threading.local()  # this thread's stream per device
 
 
 @contextlib.contextmanager
-def batched_options(*, cuda_graphs: bool | None = None, stop: threading.Event | None = None):
+def batched_options(*, cuda_graphs: bool | None = None, stop: threading.Event | None = None,
+                    compile_optimiser: bool = False):
     """Defaults for every ``train_batched`` call in the block that does not pass them (e.g. through
     ``sv.runs.run_tasks_batched``). ``cuda_graphs`` None: on for CUDA. ``stop``: once set, each
-    loop raises KeyboardInterrupt after its current epoch (a caller that cannot kill a thread stops it so)."""
-    tokens = _CUDA_GRAPHS.set(cuda_graphs), _STOP.set(stop)
+    loop raises KeyboardInterrupt after its current epoch (a caller that cannot kill a thread stops it so).
+    ``compile_optimiser``: SVNet groups on CUDA run Adagrad as one compiled kernel per tensor (``_Optimiser``)."""
+    tokens = _CUDA_GRAPHS.set(cuda_graphs), _STOP.set(stop), _COMPILE_OPTIMISER.set(compile_optimiser)
     try:
         yield
     finally:
         _CUDA_GRAPHS.reset(tokens[0])
         _STOP.reset(tokens[1])
+        _COMPILE_OPTIMISER.reset(tokens[2])
 
 
 def rows(cfg: TrainConfig) -> int:
@@ -298,28 +302,33 @@ def _use_graphs(cuda_graphs: bool | None, device: str) -> bool:
 
 def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequence[MTNet | None] | None = None,
                   on_epoch: Callable[[int, int, dict[str, float]], None] | None = None,
-                  cuda_graphs: bool | None = None) -> list[TrainResult]:
+                  cuda_graphs: bool | None = None, compile_optimiser: bool | None = None) -> list[TrainResult]:
     """Train ``cfgs`` (one group: see ``group_key``) together; one TrainResult per config, in order.
 
     ``sources[i]`` is the MT-Net of transfer config i (None otherwise). ``on_epoch(i,
     epoch, metrics)`` is called after every epoch of task i, with sv.train's metrics.
     ``cuda_graphs``: replay each step from a CUDA graph (None: ``batched_options``' default, on for
-    CUDA; never on the CPU).
+    CUDA; never on the CPU). ``compile_optimiser`` (None: ``batched_options``' default, off): see ``_Optimiser``.
     """
     if not cfgs:
         return []
     cfgs, sources = _resolve_all(cfgs, dataset, sources)
     device = cfgs[0].device
-    if torch.device(device).type != "cuda":
-        return _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs)
-    # this thread's stream on the group's device: every tensor of the group is made and used on it; synchronised
-    # before the nets are handed back (the caller reads them on its own stream)
-    stream = _thread_stream(device)
-    with torch.cuda.device(device), torch.cuda.stream(stream):
-        try:
+    token = None if compile_optimiser is None else _COMPILE_OPTIMISER.set(compile_optimiser)
+    try:
+        if torch.device(device).type != "cuda":
             return _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs)
-        finally:
-            stream.synchronize()
+        # this thread's stream on the group's device: every tensor of the group is made and used on it;
+        # synchronised before the nets are handed back (the caller reads them on its own stream)
+        stream = _thread_stream(device)
+        with torch.cuda.device(device), torch.cuda.stream(stream):
+            try:
+                return _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs)
+            finally:
+                stream.synchronize()
+    finally:
+        if token is not None:
+            _COMPILE_OPTIMISER.reset(token)
 
 
 def _thread_stream(device) -> torch.cuda.Stream:
@@ -474,6 +483,13 @@ class _Optimiser:
 
     ``in_place``: gradients stay the same tensors from step to step, zeroed in place (a CUDA graph
     needs them static); otherwise set to None before each backward, as sv.train's ``zero_grad``.
+
+    Adagrad on CUDA is torch's foreach update: five passes over every parameter-sized tensor, and a
+    full-sized -lr tensor so that they take the multi-tensor path (profiled on an H100, 96 SVNets at batch
+    1,000: 1.4 of 6.4 ms a step; reports/performance.md). With ``compile_optimiser`` (``batched_options``)
+    SVNet groups on CUDA run the same operations in the same order per tensor (``_adagrad_lists``) under
+    ``torch.compile``: one kernel per tensor that reads p, g and the accumulator once, with -lr broadcast per task.
+    MT-Nets keep the foreach update (GradNorm turns ulp differences into other runs: ``sv.train.fused_adagrad``).
     """
 
     def __init__(self, stack: _Stack, live: list[_Task], is_mt: bool, in_place: bool):
@@ -498,6 +514,7 @@ class _Optimiser:
         # torch's fused CPU kernel, as sv.train's optimiser there; elementwise, so a stacked step gives each task
         # the numbers of its own net. It takes one lr: applied to runs of consecutive tasks that share one.
         self.fused = not self.adamw and fused_adagrad(device, "mt" if is_mt else "svnet")
+        self.compiled = not self.adamw and not self.fused and not is_mt and _compile_adagrad(device)
         self.lrs = [float(t.cfg.lr) for t in live]
         self.lr_runs = _lr_runs(self.lrs)
         self.steps = [torch.ones((), device=device) for _ in stack.params]  # lr_decay 0: the step count is unused
@@ -505,6 +522,8 @@ class _Optimiser:
         # the fused kernel, which takes the lr as a number).
         self.neg_lr = [] if self.fused else [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
                                              for j, p in enumerate(stack.params)]
+        if self.compiled:  # broadcast inside the one kernel: (rows, 1, 1)
+            self.neg_lr = [per_task([-t.cfg.lr for t in live], j) for j in range(len(stack.params))]
         # gradnorm_lr is part of the group key: one for all tasks.
         self.gn = GradNorm(stack.n_robots, stack.last_shared_weight(), lr=live[0].cfg.gradnorm_lr,
                            n_models=len(live)) if is_mt else None
@@ -533,6 +552,9 @@ class _Optimiser:
                 self._adamw(params, grads)
             elif self.fused:
                 self._fused_adagrad(params, grads)
+            elif self.compiled:
+                with CUDA_LOCK:  # compiling is process-wide; in a captured graph this runs only at capture
+                    _compiled_adagrad()(params, grads, self.accum, self.neg_lr)
             else:
                 torch._foreach_addcmul_(self.accum, grads, grads, value=1)
                 self.std = std = torch._foreach_sqrt(self.accum)
@@ -578,7 +600,7 @@ class _Optimiser:
             else:
                 self.accum[j] = self.accum[j][r].clone()
             if self.neg_lr:
-                self.neg_lr[j] = self.neg_lr[j][r].clone()
+                self.neg_lr[j] = self.neg_lr[j][r].clone()  # full-sized or (rows, 1, 1): rows index both
         if self.adamw:
             self.total = self.total[tasks].clone()
         self.lrs = [self.lrs[i] for i in tasks.tolist()]
@@ -587,6 +609,26 @@ class _Optimiser:
             self.gn.keep_models(tasks, stack.last_shared_weight())
             if self.in_place and tasks.device.type == "cuda":
                 _capturable(self.gn)
+
+
+def _adagrad_lists(params, grads, accum, neg_lr) -> None:
+    """torch's foreach Adagrad (lr_decay 0, no weight decay) one tensor at a time, in its order:
+    accum += g * g; p += (g * -lr) / (sqrt(accum) + eps). ``neg_lr`` broadcasts to each tensor."""
+    for p, g, a, nl in zip(params, grads, accum, neg_lr):
+        a.addcmul_(g, g)
+        p.addcdiv_(g * nl, a.sqrt().add_(ADAGRAD_EPS))
+
+
+def _compile_adagrad(device: torch.device) -> bool:
+    """Whether an SVNet group's Adagrad runs compiled: asked for (``batched_options``) and on CUDA."""
+    return device.type == "cuda" and _COMPILE_OPTIMISER.get()
+
+
+@functools.cache
+def _compiled_adagrad():
+    """``_adagrad_lists`` under torch.compile (made on first use; dynamic shapes: retiring tasks shrinks the
+    stacks without a recompile)."""
+    return torch.compile(_adagrad_lists, dynamic=True, fullgraph=True)
 
 
 def _lr_runs(lrs: list[float]) -> list[tuple[int, int, float]]:

@@ -11,6 +11,8 @@ step grows in proportion to T the step is bound by arithmetic or memory traffic,
 host. Achieved FLOP/s count the layer shapes (``sv_bench.perf.grid_gpu.run_flops``: training and evaluation) and
 are a fraction of the card's peak at the precision (``peak_flops``). ``--ab-deterministic`` repeats the largest T
 with PyTorch's deterministic-kernel flag off, the same run's A/B of what determinism costs (the grid keeps it on).
+``--ab-compile`` repeats the largest T with ``compile_optimiser`` (Adagrad compiled per tensor) and gives the
+speedup and the largest difference in final accuracy (points) against the foreach update of the same run.
 ``--profile`` records a 2-epoch call of the largest T under ``torch.profiler`` (CUDA graphs off, so each kernel
 is seen) and writes the kernels by total device time per optimiser step (evaluation included).
 """
@@ -41,18 +43,21 @@ def configs(n: int, args) -> list[TrainConfig]:
                         device=args.device, precision=args.precision, protocol=args.protocol) for i in range(n)]
 
 
-def epoch_times(cfgs, ds, cuda_graphs=None) -> list[float]:
-    """Wall seconds of each epoch after the first (the first task's on_epoch marks the ends)."""
+def epoch_times(cfgs, ds, cuda_graphs=None, compile_optimiser=None) -> tuple[list[float], list[float]]:
+    """Wall seconds of each epoch after the first (the first task's on_epoch marks the ends), and each task's
+    final accuracy (mean over its robots)."""
     marks = []
 
     def on_epoch(i, epoch, metrics):
         if i == 0:
             marks.append(time.perf_counter())
 
-    results = tb.train_batched(cfgs, ds, on_epoch=on_epoch, cuda_graphs=cuda_graphs)
+    results = tb.train_batched(cfgs, ds, on_epoch=on_epoch, cuda_graphs=cuda_graphs,
+                               compile_optimiser=compile_optimiser)
     if not all(r.ok for r in results):
         raise SystemExit(f"a task failed: {next(r.reason for r in results if not r.ok)}")
-    return [b - a for a, b in zip(marks, marks[1:])]
+    finals = [sum(r.final_accuracy.values()) / len(r.final_accuracy) for r in results]
+    return [b - a for a, b in zip(marks, marks[1:])], finals
 
 
 def row(T: int, args, ds, gpu: str | None, **kw) -> dict:
@@ -60,7 +65,7 @@ def row(T: int, args, ds, gpu: str | None, **kw) -> dict:
     steps = tb.steps_per_epoch(cfg)
     if args.device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats(args.device)
-    times = epoch_times(configs(T, args), ds, **kw)
+    times, finals = epoch_times(configs(T, args), ds, **kw)
     per_epoch = sorted(times)[len(times) // 2]  # the median epoch after the first
     train, ev = run_flops("baseline", 1, None, tb.rows(cfg), 1, args.n_eval)
     peak = peak_flops(gpu, args.precision)
@@ -70,7 +75,7 @@ def row(T: int, args, ds, gpu: str | None, **kw) -> dict:
             "ms_per_step_per_task": 1e3 * per_epoch / steps / T, "flops_per_second": flops,
             "flops_fraction": flops / peak if peak else None,
             "peak_gpu_mib": torch.cuda.max_memory_allocated(args.device) / 2**20
-            if args.device.startswith("cuda") else None}
+            if args.device.startswith("cuda") else None, "final_accuracy": finals}
 
 
 def profile(T: int, args, ds) -> list[dict]:
@@ -101,6 +106,8 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", default="tf32", choices=["fp32", "tf32", "bf16"])
     ap.add_argument("--protocol", default="paper", choices=["paper", "modern"])
     ap.add_argument("--ab-deterministic", action="store_true")
+    ap.add_argument("--ab-compile", action="store_true",
+                    help="repeat the largest T with compile_optimiser (sv.train_batched) and compare")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--top", type=int, default=25, help="kernels listed by --profile")
     ap.add_argument("--json", default=None)
@@ -116,7 +123,7 @@ def main(argv=None) -> int:
         ds = load(tmp)
         for T in ts:
             out["rows"].append(r := row(T, args, ds, gpu))
-            print(json.dumps(r), flush=True)
+            print(json.dumps({k: v for k, v in r.items() if k != "final_accuracy"}), flush=True)
         if args.ab_deterministic:
             real = tb.deterministic_kernels
             tb.deterministic_kernels = contextlib.nullcontext  # this process only: the A/B's other arm
@@ -124,7 +131,19 @@ def main(argv=None) -> int:
                 out["nondeterministic"] = row(ts[-1], args, ds, gpu)
             finally:
                 tb.deterministic_kernels = real
-            print("nondeterministic", json.dumps(out["nondeterministic"]), flush=True)
+            print("nondeterministic", json.dumps({k: v for k, v in out["nondeterministic"].items()
+                                                  if k != "final_accuracy"}), flush=True)
+        if args.ab_compile:
+            try:
+                ab = row(ts[-1], args, ds, gpu, compile_optimiser=True)
+                base = out["rows"][-1]
+                ab["speedup_vs_foreach"] = base["seconds_per_epoch"] / ab["seconds_per_epoch"]
+                ab["max_abs_diff_final_accuracy"] = max(abs(a - b) for a, b in zip(ab["final_accuracy"],
+                                                                                   base["final_accuracy"]))
+            except Exception as exc:  # a machine without a compiler for torch.compile: say so, keep the rest
+                ab = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"}
+            out["compile_optimiser"] = ab
+            print("compile_optimiser", json.dumps({k: v for k, v in ab.items() if k != "final_accuracy"}), flush=True)
         if args.profile:
             out["profile"] = profile(ts[-1], args, ds)
             for k in out["profile"]:

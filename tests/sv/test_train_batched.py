@@ -101,6 +101,39 @@ def test_fused_cpu_adagrad_takes_each_tasks_own_lr(ds, monkeypatch):
     assert other.curves["train_loss"] != got[0].curves["train_loss"]
 
 
+def test_adagrad_one_tensor_at_a_time_is_the_foreach_update(ds, monkeypatch):
+    """The update that compile_optimiser compiles (per tensor, -lr broadcast per task) gives, run eagerly, the
+    foreach update's numbers to the bit: on random stacked tensors, and through a whole batched training."""
+    import sv.train_batched as tb
+
+    gen = torch.Generator().manual_seed(0)
+    shapes = [(4, 14, 32), (4, 1, 32), (4, 32, 1), (4, 1, 1)]
+    lrs = torch.tensor([0.1, 0.05, 0.05, 0.2])
+    p1 = [torch.randn(s, generator=gen) for s in shapes]
+    g = [torch.randn(s, generator=gen) for s in shapes]
+    a1 = [torch.rand(s, generator=gen) + 0.1 for s in shapes]
+    p2, a2 = [t.clone() for t in p1], [t.clone() for t in a1]
+    neg = [-lrs[:, None, None].expand(s).contiguous() for s in shapes]
+    torch._foreach_addcmul_(a1, g, g, value=1)
+    std = torch._foreach_sqrt(a1)
+    torch._foreach_add_(std, tb.ADAGRAD_EPS)
+    torch._foreach_addcdiv_(p1, torch._foreach_mul(g, neg), std)
+    tb._adagrad_lists(p2, g, a2, [-lrs[:, None, None]] * len(shapes))
+    assert all(torch.equal(x, y) for x, y in zip(p1 + a1, p2 + a2))
+
+    monkeypatch.setattr(tb, "fused_adagrad", lambda device, kind: False)  # the foreach update, as on CUDA
+    cfgs = [TrainConfig("baseline", target=r, seed=i, lr=lr, **FAST)
+            for i, (r, lr) in enumerate([("kuka", 0.1), ("wam", 0.05)])]
+    foreach = tb.train_batched(cfgs, ds)
+    monkeypatch.setattr(tb, "_compile_adagrad", lambda device: tb._COMPILE_OPTIMISER.get())  # any device
+    calls = []
+    monkeypatch.setattr(tb, "_compiled_adagrad", lambda: lambda *a: (calls.append(1), tb._adagrad_lists(*a)))
+    per_tensor = tb.train_batched(cfgs, ds, compile_optimiser=True)  # eager: the operations torch.compile gets
+    assert len(calls) == FAST["epochs"] * 10  # every step (10 an epoch)
+    assert [r.curves for r in per_tensor] == [r.curves for r in foreach]
+    assert tb._COMPILE_OPTIMISER.get() is False  # the option ends with the call
+
+
 def test_mt_nets_with_gradnorm_match(ds):
     # Two epochs: GradNorm amplifies kernel rounding (bmm vs addmm) to ~1e-3 by epoch 3 on some CPUs.
     two = {**FAST, "epochs": 2}
