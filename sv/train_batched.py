@@ -111,7 +111,9 @@ GRAPH_WARMUP_STEPS = 3  # eager steps on the group's stream before a CUDA-graph 
 # train_batched's defaults for calls that cannot pass them (sv.runs.run_tasks_batched): batched_options.
 _CUDA_GRAPHS: contextvars.ContextVar[bool | None] = contextvars.ContextVar("sv_cuda_graphs", default=None)
 _STOP: contextvars.ContextVar[threading.Event | None] = contextvars.ContextVar("sv_stop", default=None)
-_COMPILE_OPTIMISER: contextvars.ContextVar[bool] = contextvars.ContextVar("sv_compile_optimiser", default=False)
+_COMPILED: contextvars.ContextVar[frozenset] = contextvars.ContextVar("sv_compiled", default=frozenset())
+COMPILE_PARTS = ("forward", "optimiser")  # what ``compiled`` may name (``_compiles``)
+COMPILE_BACKEND = "inductor"  # torch.compile's backend for them (tests trace with "aot_eager")
 
 # Held by whatever touches process-wide CUDA state while groups may train in other threads: seeding and
 # building nets, graph captures, and (the executor) any other device work such as a dataset made on the GPU.
@@ -121,18 +123,27 @@ _STREAMS = threading.local()  # this thread's stream per device
 
 @contextlib.contextmanager
 def batched_options(*, cuda_graphs: bool | None = None, stop: threading.Event | None = None,
-                    compile_optimiser: bool = False):
+                    compiled: Sequence[str] = ()):
     """Defaults for every ``train_batched`` call in the block that does not pass them (e.g. through
     ``sv.runs.run_tasks_batched``). ``cuda_graphs`` None: on for CUDA. ``stop``: once set, each
     loop raises KeyboardInterrupt after its current epoch (a caller that cannot kill a thread stops it so).
-    ``compile_optimiser``: SVNet groups on CUDA run Adagrad as one compiled kernel per tensor (``_Optimiser``)."""
-    tokens = _CUDA_GRAPHS.set(cuda_graphs), _STOP.set(stop), _COMPILE_OPTIMISER.set(compile_optimiser)
+    ``compiled``: parts of an SVNet group's step run under torch.compile (``_compiles``)."""
+    tokens = _CUDA_GRAPHS.set(cuda_graphs), _STOP.set(stop), _COMPILED.set(compile_parts(compiled))
     try:
         yield
     finally:
         _CUDA_GRAPHS.reset(tokens[0])
         _STOP.reset(tokens[1])
-        _COMPILE_OPTIMISER.reset(tokens[2])
+        _COMPILED.reset(tokens[2])
+
+
+def compile_parts(parts: Sequence[str] | str) -> frozenset:
+    """``compiled`` checked: a subset of COMPILE_PARTS (a comma-separated string is split)."""
+    parts = [p for p in parts.split(",") if p] if isinstance(parts, str) else list(parts)
+    bad = [p for p in parts if p not in COMPILE_PARTS]
+    if bad:
+        raise ConfigError(f"compiled parts must be among {', '.join(COMPILE_PARTS)}, got {bad[0]!r}")
+    return frozenset(parts)
 
 
 def rows(cfg: TrainConfig) -> int:
@@ -221,21 +232,7 @@ class _Stack:
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x (T, n, 14) or (n, 14) shared by all -> predictions (T, n, R)."""
-        T, R = self.n_tasks, self.n_robots
-        h = x
-        for k in range(self.n_trunk):
-            w, b = self.params[2 * k], self.params[2 * k + 1]
-            h = torch.relu(torch.baddbmm(b, h, w) if h.dim() == 3 else torch.matmul(h, w) + b)
-        if h.dim() == 2:
-            h = h.expand(T, *h.shape)
-        n = h.shape[1]
-        h = h.unsqueeze(1).expand(T, R, *h.shape[1:]).reshape(T * R, *h.shape[1:])
-        off = 2 * self.n_trunk
-        for k in range(self.n_head):
-            h = torch.baddbmm(self.params[off + 2 * k + 1], h, self.params[off + 2 * k])
-            if k < self.n_head - 1:
-                h = torch.relu(h)
-        return h.reshape(T, R, n).transpose(1, 2)
+        return stacked_forward(self.params, self.n_trunk, self.n_head, self.n_robots, x)
 
     def finite(self) -> torch.Tensor:
         """(T,) bool: every weight of task t is finite."""
@@ -271,6 +268,26 @@ class _Stack:
                     layer.bias.copy_(params[off + 2 * k + 1][t * R + j, 0])
 
 
+def stacked_forward(params: Sequence[torch.Tensor], n_trunk: int, n_head: int, n_robots: int,
+                    x: torch.Tensor) -> torch.Tensor:
+    """``_Stack.forward`` on its ``params``: x (T, n, 14) or (n, 14) shared by all -> predictions (T, n, R)."""
+    T, R = params[0].shape[0], n_robots
+    h = x
+    for k in range(n_trunk):
+        w, b = params[2 * k], params[2 * k + 1]
+        h = torch.relu(torch.baddbmm(b, h, w) if h.dim() == 3 else torch.matmul(h, w) + b)
+    if h.dim() == 2:
+        h = h.expand(T, *h.shape)
+    n = h.shape[1]
+    h = h.unsqueeze(1).expand(T, R, *h.shape[1:]).reshape(T * R, *h.shape[1:])
+    off = 2 * n_trunk
+    for k in range(n_head):
+        h = torch.baddbmm(params[off + 2 * k + 1], h, params[off + 2 * k])
+        if k < n_head - 1:
+            h = torch.relu(h)
+    return h.reshape(T, R, n).transpose(1, 2)
+
+
 # ---------------------------------------------------------------- the loop
 @dataclass
 class _Task:
@@ -302,19 +319,19 @@ def _use_graphs(cuda_graphs: bool | None, device: str) -> bool:
 
 def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequence[MTNet | None] | None = None,
                   on_epoch: Callable[[int, int, dict[str, float]], None] | None = None,
-                  cuda_graphs: bool | None = None, compile_optimiser: bool | None = None) -> list[TrainResult]:
+                  cuda_graphs: bool | None = None, compiled: Sequence[str] | None = None) -> list[TrainResult]:
     """Train ``cfgs`` (one group: see ``group_key``) together; one TrainResult per config, in order.
 
     ``sources[i]`` is the MT-Net of transfer config i (None otherwise). ``on_epoch(i,
     epoch, metrics)`` is called after every epoch of task i, with sv.train's metrics.
     ``cuda_graphs``: replay each step from a CUDA graph (None: ``batched_options``' default, on for
-    CUDA; never on the CPU). ``compile_optimiser`` (None: ``batched_options``' default, off): see ``_Optimiser``.
+    CUDA; never on the CPU). ``compiled`` (None: ``batched_options``' default, none): see ``_compiles``.
     """
     if not cfgs:
         return []
     cfgs, sources = _resolve_all(cfgs, dataset, sources)
     device = cfgs[0].device
-    token = None if compile_optimiser is None else _COMPILE_OPTIMISER.set(compile_optimiser)
+    token = None if compiled is None else _COMPILED.set(compile_parts(compiled))
     try:
         if torch.device(device).type != "cuda":
             return _train_group(cfgs, dataset, sources, on_epoch, cuda_graphs)
@@ -328,7 +345,7 @@ def train_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, sources: Sequen
                 stream.synchronize()
     finally:
         if token is not None:
-            _COMPILE_OPTIMISER.reset(token)
+            _COMPILED.reset(token)
 
 
 def _thread_stream(device) -> torch.cuda.Stream:
@@ -486,13 +503,13 @@ class _Optimiser:
 
     Adagrad on CUDA is torch's foreach update: five passes over every parameter-sized tensor, and a
     full-sized -lr tensor so that they take the multi-tensor path (profiled on an H100, 96 SVNets at batch
-    1,000: 1.4 of 6.4 ms a step; reports/performance.md). With ``compile_optimiser`` (``batched_options``)
-    SVNet groups on CUDA run the same operations in the same order per tensor (``_adagrad_lists``) under
-    ``torch.compile``: one kernel per tensor that reads p, g and the accumulator once, with -lr broadcast per task.
+    1,000: 1.4 of 6.4 ms a step; reports/performance.md). With "optimiser" ``compiled`` (``_compiles``) the
+    same operations run in the same order per tensor (``_adagrad_lists``) under ``torch.compile``: one kernel
+    per tensor that reads p, g and the accumulator once, with -lr broadcast per task.
     MT-Nets keep the foreach update (GradNorm turns ulp differences into other runs: ``sv.train.fused_adagrad``).
     """
 
-    def __init__(self, stack: _Stack, live: list[_Task], is_mt: bool, in_place: bool):
+    def __init__(self, stack: _Stack, live: list[_Task], is_mt: bool, in_place: bool, compiled: bool = False):
         self.stack, self.in_place = stack, in_place
         self.grads = self.std = None  # the last step's gradients and Adagrad denominators (see step)
         device = stack.params[0].device
@@ -514,7 +531,7 @@ class _Optimiser:
         # torch's fused CPU kernel, as sv.train's optimiser there; elementwise, so a stacked step gives each task
         # the numbers of its own net. It takes one lr: applied to runs of consecutive tasks that share one.
         self.fused = not self.adamw and fused_adagrad(device, "mt" if is_mt else "svnet")
-        self.compiled = not self.adamw and not self.fused and not is_mt and _compile_adagrad(device)
+        self.compiled = compiled and not self.adamw and not self.fused
         self.lrs = [float(t.cfg.lr) for t in live]
         self.lr_runs = _lr_runs(self.lrs)
         self.steps = [torch.ones((), device=device) for _ in stack.params]  # lr_decay 0: the step count is unused
@@ -552,9 +569,8 @@ class _Optimiser:
                 self._adamw(params, grads)
             elif self.fused:
                 self._fused_adagrad(params, grads)
-            elif self.compiled:
-                with CUDA_LOCK:  # compiling is process-wide; in a captured graph this runs only at capture
-                    _compiled_adagrad()(params, grads, self.accum, self.neg_lr)
+            elif self.compiled:  # only in _capture's steps, under CUDA_LOCK (_compiles)
+                _compiled("optimiser")(params, grads, self.accum, self.neg_lr)
             else:
                 torch._foreach_addcmul_(self.accum, grads, grads, value=1)
                 self.std = std = torch._foreach_sqrt(self.accum)
@@ -619,16 +635,20 @@ def _adagrad_lists(params, grads, accum, neg_lr) -> None:
         p.addcdiv_(g * nl, a.sqrt().add_(ADAGRAD_EPS))
 
 
-def _compile_adagrad(device: torch.device) -> bool:
-    """Whether an SVNet group's Adagrad runs compiled: asked for (``batched_options``) and on CUDA."""
-    return device.type == "cuda" and _COMPILE_OPTIMISER.get()
+def _compiles(part: str, device, graphs: bool, is_mt: bool) -> bool:
+    """Whether ``part`` of a group's step runs under torch.compile: named in ``compiled`` (``batched_options``
+    or ``train_batched``), an SVNet group (MT-Nets: GradNorm turns ulp differences into other runs) on CUDA with
+    CUDA graphs. With graphs, compiled code runs only in ``_capture``'s steps, which hold CUDA_LOCK: compiling
+    is process-wide and not thread-safe, and replays run no Python."""
+    return part in _COMPILED.get() and not is_mt and graphs and torch.device(device).type == "cuda"
 
 
 @functools.cache
-def _compiled_adagrad():
-    """``_adagrad_lists`` under torch.compile (made on first use; dynamic shapes: retiring tasks shrinks the
-    stacks without a recompile)."""
-    return torch.compile(_adagrad_lists, dynamic=True, fullgraph=True)
+def _compiled(part: str):
+    """The compiled function of ``part`` (made on first use; dynamic shapes, so retiring tasks and other data
+    sizes do not recompile)."""
+    fn = {"forward": _losses, "optimiser": _adagrad_lists}[part]
+    return torch.compile(fn, dynamic=True, fullgraph=True, backend=COMPILE_BACKEND)
 
 
 def _lr_runs(lrs: list[float]) -> list[tuple[int, int, float]]:
@@ -642,23 +662,33 @@ def _lr_runs(lrs: list[float]) -> list[tuple[int, int, float]]:
     return runs
 
 
-def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _Optimiser) -> None:
-    """One optimisation step of every stacked task; only device tensors, no host sync (CUDA-graph safe)."""
-    T, R, B = stack.n_tasks, stack.n_robots, len(batch.ar)
-    start = batch.step * batch.bs  # (T,) first position of this step in each task's permutation
-    cnt = torch.minimum((batch.n - start).clamp_min(0), batch.bs)  # (T,) rows of this batch per task
-    pos = (start[:, None] + batch.ar).clamp_max(batch.width - 1)  # positions past a task's rows are masked
-    idx = torch.gather(batch.perm, 1, pos)
-    with autocast(batch.precision, x.device):
-        pred = stack.forward(x[idx])  # (T, B, R)
+def _losses(params: list[torch.Tensor], shape: tuple[int, int, int], x, y, perm, step, bs, n, cols, ar,
+            width: int, ragged: bool, protocol: str, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """This step's (T, R) losses and (T,) rows per task: the batch gather, the forward pass and the loss of
+    ``_step``, a pure function of tensors (so torch.compile can fuse the elementwise work around the matmuls).
+    ``shape``: the stack's (n_trunk, n_head, n_robots); the rest are ``_Batch``'s fields and the training data."""
+    T, B, R = perm.shape[0], ar.shape[0], shape[2]
+    start = step * bs  # (T,) first position of this step in each task's permutation
+    cnt = torch.minimum((n - start).clamp_min(0), bs)  # (T,) rows of this batch per task
+    pos = (start[:, None] + ar).clamp_max(width - 1)  # positions past a task's rows are masked
+    idx = torch.gather(perm, 1, pos)
+    with autocast(precision, x.device):
+        pred = stacked_forward(params, *shape, x[idx])  # (T, B, R)
     pred = pred.float()  # the loss in float32 (sv.train's)
-    truth = torch.gather(y[idx], 2, batch.cols[:, None, :].expand(T, B, R))
-    if batch.ragged:  # elementwise losses (losses_of over one row), masked, averaged over each task's rows
-        err = losses_of(pred[..., None], truth[..., None], batch.protocol, dim=-1)
-        mask = (batch.ar < cnt[:, None]).to(err.dtype)[:, :, None]
-        losses = (err * mask).sum(dim=1) / cnt[:, None].clamp_min(1)  # (T, R)
-    else:
-        losses = losses_of(pred, truth, batch.protocol, dim=1)
+    truth = torch.gather(y[idx], 2, cols[:, None, :].expand(T, B, R))
+    if ragged:  # elementwise losses (losses_of over one row), masked, averaged over each task's rows
+        err = losses_of(pred[..., None], truth[..., None], protocol, dim=-1)
+        mask = (ar < cnt[:, None]).to(err.dtype)[:, :, None]
+        return (err * mask).sum(dim=1) / cnt[:, None].clamp_min(1), cnt  # (T, R)
+    return losses_of(pred, truth, protocol, dim=1), cnt
+
+
+def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _Optimiser,
+          compiled_forward: bool = False) -> None:
+    """One optimisation step of every stacked task; only device tensors, no host sync (CUDA-graph safe)."""
+    losses, cnt = (_compiled("forward") if compiled_forward else _losses)(
+        stack.params, (stack.n_trunk, stack.n_head, stack.n_robots), x, y, batch.perm, batch.step, batch.bs,
+        batch.n, batch.cols, batch.ar, batch.width, batch.ragged, batch.protocol, batch.precision)
     opt.step(losses)
     with torch.no_grad():
         batch.loss_sum += losses.detach().mean(dim=1) * cnt
@@ -712,7 +742,8 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
     best = _Best(stack) if val is not None else None  # val: (x, y) of the validation split, for early stopping
     proto = PROTOCOLS[live[0].cfg.protocol]
     R = stack.n_robots
-    opt = _Optimiser(stack, live, is_mt, in_place=graphs)
+    opt = _Optimiser(stack, live, is_mt, in_place=graphs, compiled=_compiles("optimiser", device, graphs, is_mt))
+    compiled_forward = _compiles("forward", device, graphs, is_mt)
     batch = _Batch(live, device)
     pin = torch.device(device).type == "cuda"
     half = len(x) // 2 if proto.reversed_pairs else None
@@ -728,13 +759,14 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
         batch.start_epoch(perm)
         done = 0
         if graphs and graph is None and steps > GRAPH_WARMUP_STEPS:
-            graph = _capture(functools.partial(_step, stack, batch, x, y, opt), GRAPH_WARMUP_STEPS, device)
+            graph = _capture(functools.partial(_step, stack, batch, x, y, opt, compiled_forward), GRAPH_WARMUP_STEPS,
+                             device)
             done = GRAPH_WARMUP_STEPS
         for _ in range(done, steps):
             if graph is not None:
                 graph.replay()
             else:
-                _step(stack, batch, x, y, opt)
+                _step(stack, batch, x, y, opt, compiled_forward)
         eval_loss, eval_acc = _evaluate(stack, x_eval, y_eval, batch.cols, scale, batch.precision)
         # One packed tensor, one sync: [loss sums T | eval loss T*R | eval acc T*R | finite T | GradNorm T*R |
         # val acc T*R, improved T]

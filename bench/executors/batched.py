@@ -5,10 +5,11 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import time
+from collections.abc import Sequence
 
 from sv.errors import ConfigError, failure_reason
 from sv.runs import run_tasks_batched
-from sv.train_batched import CUDA_LOCK, batched_options, group_key
+from sv.train_batched import CUDA_LOCK, batched_options, compile_parts, group_key
 
 from ..outcomes import Outcome, Status
 from ..runners import dataset_at, run_tags, tracker_for, training_outcome
@@ -58,7 +59,8 @@ class BatchedExecutor:
     device under another thread's graph capture).
 
     ``cuda_graphs``: each group's training step replayed from a CUDA graph (``sv.train_batched``;
-    None: on for a CUDA device; never on the CPU).
+    None: on for a CUDA device; never on the CPU). ``compiled``: parts of an SVNet group's step under
+    torch.compile (``sv.train_batched.compile_parts``; CUDA with graphs only; default none).
 
     ``cpu_workers`` > 0 runs the tasks that train no net and that nothing here waits on (the reference
     fits: CPU work) in that many spawn processes of their own, beside the groups, instead of one at a
@@ -68,7 +70,7 @@ class BatchedExecutor:
 
     def __init__(self, max_batch: int | None = 16, threads: int = 1, deadline: float | None = None, workers: int = 1,
                  cuda_graphs: bool | None = None, mix_batch_sizes: bool = True, cpu_workers: int = 0,
-                 worker_kind: str = "process"):
+                 worker_kind: str = "process", compiled: Sequence[str] = ()):
         if worker_kind not in WORKER_KINDS:
             raise ConfigError(f"worker_kind must be one of {', '.join(WORKER_KINDS)}, got {worker_kind!r}")
         self.max_batch = max_batch
@@ -76,6 +78,7 @@ class BatchedExecutor:
         self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
         self.workers = workers
         self.cuda_graphs = cuda_graphs
+        self.compiled = tuple(sorted(compile_parts(compiled)))  # checked here, before any task runs
         self.mix_batch_sizes = mix_batch_sizes
         self.cpu_workers = cpu_workers
         self.worker_kind = worker_kind
@@ -116,7 +119,7 @@ class BatchedExecutor:
 
         running: dict[cf.Future, tuple[list, float]] = {}  # training groups in worker processes
         side: dict[cf.Future, tuple[list, float]] = {}  # reference fits in the cpu_workers processes
-        options = {"cuda_graphs": self.cuda_graphs}
+        options = {"cuda_graphs": self.cuda_graphs, "compiled": self.compiled}
         in_threads = self.workers > 1 and self.worker_kind == "thread"
         if in_threads:
             options["stop"] = self._procs.stop

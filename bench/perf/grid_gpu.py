@@ -142,7 +142,8 @@ def part_grid(grid: Grid, epochs: int | None, precision: str) -> Grid:
 def executor_opts(path: str, args) -> dict:
     if path == "new":
         return {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
-                "cpu_workers": args.cpu_workers, "worker_kind": args.worker_kind}
+                "cpu_workers": args.cpu_workers, "worker_kind": args.worker_kind,
+                "compiled": [p for p in args.compiled.split(",") if p]}
     return {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
 
 
@@ -496,6 +497,8 @@ def main(argv=None) -> int:
                     help="new path: the --workers groups train in processes or in threads of one process")
     ap.add_argument("--cpu-workers", type=int, default=4,
                     help="new path: processes for the reference fits beside the groups (0: ahead of them, as today)")
+    ap.add_argument("--compiled", default="", metavar="PARTS",
+                    help="new path: parts of SVNet steps under torch.compile (sv.train_batched: forward,optimiser)")
     ap.add_argument("--baseline-workers", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -11,8 +11,10 @@ step grows in proportion to T the step is bound by arithmetic or memory traffic,
 host. Achieved FLOP/s count the layer shapes (``sv_bench.perf.grid_gpu.run_flops``: training and evaluation) and
 are a fraction of the card's peak at the precision (``peak_flops``). ``--ab-deterministic`` repeats the largest T
 with PyTorch's deterministic-kernel flag off, the same run's A/B of what determinism costs (the grid keeps it on).
-``--ab-compile`` repeats the largest T with ``compile_optimiser`` (Adagrad compiled per tensor) and gives the
-speedup and the largest difference in final accuracy (points) against the foreach update of the same run.
+``--ab-compile 'optimiser;forward;forward,optimiser'`` repeats the largest T with each ``compiled`` value of
+``sv.train_batched`` (parts of the step under torch.compile) and gives the speedup and the largest difference in
+final accuracy (points, mean over robots) against the uncompiled step of the same run (only CUDA with graphs
+compiles: on the CPU every arm is the uncompiled step).
 ``--profile`` records a 2-epoch call of the largest T under ``torch.profiler`` (CUDA graphs off, so each kernel
 is seen) and writes the kernels by total device time per optimiser step (evaluation included).
 """
@@ -31,6 +33,7 @@ import torch
 import sv.train_batched as tb
 from sv.datasets import load
 from sv.datasets.synthetic import make_synthetic
+from sv.errors import ConfigError
 from sv.train import TrainConfig, pick_device
 
 from .grid_gpu import peak_flops, run_flops
@@ -43,7 +46,7 @@ def configs(n: int, args) -> list[TrainConfig]:
                         device=args.device, precision=args.precision, protocol=args.protocol) for i in range(n)]
 
 
-def epoch_times(cfgs, ds, cuda_graphs=None, compile_optimiser=None) -> tuple[list[float], list[float]]:
+def epoch_times(cfgs, ds, cuda_graphs=None, compiled=None) -> tuple[list[float], list[float]]:
     """Wall seconds of each epoch after the first (the first task's on_epoch marks the ends), and each task's
     final accuracy (mean over its robots)."""
     marks = []
@@ -52,8 +55,7 @@ def epoch_times(cfgs, ds, cuda_graphs=None, compile_optimiser=None) -> tuple[lis
         if i == 0:
             marks.append(time.perf_counter())
 
-    results = tb.train_batched(cfgs, ds, on_epoch=on_epoch, cuda_graphs=cuda_graphs,
-                               compile_optimiser=compile_optimiser)
+    results = tb.train_batched(cfgs, ds, on_epoch=on_epoch, cuda_graphs=cuda_graphs, compiled=compiled)
     if not all(r.ok for r in results):
         raise SystemExit(f"a task failed: {next(r.reason for r in results if not r.ok)}")
     finals = [sum(r.final_accuracy.values()) / len(r.final_accuracy) for r in results]
@@ -106,14 +108,19 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", default="tf32", choices=["fp32", "tf32", "bf16"])
     ap.add_argument("--protocol", default="paper", choices=["paper", "modern"])
     ap.add_argument("--ab-deterministic", action="store_true")
-    ap.add_argument("--ab-compile", action="store_true",
-                    help="repeat the largest T with compile_optimiser (sv.train_batched) and compare")
+    ap.add_argument("--ab-compile", default="", metavar="ARMS",
+                    help="arms, ';'-separated, each a `compiled` value of sv.train_batched (e.g. "
+                         "'optimiser;forward;forward,optimiser'): the largest T again with each, compared")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--top", type=int, default=25, help="kernels listed by --profile")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.epochs < 2:
         ap.error(f"--epochs must be >= 2 (the first is not timed), got {args.epochs}")
+    try:
+        arms = [(arm, tb.compile_parts(arm)) for arm in filter(None, args.ab_compile.split(";"))]
+    except ConfigError as exc:
+        ap.error(f"--ab-compile: {exc}")
     args.device = pick_device(args.device)
     ts = [int(t) for t in args.tasks.split(",")]
     gpu = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else None
@@ -133,17 +140,20 @@ def main(argv=None) -> int:
                 tb.deterministic_kernels = real
             print("nondeterministic", json.dumps({k: v for k, v in out["nondeterministic"].items()
                                                   if k != "final_accuracy"}), flush=True)
-        if args.ab_compile:
+        out["compiled"] = {}
+        for arm, parts in arms:
+            t0 = time.perf_counter()
             try:
-                ab = row(ts[-1], args, ds, gpu, compile_optimiser=True)
+                ab = row(ts[-1], args, ds, gpu, compiled=parts)
                 base = out["rows"][-1]
-                ab["speedup_vs_foreach"] = base["seconds_per_epoch"] / ab["seconds_per_epoch"]
+                ab["speedup_vs_eager"] = base["seconds_per_epoch"] / ab["seconds_per_epoch"]
                 ab["max_abs_diff_final_accuracy"] = max(abs(a - b) for a, b in zip(ab["final_accuracy"],
                                                                                    base["final_accuracy"]))
-            except Exception as exc:  # a machine without a compiler for torch.compile: say so, keep the rest
-                ab = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"}
-            out["compile_optimiser"] = ab
-            print("compile_optimiser", json.dumps({k: v for k, v in ab.items() if k != "final_accuracy"}), flush=True)
+            except Exception as exc:  # e.g. no compiler for torch.compile on this machine: say so, keep the rest
+                ab = {"error": f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:300]}"}
+            ab["call_seconds"] = time.perf_counter() - t0  # compiling included
+            out["compiled"][arm] = ab
+            print("compiled", arm, json.dumps({k: v for k, v in ab.items() if k != "final_accuracy"}), flush=True)
         if args.profile:
             out["profile"] = profile(ts[-1], args, ds)
             for k in out["profile"]:

@@ -125,13 +125,40 @@ def test_adagrad_one_tensor_at_a_time_is_the_foreach_update(ds, monkeypatch):
     cfgs = [TrainConfig("baseline", target=r, seed=i, lr=lr, **FAST)
             for i, (r, lr) in enumerate([("kuka", 0.1), ("wam", 0.05)])]
     foreach = tb.train_batched(cfgs, ds)
-    monkeypatch.setattr(tb, "_compile_adagrad", lambda device: tb._COMPILE_OPTIMISER.get())  # any device
+    # on any device and without graphs (the CPU), and eager: the operations torch.compile gets
+    monkeypatch.setattr(tb, "_compiles", lambda part, device, graphs, is_mt: part in tb._COMPILED.get())
     calls = []
-    monkeypatch.setattr(tb, "_compiled_adagrad", lambda: lambda *a: (calls.append(1), tb._adagrad_lists(*a)))
-    per_tensor = tb.train_batched(cfgs, ds, compile_optimiser=True)  # eager: the operations torch.compile gets
-    assert len(calls) == FAST["epochs"] * 10  # every step (10 an epoch)
+    monkeypatch.setattr(tb, "_compiled", lambda part: lambda *a: (calls.append(part), tb._adagrad_lists(*a)))
+    per_tensor = tb.train_batched(cfgs, ds, compiled=["optimiser"])
+    assert calls == ["optimiser"] * FAST["epochs"] * 10  # every step (10 an epoch)
     assert [r.curves for r in per_tensor] == [r.curves for r in foreach]
-    assert tb._COMPILE_OPTIMISER.get() is False  # the option ends with the call
+    assert tb._COMPILED.get() == frozenset()  # the option ends with the call
+
+
+def test_compiled_step_traces_whole_and_trains_like_the_eager_one(ds, monkeypatch):
+    """Both compiled parts under torch.compile's tracing (dynamo and AOT autograd, fullgraph, dynamic shapes;
+    backend aot_eager, so no code generation on the CI machine) give the eager step's curves; a task that stops
+    early (fewer epochs) shrinks the stack without failing. Unknown parts are refused by name."""
+    import sv.train_batched as tb
+
+    monkeypatch.setattr(tb, "fused_adagrad", lambda device, kind: False)
+    monkeypatch.setattr(tb, "_compiles", lambda part, device, graphs, is_mt: part in tb._COMPILED.get() and not is_mt)
+    monkeypatch.setattr(tb, "COMPILE_BACKEND", "aot_eager")
+    tb._compiled.cache_clear()
+    cfgs = [TrainConfig("baseline", target=r, seed=i, **{**FAST, "epochs": e})
+            for i, (r, e) in enumerate([("kuka", 3), ("wam", 2), ("sawyer", 3)])]
+    eager = tb.train_batched(cfgs, ds)
+    try:
+        got = tb.train_batched(cfgs, ds, compiled=tb.COMPILE_PARTS)
+        assert tb._compiled.cache_info().currsize == 2  # both parts were made and run
+    finally:
+        tb._compiled.cache_clear()
+    for a, b in zip(got, eager):
+        assert a.ok and a.epochs == b.epochs
+        for key, curve in b.curves.items():
+            np.testing.assert_allclose(a.curves[key], curve, rtol=1e-5, atol=1e-6, err_msg=key)
+    with pytest.raises(ConfigError, match="compiled parts must be among forward, optimiser, got 'fwd'"):
+        tb.train_batched(cfgs, ds, compiled=["fwd"])
 
 
 def test_mt_nets_with_gradnorm_match(ds):
@@ -616,3 +643,10 @@ def test_thread_workers_fail_a_raising_group_alone_and_stop_on_interrupt():
 def test_worker_kind_is_checked():
     with pytest.raises(ConfigError, match="worker_kind must be one of process, thread, got 'fiber'"):
         BatchedExecutor(worker_kind="fiber")
+
+
+def test_batched_executor_checks_its_compiled_parts():
+    with pytest.raises(ConfigError, match="compiled parts must be among forward, optimiser, got 'fwd'"):
+        BatchedExecutor(compiled=["fwd"])
+    with BatchedExecutor(compiled=["optimiser", "forward"]) as ex:
+        assert ex.compiled == ("forward", "optimiser")
