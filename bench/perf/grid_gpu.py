@@ -72,10 +72,12 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from sv.errors import ConfigError
 from sv.models import HIDDEN, N_INPUT
 from sv.protocols import PROTOCOLS
 from sv.tracking import Tracker
 from sv.train import PRECISIONS, pick_device
+from sv.train_batched import compile_parts
 
 from ..executors.batched import WORKER_KINDS, BatchedExecutor
 from ..grids import Grid, get
@@ -509,6 +511,10 @@ def main(argv=None) -> int:
                     help="no training: record today's path as cut off by a time limit, from its store's run times "
                          "(python -m sv_bench.perf.run_times), into --json, which holds the new path's run")
     args = ap.parse_args(argv)
+    try:
+        compile_parts(args.compiled)
+    except ConfigError as exc:
+        ap.error(f"--compiled: {exc}")
     if args.cut_baseline is not None:
         return record_cut(args)
     args.device = pick_device(args.device)
