@@ -742,8 +742,9 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
     best = _Best(stack) if val is not None else None  # val: (x, y) of the validation split, for early stopping
     proto = PROTOCOLS[live[0].cfg.protocol]
     R = stack.n_robots
-    opt = _Optimiser(stack, live, is_mt, in_place=graphs, compiled=_compiles("optimiser", device, graphs, is_mt))
-    compiled_forward = _compiles("forward", device, graphs, is_mt)
+    captured = graphs and steps > GRAPH_WARMUP_STEPS  # compiled code runs only in _capture's locked steps
+    opt = _Optimiser(stack, live, is_mt, in_place=graphs, compiled=_compiles("optimiser", device, captured, is_mt))
+    compiled_forward = _compiles("forward", device, captured, is_mt)
     batch = _Batch(live, device)
     pin = torch.device(device).type == "cuda"
     half = len(x) // 2 if proto.reversed_pairs else None
