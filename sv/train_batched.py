@@ -537,10 +537,10 @@ class _Optimiser:
         self.steps = [torch.ones((), device=device) for _ in stack.params]  # lr_decay 0: the step count is unused
         # Full-shaped so that the foreach ops below take their fused multi-tensor path on CUDA (not needed by
         # the fused kernel, which takes the lr as a number).
-        self.neg_lr = [] if self.fused else [per_task([-t.cfg.lr for t in live], j).expand_as(p).contiguous()
-                                             for j, p in enumerate(stack.params)]
-        if self.compiled:  # broadcast inside the one kernel: (rows, 1, 1)
-            self.neg_lr = [per_task([-t.cfg.lr for t in live], j) for j in range(len(stack.params))]
+        # The compiled update broadcasts it inside its one kernel: (rows, 1, 1).
+        self.neg_lr = [] if self.fused else [per_task([-t.cfg.lr for t in live], j) for j in range(len(stack.params))]
+        if not self.fused and not self.compiled:
+            self.neg_lr = [nl.expand_as(p).contiguous() for nl, p in zip(self.neg_lr, stack.params)]
         # gradnorm_lr is part of the group key: one for all tasks.
         self.gn = GradNorm(stack.n_robots, stack.last_shared_weight(), lr=live[0].cfg.gradnorm_lr,
                            n_models=len(live)) if is_mt else None
@@ -759,7 +759,7 @@ def _loop(tasks: list[_Task], x, y, x_eval, y_eval, scale, steps, is_mt, device,
         T = len(live)
         batch.start_epoch(perm)
         done = 0
-        if graphs and graph is None and steps > GRAPH_WARMUP_STEPS:
+        if captured and graph is None:
             graph = _capture(functools.partial(_step, stack, batch, x, y, opt, compiled_forward), GRAPH_WARMUP_STEPS,
                              device)
             done = GRAPH_WARMUP_STEPS

@@ -145,7 +145,7 @@ def executor_opts(path: str, args) -> dict:
     if path == "new":
         return {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
                 "cpu_workers": args.cpu_workers, "worker_kind": args.worker_kind,
-                "compiled": [p for p in args.compiled.split(",") if p]}
+                "compiled": sorted(compile_parts(args.compiled))}
     return {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
 
 
