@@ -26,6 +26,7 @@ import contextlib
 import importlib
 import os
 import time
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from typing import Protocol
 
@@ -47,12 +48,14 @@ class Executor(Protocol):
 
 class Ledger:
     """The bookkeeping of one ``Executor.run``: outcomes known so far (``done`` plus this run's),
-    the tasks still pending (priority = list order), and ``finish`` to record one and tell ``on_done``."""
+    the tasks still pending (priority = list order), and ``finish`` to record one and tell ``on_done``.
+    ``waiting[key]``: how many of this run's tasks need that task (what finishing it can unblock)."""
 
     def __init__(self, tasks: Sequence[Task], done: Mapping[str, Outcome] | None, on_done=None):
         self.outcomes: dict[str, Outcome] = dict(done or {})
         check_graph(tasks, external=list(self.outcomes))
         self.pending = list(tasks)
+        self.waiting = Counter(k for t in tasks for k in t.needs)
         self.results: dict[str, Outcome] = {}
         self.on_done = on_done
 

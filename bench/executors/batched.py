@@ -19,6 +19,7 @@ from .procs import SpawnPool, ThreadWorkers, collect
 
 SERIAL_KINDS = ("data",)  # run here, one at a time: the training tasks wait on them
 WORKER_KINDS = ("process", "thread")
+ORDERS = ("unblocking", "largest")  # which ready group goes first (BatchedExecutor)
 
 
 def _task_group_key(task, device: str, mix_batch_sizes: bool = True) -> tuple:
@@ -40,7 +41,11 @@ class BatchedExecutor:
     precision, dataset; ``mix_batch_sizes=False``: also the batch size, the grouping before
     mixed batches) and each group of at most ``max_batch`` (None: no cap) goes through
     ``run_tasks_batched``: one MLflow run per task, tagged like ``runners._run_training``'s.
-    Largest groups first; MT-Nets become ready before their transfers as usual. An
+    The largest group goes first (``order="largest"``); ``order="unblocking"`` puts first the groups that
+    other tasks wait on (an MT-Net group before transfers and baselines, so that its transfers start as
+    early as they can), then the largest. On an H100 the full grid took 216 s that way against 208 s
+    largest-first (reports/performance.md, 2026-12-22): the stage-1 transfers are bound by the card, not
+    by when they start, so largest-first stays the default. An
     exception in a group fails that group's tasks (their runs end FAILED) and the grid
     goes on. ``Outcome.seconds`` of a batched task is its group's wall time.
 
@@ -70,9 +75,12 @@ class BatchedExecutor:
 
     def __init__(self, max_batch: int | None = 16, threads: int = 1, deadline: float | None = None, workers: int = 1,
                  cuda_graphs: bool | None = None, mix_batch_sizes: bool = True, cpu_workers: int = 0,
-                 worker_kind: str = "process", compiled: Sequence[str] = ()):
+                 worker_kind: str = "process", compiled: Sequence[str] = (), order: str = "largest"):
         if worker_kind not in WORKER_KINDS:
             raise ConfigError(f"worker_kind must be one of {', '.join(WORKER_KINDS)}, got {worker_kind!r}")
+        if order not in ORDERS:
+            raise ConfigError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+        self.order = order
         self.max_batch = max_batch
         self.threads = threads
         self.deadline = deadline  # time.monotonic() after which no group is started (--time-limit)
@@ -96,12 +104,14 @@ class BatchedExecutor:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _next_group(self, ready, device) -> list:
-        """The largest group of same-key ready tasks (at most max_batch of them)."""
+    def _next_group(self, ready, device, waiting=None) -> list:
+        """The next group of same-key ready tasks (at most max_batch of them): the largest; with
+        ``order="unblocking"``, the one that most tasks still wait on (``Ledger.waiting``), then the largest."""
         groups: dict[tuple, list] = {}
         for t in ready:
             groups.setdefault(_task_group_key(t, device, self.mix_batch_sizes), []).append(t)
-        return max(groups.values(), key=len)[: self.max_batch]
+        waiting = {} if waiting is None or self.order == "largest" else waiting
+        return max(groups.values(), key=lambda g: (sum(waiting.get(t.key, 0) for t in g), len(g)))[: self.max_batch]
 
     def run(self, tasks, fn, done=None, on_done=None):
         ctx = getattr(fn, "keywords", {}).get("ctx")
@@ -144,7 +154,7 @@ class BatchedExecutor:
                             book.finish(t, fn(t, book.deps(t)))
                         continue
                     while ready and (self.workers <= 1 or len(running) < self.workers):
-                        group = self._next_group(ready, ctx.device)
+                        group = self._next_group(ready, ctx.device, book.waiting)
                         for t in group:
                             book.pending.remove(t)
                             ready.remove(t)

@@ -79,7 +79,7 @@ from sv.tracking import Tracker
 from sv.train import PRECISIONS, pick_device
 from sv.train_batched import compile_parts
 
-from ..executors.batched import WORKER_KINDS, BatchedExecutor
+from ..executors.batched import ORDERS, WORKER_KINDS, BatchedExecutor
 from ..grids import Grid, get
 from ..run import run_grid
 from .grid_timeline import timeline
@@ -145,7 +145,7 @@ def executor_opts(path: str, args) -> dict:
     if path == "new":
         return {"workers": args.workers, "max_batch": args.max_batch, "cuda_graphs": True, "mix_batch_sizes": True,
                 "cpu_workers": args.cpu_workers, "worker_kind": args.worker_kind,
-                "compiled": sorted(compile_parts(args.compiled))}
+                "compiled": sorted(compile_parts(args.compiled)), "order": args.order}
     return {"workers": args.baseline_workers, "max_batch": 48, "cuda_graphs": False, "mix_batch_sizes": False}
 
 
@@ -501,6 +501,8 @@ def main(argv=None) -> int:
                     help="new path: processes for the reference fits beside the groups (0: ahead of them, as today)")
     ap.add_argument("--compiled", default="", metavar="PARTS",
                     help="new path: parts of SVNet steps under torch.compile (sv.train_batched: forward,optimiser)")
+    ap.add_argument("--order", choices=ORDERS, default="largest",
+                    help="new path: which ready group first (BatchedExecutor: the largest, or those others wait on)")
     ap.add_argument("--baseline-workers", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads per process")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")

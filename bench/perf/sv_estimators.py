@@ -116,9 +116,7 @@ def convergence(hs, n_phases, device) -> list[dict]:
     for h in hs:
         for name, (geom, poses, grid, want) in shapes(h).items():
             for est in ESTIMATORS:
-                parts = geom if isinstance(geom, tuple) else (geom,)
-                solid = voxelize_link(MovingLink("body", 0, np.eye(4), parts), h / LINK_DIVISIONS[est],
-                                      link_margin(SweepConfig(h=h, estimator=est)))  # the engine's grid
+                solid = _solid(geom, h, est)
                 got = sweep_poses([solid], [poses[:, None]] * n_phases, grid, device=device, phases=phases * h, estimator=est)
                 e = (got - want) / want
                 rows.append({"shape": name, "h": h, "estimator": est, "want_l": want, "rms_rel": float(np.sqrt(np.mean(e**2))),
@@ -177,11 +175,22 @@ def peer(hs, device) -> list[dict]:
             xf = matrices_to_transforms(poses).astype(np.float32)[None]  # (1 mesh, S, 7)
             lower = grid.origin + 0.5 * h  # nodes at our voxel centres (phase 0)
             upper = lower + (np.array(grid.dims) - 1) * h
+            def field_once():
+                field, _, _ = swept_volume_field([wm], xf, resolution=grid.dims, lower=tuple(lower), upper=tuple(upper),
+                                                 sign_mode=SweptVolumeSignMode.WINDING_NUMBER, device=device)
+                return field.numpy()
+
             t0 = time.perf_counter()
-            field, _, _ = swept_volume_field([wm], xf, resolution=grid.dims, lower=tuple(lower), upper=tuple(upper),
-                                             sign_mode=SweptVolumeSignMode.WINDING_NUMBER, device=device)
-            d = field.numpy()
+            d = field_once()  # the first call of a run also compiles the peer's kernels
             dt = time.perf_counter() - t0
+            warm_peer = _warm_seconds(field_once)
+            ours = {}
+            for est in ESTIMATORS:  # the link grid is built once per robot, like the peer's mesh: timed apart
+                t1 = time.perf_counter()
+                solid = _solid(geom, h, est)
+                ours[f"ours_{est}_build_seconds"] = time.perf_counter() - t1
+                ours[f"ours_{est}_seconds"] = _warm_seconds(
+                    lambda est=est, solid=solid: sweep_poses([solid], [poses[:, None]], grid, device=device, estimator=est))
             count = float((d <= 0).sum()) * h**3 * 1000
             frac = float(np.clip(0.5 - d / h, 0, 1).sum()) * h**3 * 1000
             verts, idx = swept_volume_mesh([wm], xf, voxel_size=h, device=device)
@@ -189,8 +198,26 @@ def peer(hs, device) -> list[dict]:
             mesh_l = float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6) * 1000
             for est, got in (("peer field, centres <= 0", count), ("peer field, fraction", frac), ("peer mesh (marching cubes)", mesh_l)):
                 rows.append({"shape": name, "h": h, "estimator": est, "rel": (got - want) / want,
-                             "field_seconds": dt})
+                             "field_seconds": dt, "peer_warm_seconds": warm_peer, **ours})
     return rows
+
+
+def _warm_seconds(fn, repeats: int = 3) -> float:
+    """Median wall time of ``fn()`` after one untimed call (compiles and caches out of the figure)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def _solid(geom, h: float, est: str):
+    """The engine's link grid of a shape for estimator ``est`` at voxel size ``h``."""
+    parts = geom if isinstance(geom, tuple) else (geom,)
+    return voxelize_link(MovingLink("body", 0, np.eye(4), parts), h / LINK_DIVISIONS[est],
+                         link_margin(SweepConfig(h=h, estimator=est)))
 
 
 def _reference(name, robot, pairs, ref_h, device, cache_dir, ref_cache: Path | None) -> np.ndarray:
@@ -321,6 +348,11 @@ def _shapes_part(out: dict, hs, args, device) -> None:
             print("|---|---|---|---|---|")
             for r in out["peer"]:
                 print(f"| {r['shape']} | {r['h']} | {r['estimator']} | {100 * r['rel']:+.2f} % | {r['field_seconds']:.2f} |")
+            print(f"\n| shape | h (m) | peer field (s) | count (s) | fraction (s) | peer / fraction | ({device}, warm, median of 3) |")
+            print("|---|---|---|---|---|---|---|")
+            for r in out["peer"][::3]:  # one row per shape and h (the three peer readings share one field)
+                print(f"| {r['shape']} | {r['h']} | {r['peer_warm_seconds']:.4f} | {r['ours_count_seconds']:.4f} | "
+                      f"{r['ours_fraction_seconds']:.4f} | {r['peer_warm_seconds'] / r['ours_fraction_seconds']:.2f} | |")
 
 
 def limits(rows: list[dict]) -> list[dict]:

@@ -209,6 +209,27 @@ def test_batched_executor_mixes_batch_sizes_unless_told_not_to():
     assert BatchedExecutor(mix_batch_sizes=False)._next_group(tasks, "cpu") == tasks[1:]
 
 
+def test_batched_executor_starts_first_the_group_others_wait_on():
+    from sv_bench.executors.base import Ledger
+    from sv_bench.executors.batched import BatchedExecutor
+    from sv_bench.tasks import baseline_task, data_task, mt_task, transfer_task
+
+    from sv.datasets.generate import DataConfig
+
+    data = data_task(DataConfig(robots=("kuka", "wam", "sawyer"), n_train=50, n_eval=10), "abc")
+    baselines = [baseline_task(r, 50, epochs=4, seed=0, data=data) for r in ("kuka", "wam", "sawyer")]
+    mt = mt_task(("kuka", "wam"), 1, 50, epochs=4, seed=0, data=data)
+    transfer = transfer_task(mt, 1, "sawyer", 50, data=data)
+    waiting = Ledger([data, *baselines, mt, transfer], None).waiting
+    assert waiting[mt.key] == 1 and waiting[data.key] == 5
+    ready = [*baselines, mt]  # three baselines in one group, one MT-Net that the transfer waits on
+    assert BatchedExecutor(max_batch=None, order="unblocking")._next_group(ready, "cpu", waiting) == [mt]
+    assert BatchedExecutor(max_batch=None)._next_group(ready, "cpu", waiting) == baselines  # largest first
+    assert BatchedExecutor(max_batch=None, order="unblocking")._next_group(baselines, "cpu", waiting) == baselines
+    with pytest.raises(ConfigError, match="order must be one of"):
+        BatchedExecutor(order="fifo")
+
+
 # ---------------------------------------------------------------- on a GPU
 @cuda
 @pytest.mark.parametrize("kind", ["svnet", "mt"])

@@ -105,3 +105,30 @@ def test_fraction_divisions_are_their_own_curves_and_runs(monkeypatch):
     assert lims["fraction h/3"]["order"] == 2 and lims["count"]["order"] == 1
     got = next(r for r in rows if r["estimator"] == "fraction h/3" and r["h"] == 0.02)
     assert got["mean_sv_l"] == pytest.approx(1.05)  # its own engine's numbers (division 3), against h = 0.02's own
+
+
+def test_warm_seconds_leaves_the_first_call_out_and_takes_the_median():
+    m = _module()
+    calls = []
+
+    def fn():
+        calls.append(1)
+        if len(calls) == 1:
+            import time
+
+            time.sleep(0.2)  # a first call that compiles
+
+    assert m._warm_seconds(fn, repeats=3) < 0.1
+    assert len(calls) == 4
+
+
+def test_peer_rows_time_the_peer_and_both_estimators_on_the_same_shape(monkeypatch):
+    pytest.importorskip("warp.geometry")
+    m = _module()
+    full = m.shapes
+    monkeypatch.setattr(m, "shapes", lambda h: {k: v for k, v in full(h).items() if k.startswith("static bar")})
+    rows = m.peer([0.04], "cpu")
+    assert [r["estimator"] for r in rows] == ["peer field, centres <= 0", "peer field, fraction", "peer mesh (marching cubes)"]
+    for key in ("peer_warm_seconds", "ours_count_seconds", "ours_fraction_seconds", "ours_fraction_build_seconds"):
+        assert len({r[key] for r in rows}) == 1 and rows[0][key] > 0  # one field, one sweep each, shared by the rows
+    assert abs(rows[1]["rel"]) < 0.25  # the static bar's fraction reading of the peer field (+16 % at h = 0.04)
