@@ -16,6 +16,27 @@ volume varies continuously with the poses (no whole layers appear at once).
 import warp as wp
 from sv_kernels.occupancy import column_ks, column_start, link_distance, link_window
 
+# The per-voxel minimum is kept as an int32 key that orders like the float32 distance (its bits, with the
+# magnitude bits of negatives flipped; sv.sweep.distance_keys does the same on the host): an int atomic_min is
+# one hardware instruction on a GPU where a float one is a compare-and-swap loop, and the key decodes to the
+# exact float, so the volumes are the same to the bit.
+
+
+@wp.func_native("""
+union { float f; int i; } u;
+u.f = d;
+return u.i < 0 ? u.i ^ 0x7fffffff : u.i;
+""")
+def distance_key(d: float) -> int: ...
+
+
+@wp.func_native("""
+union { float f; int i; } u;
+u.i = key < 0 ? key ^ 0x7fffffff : key;
+return u.f;
+""")
+def key_distance(key: int) -> float: ...
+
 
 @wp.kernel
 def min_distance_sweep(
@@ -31,7 +52,7 @@ def min_distance_sweep(
     h: float,  # voxel size
     dims: wp.vec3i,  # occupancy grid shape
     cells: int,  # voxels per trajectory grid (dims product)
-    dist: wp.array(dtype=wp.float32),  # (B * cells,) in/out: min signed distance (m), starts at h
+    dist: wp.array(dtype=wp.int32),  # (B * cells,) in/out: min signed distance (m) as distance_key, starts at h
 ):
     s, l = wp.tid()
     b = step_traj[s]
@@ -40,6 +61,7 @@ def min_distance_sweep(
     lo_l = link_origin[l]
     pitch = link_pitch[l]
     half = 0.5 * h
+    inside = distance_key(-half)
     # Clipping columns to the link grid's voxel-centre box loses nothing that is read: the grid's margin
     # (sv.sweep.link_margin) puts that box more than h outside the geometry, so every centre within h of the
     # surface is inside it.
@@ -53,22 +75,23 @@ def min_distance_sweep(
             for k in range(ks[0], ks[1] + 1):
                 idx = cell0 + (i * dims[1] + j) * dims[2] + k
                 cur = dist[idx]
-                if cur <= -half:
+                if cur <= inside:
                     continue  # already wholly inside: its fraction cannot grow
                 d = link_distance(sdf, base, n, lo_l, pitch, a + w.dz * float(k))
+                key = distance_key(wp.max(d, -half))
                 # The atomic only where it can lower the minimum: the stored value only falls, so one read
                 # earlier is an upper bound and skipping on it changes nothing, while the steps of one
-                # trajectory contend for the same voxels on a GPU.
-                if d < h and d < cur:
-                    wp.atomic_min(dist, idx, wp.max(d, -half))
+                # trajectory contend for the same voxels on a GPU. (The keys start at h's: below one is in band.)
+                if key < cur:
+                    wp.atomic_min(dist, idx, key)
 
 
 @wp.func
-def distance_at(dist: wp.array(dtype=wp.float32), start: int, i: int, j: int, k: int, dims: wp.vec3i, h: float) -> float:
+def distance_at(dist: wp.array(dtype=wp.int32), start: int, i: int, j: int, k: int, dims: wp.vec3i, h: float) -> float:
     """Voxel (i, j, k)'s minimum distance; h (beyond the band) outside the grid."""
     if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
         return h
-    return dist[start + (i * dims[1] + j) * dims[2] + k]
+    return key_distance(dist[start + (i * dims[1] + j) * dims[2] + k])
 
 
 @wp.func
@@ -106,7 +129,7 @@ FIT_GAP = wp.constant(0.2)
 
 @wp.kernel
 def fraction_volume(
-    dist: wp.array(dtype=wp.float32),  # (B * cells,) min signed distance per voxel (m), from min_distance_sweep
+    dist: wp.array(dtype=wp.int32),  # (B * cells,) min signed distance per voxel (distance_key), from min_distance_sweep
     h: float,  # voxel size
     dims: wp.vec3i,  # occupancy grid shape
     cells: int,  # voxels per trajectory grid
@@ -118,7 +141,7 @@ def fraction_volume(
     start = b * cells
     for j in range(dims[1]):
         for k in range(dims[2]):
-            d = dist[start + (i * dims[1] + j) * dims[2] + k]
+            d = key_distance(dist[start + (i * dims[1] + j) * dims[2] + k])
             f = wp.clamp(0.5 - d / h, 0.0, 1.0)
             # The minimum over time of a part's distance never goes below minus half its thickness, so the
             # ramp alone counts the inside of a thin part's sweep as 1/2 + t / 2h. A voxel whose centre and

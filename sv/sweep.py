@@ -52,7 +52,7 @@ DEFAULT_ESTIMATOR = "count"  # datasets record the estimator only when it is not
 # Grid phase of every "fraction" trajectory, in voxels: fixed so the SV is continuous in the pair (a
 # hash of the pair's bytes is not); generic so the lattice does not line up with the base joint's axis.
 FIXED_PHASE = (0.381966, 0.618034, 0.236068)
-DIST_BYTES = 4  # float32 min-distance per voxel of a "fraction" grid
+DIST_BYTES = 4  # min-distance per voxel of a "fraction" grid (a float32 as an int32 key: distance_keys)
 # Link grid pitch h / LINK_DIVISIONS[estimator]. The fraction ramp reads the link distance within h/2 of the
 # surface, where a trilinear sample of an h/2 grid rounds edges and thin parts off (the static CAD Kuka at
 # h = 0.02: -1.7 % against h = 0.005 with h/2, -0.9 % with h/4, -0.8 % with h/8); counting centres is
@@ -373,6 +373,27 @@ def fixed_phases(n: int, h: float) -> np.ndarray:
     return np.tile(np.asarray(FIXED_PHASE, np.float32) * np.float32(h), (n, 1))
 
 
+def distance_keys(d: np.ndarray) -> np.ndarray:
+    """float32 distances -> the int32 keys the fraction kernels store (kernels/fraction.py ``distance_key``):
+    the same order as the floats, so an int atomic minimum keeps the float minimum."""
+    k = np.ascontiguousarray(d, dtype=np.float32).view(np.int32).copy()
+    k[k < 0] ^= 0x7FFFFFFF
+    return k
+
+
+def key_distances(k: np.ndarray) -> np.ndarray:
+    """The inverse of ``distance_keys``: the exact float32 distances."""
+    k = np.array(k, dtype=np.int32)
+    k[k < 0] ^= 0x7FFFFFFF
+    return k.view(np.float32)
+
+
+def _distance_grids(n_traj: int, grid: Grid, device: str):
+    """The fraction's per-voxel minimum distance of ``n_traj`` trajectories, as keys, all at h (beyond the band)."""
+    wp = warp_runtime(device)
+    return wp.full(n_traj * grid.cells, int(distance_keys(np.array([grid.h]))[0]), dtype=wp.int32, device=device)
+
+
 def _min_distance(staged: _StagedSolids, grid: Grid, poses, step_traj, phase, dist, device: str) -> None:
     wp = warp_runtime(device)
     from sv_kernels.fraction import min_distance_sweep
@@ -426,7 +447,7 @@ def sweep_poses(solids: list[LinkSolid], poses: list[np.ndarray], grid: Grid, de
     flat = np.concatenate([matrices_to_transforms(p) for p in poses])
     if estimator == "fraction":
         phases = np.zeros((len(poses), 3), np.float32) if phases is None else np.asarray(phases, np.float32)
-        dist = wp.full(len(poses) * grid.cells, grid.h, dtype=wp.float32, device=device)
+        dist = _distance_grids(len(poses), grid, device)
         _min_distance(staged, grid, wp.array(flat, dtype=wp.transformd, device=device),
                       wp.array(traj, dtype=wp.int32, device=device), wp.array(phases, dtype=wp.vec3, device=device),
                       dist, device)
@@ -531,7 +552,7 @@ class SweptVolumeEngine:
         c2 = wp.array(expand(pairs[:, dof:]), dtype=wp.float64, device=d)
         fraction = self.config.estimator == "fraction"
         if fraction:
-            dist = wp.full(len(pairs) * self.grid.cells, self.grid.h, dtype=wp.float32, device=d)
+            dist = _distance_grids(len(pairs), self.grid, d)
             phase = wp.array(fixed_phases(len(pairs), self.grid.h), dtype=wp.vec3, device=d)
         else:
             bits = wp.zeros(len(pairs) * self.grid.words, dtype=wp.uint32, device=d)

@@ -92,7 +92,7 @@ def run(robot, pairs: np.ndarray, h: float, cache_dir) -> list[dict[str, float]]
     kernel = sweep._fraction_litres
 
     def capture(grid, dist, n_traj, device):
-        fields = dist.numpy().reshape(n_traj, *grid.dims)
+        fields = sweep.key_distances(dist.numpy()).reshape(n_traj, *grid.dims)
         for b in range(n_traj):
             seen.append({k: v * grid.h**3 * 1000.0 for k, v in field_variants(fields[b], grid.h).items()})
         return kernel(grid, dist, n_traj, device)

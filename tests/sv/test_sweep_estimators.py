@@ -231,3 +231,33 @@ def test_fraction_link_grids_are_finer_and_its_dataset_keys_follow_its_revision(
     monkeypatch.setitem(ESTIMATOR_REVISIONS, "count", 99)  # the default estimator's keys never carry it
     monkeypatch.setitem(ESTIMATOR_REVISIONS, "fraction", 99)
     assert plan(count).key == keys[0] and plan(fraction).key != keys[1]
+
+
+def test_distance_keys_order_like_the_floats_and_decode_exactly_in_the_kernels_too():
+    """The fraction keeps its per-voxel minimum as int32 keys (an int atomic_min on a GPU, not a float CAS loop)."""
+    import warp as wp
+
+    from sv.sweep import distance_keys, key_distances
+    from sv_kernels.fraction import distance_key, key_distance
+
+    d = np.concatenate([np.random.default_rng(3).normal(0, 0.02, 5000), [0.0, -1e-30, 1e-30, -0.01, 0.02, -0.02]])
+    d = d.astype(np.float32)
+    keys = distance_keys(d)
+    assert keys.dtype == np.int32 and np.array_equal(key_distances(keys).view(np.int32), d.view(np.int32))
+    order = np.argsort(keys, kind="stable")
+    assert np.all(np.diff(d[order]) >= 0)  # the int order is the float order
+
+    @wp.kernel
+    def roundtrip(x: wp.array(dtype=wp.float32), k: wp.array(dtype=wp.int32), back: wp.array(dtype=wp.float32),
+                  low: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        k[i] = distance_key(x[i])
+        back[i] = key_distance(k[i])
+        wp.atomic_min(low, 0, k[i])
+
+    x = wp.array(d, dtype=wp.float32, device="cpu")
+    k, back = wp.zeros(len(d), dtype=wp.int32, device="cpu"), wp.zeros(len(d), dtype=wp.float32, device="cpu")
+    low = wp.array(distance_keys(np.array([1.0])), dtype=wp.int32, device="cpu")
+    wp.launch(roundtrip, dim=len(d), inputs=[x, k, back, low], device="cpu")
+    assert np.array_equal(k.numpy(), keys) and np.array_equal(back.numpy().view(np.int32), d.view(np.int32))
+    assert key_distances(low.numpy())[0] == d.min()
