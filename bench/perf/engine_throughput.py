@@ -1,13 +1,15 @@
 """Swept-volume engine throughput: SV samples per second per robot and device, peak memory.
 
     python -m sv_bench.perf.engine_throughput --robots-dir ROBOTS --n 200 --devices cpu,cuda [--estimator fraction]
-        [--link-division D]
+        [--link-division D] [--kernel-times]
 
 For each robot the engine is built once (link voxelisation, cached), warmed up
 on a few pairs (kernel compile), then timed on N Table I pairs, ``--repeats``
 times (median reported). With more than one device the same pairs run on each
 and the script prints the ratio to the first device and the largest relative
 difference between devices. Prints a Markdown table; ``--json`` writes the rows.
+``--kernel-times``: one more pass on a CUDA device under Warp's activity timing, so that a row says which kernels
+(and memsets, copies) its time goes to (``kernel_ms``, summed by name; None on the CPU, which Warp does not time).
 """
 
 from __future__ import annotations
@@ -40,7 +42,23 @@ def peak_host_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def main() -> int:
+def kernel_times(engine: SweptVolumeEngine, pairs: np.ndarray) -> dict[str, float] | None:
+    """Milliseconds per Warp activity (kernel, memset, copy) of one ``engine.volumes(pairs)`` on CUDA; None on the CPU."""
+    if not engine.device.startswith("cuda"):
+        return None
+    wp = warp_runtime(engine.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    try:
+        engine.volumes(pairs)
+    finally:
+        results = wp.timing_end()
+    out: dict[str, float] = {}
+    for r in results:
+        out[r.name] = out.get(r.name, 0.0) + float(r.elapsed)
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robots", default=",".join(PAPER_ROBOTS))
     ap.add_argument("--robots-dir", default=None, help="CAD robots folder (default: built-in approximations)")
@@ -53,7 +71,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--json", default=None)
-    args = ap.parse_args()
+    ap.add_argument("--kernel-times", action="store_true", help="one more pass timed per Warp activity (CUDA only)")
+    args = ap.parse_args(argv)
 
     wp = warp_runtime()
     pairs = sample_pairs(args.n, TABLE_I, seed=12345, split="train")
@@ -87,6 +106,8 @@ def main() -> int:
                 "peak_host_mib": peak_host_mib(), "peak_device_mib": dev_peak,
                 "mean_sv_l": float(v.mean()), "approximate": robot.approximate,
             })
+            if args.kernel_times:
+                rows[-1]["kernel_ms"] = kernel_times(engine, pairs)
             print(json.dumps(rows[-1]), flush=True)
     devices = args.devices.split(",")
     print("\n| robot | device | SV/s | ratio vs " + devices[0] + " | max rel diff vs " + devices[0]
