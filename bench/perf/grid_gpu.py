@@ -1,10 +1,11 @@
-"""One seed of a grid, trained by the new batched path and by today's: wall time, runs/s, FLOP/s vs the card's peak.
+"""One seed of a grid (or N at once), trained by the new batched path and by today's: wall time, runs/s, FLOP/s vs peak.
 
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf                  # full grid, both paths
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf --only new --precision tf32
     python -m sv_bench.perf.grid_gpu --device cuda --only new --workers 4 --worker-kind thread --precision bf16
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf --only baseline  # adds today's path
     python -m sv_bench.perf.grid_gpu --device cuda --out reports/perf --epochs 20      # a part: 20 epochs
+    python -m sv_bench.perf.grid_gpu --device cuda --only new --seeds 5 --json OUT.json  # 5 seeds in one run
     python -m sv_bench.perf.grid_gpu --grid tiny --device cpu --out /tmp/grid-perf      # smoke check on a CPU
     python -m sv_bench.perf.grid_gpu --check --device cuda [--precision tf32]          # graphs vs eager, ms/step
 
@@ -15,7 +16,8 @@ captured; exit status 1 if a run fails or, at fp32, graphs and eager differ by m
 the difference is shown, not judged: kernels chosen under capture may round differently); (2) per-step times (ms, the
 epoch's evaluation included; median over epochs 2..) of groups shaped like the grid's, eager vs graphs.
 
-Paths (``sv_bench.run.run_grid``, both stages, seed 0, each in a fresh SQLite store under ``--work``):
+Paths (``sv_bench.run.run_grid``, both stages, seed 0 (``--seeds N``: seeds 0..N-1 in one run, as ``sv-bench
+run --seeds N``; ``seconds_per_seed`` is then the wall time over N), each in a fresh SQLite store under ``--work``):
 
 * **new**: ``BatchedExecutor(workers=--workers, worker_kind=--worker-kind, max_batch=None, cuda_graphs=True,
   mix_batch_sizes=True, cpu_workers=4)``: groups of one shape and steps per epoch whatever their batch sizes, each
@@ -194,7 +196,7 @@ def run_path(path: str, grid: Grid, args, work: Path, gpu: str | None, stem: Pat
     print(f"grid_gpu: {path} path: grid {g.name} at {precision}, executor {opts}", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     try:
-        res = run_grid(g, seeds=1, device=args.device, tracking_uri=uri, data=args.data, data_dir=work / "data",
+        res = run_grid(g, seeds=args.seeds, device=args.device, tracking_uri=uri, data=args.data, data_dir=work / "data",
                        threads=args.threads, progress=not args.quiet, executor=ex)
     finally:
         ex.close()
@@ -416,11 +418,13 @@ def _check_speed(args, tmp: Path) -> None:
 # ---------------------------------------------------------------- report
 def part_of(args, grid: Grid) -> dict:
     return {"grid": grid.name, "name": part_grid(grid, args.epochs, "fp32").name, "epochs": args.epochs or grid.epochs,
-            "full_epochs": args.epochs in (None, grid.epochs), "seeds": 1, "data": args.data}
+            "full_epochs": args.epochs in (None, grid.epochs), "seeds": args.seeds, "data": args.data}
 
 
 def print_table(result: dict) -> None:
-    print(f"\n{result['gpu'] or 'cpu'}; grid {result['part']['grid']}, {result['part']['epochs']} epochs, one seed\n")
+    seeds = result["part"].get("seeds", 1)
+    print(f"\n{result['gpu'] or 'cpu'}; grid {result['part']['grid']}, {result['part']['epochs']} epochs, "
+          f"{'one seed' if seeds == 1 else f'{seeds} seeds at once'}\n")
     print("| path | precision | executor | wall (s) | runs finished | runs/s | train TFLOP | TFLOP/s | of peak |")
     print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for path in PATHS:
@@ -449,14 +453,15 @@ def summarise(result: dict) -> None:
     """The top-level keys from the paths' figures (a cut-off baseline: lower bounds only)."""
     new, base = result.get("new"), result.get("baseline")
     cut = bool(base and base.get("cut_off"))
+    seeds = result["part"].get("seeds", 1)  # run together: a seed's share of the wall time
     result["precision"] = new["precision"] if new else None
-    result["seconds_per_seed"] = new["seconds"] if new else None
-    result["baseline_seconds_per_seed"] = base["seconds"] if base else None
+    result["seconds_per_seed"] = new["seconds"] / seeds if new else None
+    result["baseline_seconds_per_seed"] = base["seconds"] / seeds if base and not cut else None
     result["flops_fraction"] = new["flops_fraction"] if new else None
     result["baseline_flops_fraction"] = base.get("flops_fraction") if base else None
     result["speedup"] = base["seconds"] / new["seconds"] if new and base and not cut else None
     if cut:
-        result["baseline_seconds_per_seed_at_least"] = base["seconds_at_least"]
+        result["baseline_seconds_per_seed_at_least"] = base["seconds_at_least"] / seeds
         result["speedup_at_least"] = base["seconds_at_least"] / new["seconds"] if new else None
 
 
@@ -493,6 +498,8 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", choices=PRECISIONS, default="fp32", help="of the new path (today's: fp32)")
     ap.add_argument("--only", choices=["new", "baseline", "both"], default="both")
     ap.add_argument("--epochs", type=int, default=None, help="a part of the grid: every task this many epochs")
+    ap.add_argument("--seeds", type=int, default=1, help="seeds 0..N-1 in one run (as sv-bench run --seeds): "
+                    "seconds_per_seed is the wall time over N")
     ap.add_argument("--workers", type=int, default=1, help="new path: groups trained at once (processes)")
     ap.add_argument("--max-batch", type=int, default=None, help="new path: tasks per group (default: no cap)")
     ap.add_argument("--worker-kind", choices=WORKER_KINDS, default="process",
@@ -513,6 +520,8 @@ def main(argv=None) -> int:
                     help="no training: record today's path as cut off by a time limit, from its store's run times "
                          "(python -m sv_bench.perf.run_times), into --json, which holds the new path's run")
     args = ap.parse_args(argv)
+    if args.seeds < 1:
+        ap.error(f"--seeds must be at least 1, got {args.seeds}")
     try:
         compile_parts(args.compiled)
     except ConfigError as exc:

@@ -74,3 +74,20 @@ def test_one_path_on_the_tiny_grid_writes_the_json_and_each_tasks_accuracy(tmp_p
     assert set(acc["kind"]) == {"baseline", "mt", "transfer"} and acc["final_acc"].between(-1e3, 100).all()
     assert not acc["task"].str.contains("/prec=").any()
     assert "| new | fp32 |" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_seeds_run_together_and_the_seconds_per_seed_share_the_wall_time(tmp_path):
+    out = tmp_path / "two.json"
+    argv = ["--grid", "tiny", "--device", "cpu", "--epochs", "4", "--only", "new", "--workers", "1", "--seeds", "2",
+            "--cpu-workers", "0", "--quiet", "--json", str(out), "--work", str(tmp_path / "work")]
+    assert grid_gpu.main(argv) == 0
+    res = json.loads(out.read_text())
+    assert res["part"]["seeds"] == 2 and res["new"]["finished"] == res["new"]["runs"] == 30  # 15 runs a seed
+    assert res["seconds_per_seed"] == pytest.approx(res["new"]["seconds"] / 2)
+
+
+def test_seeds_below_one_are_refused(capsys):
+    with pytest.raises(SystemExit):
+        grid_gpu.main(["--seeds", "0", "--device", "cpu"])
+    assert "--seeds must be at least 1, got 0" in capsys.readouterr().err
