@@ -8,7 +8,8 @@
 #     engine_cuda_fraction_h03.json, each row with its time per Warp kernel (kernel_ms). SV_AB_TREE=DIR (another
 #     tree's sv/ and kernels/, e.g. `git archive REV sv kernels | tar -x -C .ab-tree`, carried) also times the
 #     fraction at h = 0.02 with that library and kernels (this checkout's script) on the same pairs and link grids
-#     -> engine_cuda_fraction_ab.json: a kernel change's A/B in one lease.
+#     -> engine_cuda_fraction_ab.json, and both side by side (`python -m sv_bench.perf.engine_compare`: per arm the
+#     ratio and whether the mean SV is the same) -> engine_cuda_fraction_ab_compare.json: a kernel change's A/B in one lease.
 # (2) the closed-form shapes, the built-in arm's SV/s and the Warp peer (`warp.geometry.swept_volume_field`) on CUDA
 #     -> sv_estimators_cuda.json, then the same on this machine's CPU, so that the peer's CPU and GPU figures
 #     come from the same run -> sv_estimators_cpu.json;
@@ -67,6 +68,8 @@ if [ -n "${SV_AB_TREE:-}" ]; then
   "${ab[@]}" -c "import sv.sweep, sv_bench; print('A/B:', sv.sweep.__file__, sv_bench.__file__)" >>"$log" 2>&1
   step engine_cuda_fraction_ab 150 "${ab[@]}" -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
     --devices "$dev" --estimator fraction --cache-dir "$solids" --kernel-times --json "$res/engine_cuda_fraction_ab.json"
+  step engine_compare_ab 60 python -m sv_bench.perf.engine_compare "$res/engine_cuda_fraction.json" \
+    "$res/engine_cuda_fraction_ab.json" --json "$res/engine_cuda_fraction_ab_compare.json"  # per arm: ratio, same SVs
 fi
 step engine_cuda_fraction_h03 150 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
   --devices "$dev" --estimator fraction --h 0.03 --cache-dir "$solids" --kernel-times --json "$res/engine_cuda_fraction_h03.json"
