@@ -1,14 +1,16 @@
 """Swept-volume engine throughput: SV samples per second per robot and device, peak memory.
 
     python -m sv_bench.perf.engine_throughput --robots-dir ROBOTS --n 200 --devices cpu,cuda [--estimator fraction]
-        [--link-division D] [--kernel-times]
+        [--link-division D] [--grid-bytes B] [--kernel-times]
 
 For each robot the engine is built once (link voxelisation, cached), warmed up
 on a few pairs (kernel compile), then timed on N Table I pairs, ``--repeats``
 times (median reported). With more than one device the same pairs run on each
 and the script prints the ratio to the first device and the largest relative
 difference between devices. Prints a Markdown table; ``--json`` writes the rows.
-``--kernel-times``: one more pass on a CUDA device under Warp's activity timing, so that a row says which kernels
+``--grid-bytes``: the trajectory grids held per chunk (``SweepConfig.grid_bytes``; default 2 GiB on CUDA, 256 MiB on
+the CPU), so a chunk of fewer pairs can be timed against one of all N (the fraction's int32 grids fill HBM where the
+count's bits fit a GPU's L2). ``--kernel-times``: one more pass on a CUDA device under Warp's activity timing, so that a row says which kernels
 (and memsets, copies) its time goes to (``kernel_ms``, summed by name; None on the CPU, which Warp does not time).
 """
 
@@ -68,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimator", default=DEFAULT_ESTIMATOR, choices=ESTIMATORS)
     ap.add_argument("--link-division", type=int, default=None,
                     help="link grids at h / D (default: the estimator's, sv.sweep.LINK_DIVISIONS)")
+    ap.add_argument("--grid-bytes", type=int, default=None, help="trajectory grids per chunk (default: SweepConfig's)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--json", default=None)
@@ -81,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         robot = resolve(name, robots_dir=args.robots_dir)
         for device in args.devices.split(","):
             t0 = time.perf_counter()
-            cfg = SweepConfig(h=args.h, device=device, estimator=args.estimator, link_division=args.link_division)
+            cfg = SweepConfig(h=args.h, device=device, estimator=args.estimator, link_division=args.link_division,
+                              grid_bytes=args.grid_bytes)
             engine = SweptVolumeEngine(robot, cfg, cache_dir=args.cache_dir)
             build = time.perf_counter() - t0
             engine.volumes(pairs[:4])  # compile + warm-up
@@ -102,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                 "link_division": link_division(cfg), "link_grid_mib": engine.link_grid_bytes / 2**20,
                 "sv_per_s": args.n / med, "median_s": med, "min_s": min(times), "max_s": max(times),
                 "build_s": build, "mean_steps": float(engine.intervals(pairs).mean() + 1),
-                "chunk": engine.chunk, "bound_mib": engine.memory_bound() / 2**20,
+                "chunk": engine.chunk, "grid_bytes": cfg.budgets(device)[0], "bound_mib": engine.memory_bound() / 2**20,
                 "peak_host_mib": peak_host_mib(), "peak_device_mib": dev_peak,
                 "mean_sv_l": float(v.mean()), "approximate": robot.approximate,
             })

@@ -10,7 +10,8 @@
 #     fraction at h = 0.02 with that library and kernels (this checkout's script) on the same pairs and link grids
 #     -> engine_cuda_fraction_ab.json, and both side by side (`python -m sv_bench.perf.engine_compare`: per arm the
 #     ratio and whether the mean SV is the same) -> engine_cuda_fraction_ab_compare.json: a kernel change's A/B in one lease.
-# (2) the closed-form shapes, the built-in arm's SV/s and the Warp peer (`warp.geometry.swept_volume_field`) on CUDA
+#     Then the fraction at h = 0.02 in chunks of 256 and 32 MiB of grids and with h/2 link grids (below).
+# (2) unless SV_SHAPES=0, the closed-form shapes, the built-in arm's SV/s and the Warp peer (`warp.geometry.swept_volume_field`) on CUDA
 #     -> sv_estimators_cuda.json, then the same on this machine's CPU, so that the peer's CPU and GPU figures
 #     come from the same run -> sv_estimators_cpu.json;
 # (3) in what is left of BUDGET_S (default 570), the CAD curve on CUDA (both link divisions of the fraction) against
@@ -62,6 +63,8 @@ step engine_cuda_count 150 python -m sv_bench.perf.engine_throughput --robots-di
   --devices "$dev" --estimator count --kernel-times --json "$res/engine_cuda_count.json"
 step engine_cuda_fraction 200 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
   --devices "$dev" --estimator fraction --cache-dir "$solids" --kernel-times --json "$res/engine_cuda_fraction.json"
+step engine_cuda_fraction_h03 150 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
+  --devices "$dev" --estimator fraction --h 0.03 --cache-dir "$solids" --kernel-times --json "$res/engine_cuda_fraction_h03.json"
 if [ -n "${SV_AB_TREE:-}" ]; then
   # From the tree's folder: `python -m` puts the working folder first on sys.path, where this checkout's sv/ would win.
   tree=$(ab_shim); ab=(env -C "$tree" PYTHONPATH="$HOME/.sv-src-ab:$PYTHONPATH" python)
@@ -71,8 +74,18 @@ if [ -n "${SV_AB_TREE:-}" ]; then
   step engine_compare_ab 60 python -m sv_bench.perf.engine_compare "$res/engine_cuda_fraction.json" \
     "$res/engine_cuda_fraction_ab.json" --json "$res/engine_cuda_fraction_ab_compare.json"  # per arm: ratio, same SVs
 fi
-step engine_cuda_fraction_h03 150 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
-  --devices "$dev" --estimator fraction --h 0.03 --cache-dir "$solids" --kernel-times --json "$res/engine_cuda_fraction_h03.json"
+# Where the fraction's time goes on a GPU, in the same pairs: chunks of fewer pairs (its int32 grids, 7 MB a pair at
+# h = 0.02, fill HBM where the count's bits fit the L2: 256 MiB ~ 36 pairs a chunk, 32 MiB ~ 4), and link grids at
+# h/2 (the count's; 1.7 % less accurate for the fraction) -> engine_cuda_fraction_chunk256m.json, _chunk32m.json, _div2.json.
+for gb in 256 32; do
+  step engine_cuda_fraction_chunk${gb}m 120 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
+    --devices "$dev" --estimator fraction --grid-bytes $((gb << 20)) --cache-dir "$solids" --kernel-times \
+    --json "$res/engine_cuda_fraction_chunk${gb}m.json"
+done
+step engine_cuda_fraction_div2 120 python -m sv_bench.perf.engine_throughput --robots-dir "$robots" --n "$n" \
+  --devices "$dev" --estimator fraction --link-division 2 --cache-dir "$solids" --kernel-times \
+  --json "$res/engine_cuda_fraction_div2.json"
+if [ "${SV_SHAPES:-1}" = 0 ]; then echo "end $SECONDS (SV_SHAPES=0: no shapes, peer or curve)" >>"$log"; cat "$log"; exit 0; fi
 # The shapes and the peer on CUDA, then on this machine's CPU (the peer's two devices in one run), each on its own:
 # the CAD curve comes last, with what is left of BUDGET_S (h = 0.01 is left out: it took over 230 s on an H200, the
 # fraction's link grids being h/4 = 2.5 mm there), so that a cut-off curve takes nothing else with it.
