@@ -6,6 +6,7 @@ the same things; ``load_mt_net`` / ``load_baseline_net`` rebuild trained nets fr
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -190,18 +191,44 @@ def _input_map(run) -> InputMap | None:
 
 
 def curves_figure(epochs: list[int], curves: dict[str, list[float]]) -> Figure:
-    """Losses (log scale) left, accuracies right; made with the Agg canvas, no pyplot state."""
-    fig = Figure(figsize=(10, 4))  # fixed margins: constrained layout triples the time per run
-    ax_loss, ax_acc = fig.subplots(1, 2)
-    for key, values in curves.items():
-        if "loss" in key:
-            ax_loss.plot(epochs, values, label=key)
-        elif key.startswith("eval_acc_"):
-            ax_acc.plot(epochs, values, label=key)
-    ax_loss.set(xlabel="epoch", ylabel="MSE (litres$^2$)", yscale="log", title="loss")
-    ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="eval accuracy")
-    for ax in (ax_loss, ax_acc):
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize="small")
-    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.91, wspace=0.22)
-    return fig
+    """Losses (log scale) left, accuracies right: this thread's figure, redrawn (valid until its next call here).
+
+    Made with the Agg canvas, no pyplot state. One figure per thread, its lines and legends replaced for each run:
+    building a figure's axes, ticks and text anew cost about as much as drawing it, and the figure was three
+    quarters of a finished run's logging (reports/performance.md, 2026-12-22)."""
+    canvas = getattr(_CANVAS, "value", None)
+    if canvas is None:
+        canvas = _CANVAS.value = _CurvesCanvas()
+    return canvas.draw(epochs, curves)
+
+
+class _CurvesCanvas:
+    def __init__(self):
+        self.fig = Figure(figsize=(10, 4))  # fixed margins: constrained layout triples the time per run
+        self.ax_loss, self.ax_acc = self.fig.subplots(1, 2)
+        self.ax_loss.set(xlabel="epoch", ylabel="MSE (litres$^2$)", yscale="log", title="loss")
+        self.ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="eval accuracy")
+        self.fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.91, wspace=0.22)
+
+    def draw(self, epochs: list[int], curves: dict[str, list[float]]) -> Figure:
+        axes = (self.ax_loss, self.ax_acc)
+        for ax in axes:  # the last run's lines and legend out, the colour cycle back to its start
+            for line in list(ax.lines):
+                line.remove()
+            if ax.get_legend() is not None:
+                ax.get_legend().remove()
+            ax.set_prop_cycle(None)
+        for key, values in curves.items():
+            if "loss" in key:
+                self.ax_loss.plot(epochs, values, label=key)
+            elif key.startswith("eval_acc_"):
+                self.ax_acc.plot(epochs, values, label=key)
+        for ax in axes:
+            ax.relim()  # limits from this run's lines alone
+            ax.autoscale_view()
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize="small")
+        return self.fig
+
+
+_CANVAS = threading.local()  # Figures are not thread-safe: the batched executor's groups log from threads

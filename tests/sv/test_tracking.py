@@ -257,3 +257,37 @@ def test_a_dataset_inserted_by_a_concurrent_writer_is_reused_not_a_failure(env, 
     assert calls == [run.run_id]
     for r in (other, run):
         r.end()
+
+
+def _png(fig) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=80, format="png")
+    return buf.getvalue()
+
+
+def test_curves_figure_is_redrawn_whole_for_each_run():
+    """The figure is one per thread, redrawn: a run's curves.png has nothing of the runs drawn before it."""
+    import threading
+
+    import numpy as np
+
+    import sv.runs as runs
+
+    epochs = list(range(1, 41))
+
+    def curves(scale, robots=("kuka",)):
+        c = {"train_loss": list(scale * np.exp(-np.linspace(0, 4, 40)) + 1e-3), "eval_loss": list(np.linspace(2, 0.1, 40))}
+        c.update({f"eval_acc_{r}": list(np.linspace(40 + 5 * i, 90 - scale, 40)) for i, r in enumerate(robots)})
+        return c
+
+    fresh = {}
+    thread = threading.Thread(target=lambda: fresh.setdefault("png", _png(runs.curves_figure(epochs, curves(3)))))
+    thread.start()
+    thread.join()  # drawn on a new thread: a canvas of its own, nothing drawn on it before
+    wide = curves(100, ("kuka", "wam", "sawyer"))
+    wide["train_loss"] = [float("nan")] * 40  # a diverged run between the two
+    runs.curves_figure(epochs[:20], {k: v[:20] for k, v in wide.items()})
+    assert _png(runs.curves_figure(epochs, curves(3))) == fresh["png"]
+    assert _png(runs.curves_figure(epochs, curves(5))) != fresh["png"]
