@@ -25,19 +25,11 @@ def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
     """The raw table for ``tasks``: per task its newest FINISHED run, else its newest
     failed one, else the run left behind (running/interrupted), else a 'missing' row."""
     states = scan(tracker, [t.key for t in tasks])
+    chosen = [(task, *_chosen(states[task.key])) for task in tasks]
+    curves = _curves(tracker, chosen)
     rows = []
-    for task in tasks:
+    for task, run, status in chosen:
         st = states[task.key]
-        if st.finished:
-            run, status = st.finished[0], "finished"
-        elif st.failed:
-            run, status = st.failed[0], "failed"
-        elif st.running or st.stale:
-            run, status = (st.running or st.stale)[0], "running"
-        elif st.other:
-            run, status = st.other[0], "interrupted"
-        else:
-            run, status = None, "missing"
         row = {"task_key": task.key, "kind": task.kind, "sources": "+".join(task.sources),
                "n_src": task.n_src or "", "target": task.target or "", "sl": task.sl or "", "hl": task.hl or "",
                "datasize": task.datasize or "", "seed": task.seed if task.kind != "data" else "",
@@ -54,16 +46,43 @@ def collect_runs(tracker, tasks: Sequence[Task]) -> pd.DataFrame:
             elif status in ("finished", "failed"):
                 acc, loss, epochs = {}, {}, []
                 for robot in _train_robots(task):
-                    steps, values = tracker.metric_history(run.run_id, eval_acc_key(robot))
+                    steps, values = curves[eval_acc_key(robot)][run.run_id]
                     acc[robot] = values
-                    loss[robot] = tracker.metric_history(run.run_id, eval_loss_key(robot))[1]
+                    loss[robot] = curves[eval_loss_key(robot)][run.run_id][1]
                     epochs = epochs if len(epochs) >= len(steps) else steps
                 row.update(epochs_json=json.dumps(epochs), eval_acc_json=json.dumps(acc),
                            eval_loss_json=json.dumps(loss))
                 if task.kind != "mt" and status == "finished" and acc.get(task.target):
                     final = acc[task.target][-1]
                     if task.protocol != "paper":  # early stopping logs the accuracy of its best epoch
-                        final = (tracker.metric_history(run.run_id, final_acc_key(task.target))[1] or [final])[-1]
+                        final = (curves[final_acc_key(task.target)][run.run_id][1] or [final])[-1]
                     row["final_accuracy"] = repr(float(final))
         rows.append(row)
     return raw_frame(rows)
+
+
+def _chosen(st) -> tuple:
+    """(run, status) that stands for a task: its newest finished run, else failed, running, interrupted."""
+    if st.finished:
+        return st.finished[0], "finished"
+    if st.failed:
+        return st.failed[0], "failed"
+    if st.running or st.stale:
+        return (st.running or st.stale)[0], "running"
+    if st.other:
+        return st.other[0], "interrupted"
+    return None, "missing"
+
+
+def _curves(tracker, chosen) -> dict[str, dict[str, tuple[list[int], list[float]]]]:
+    """{metric key: {run id: (steps, values)}} of the curves the rows read, fetched per key for all runs at once."""
+    wanted: dict[str, list[str]] = {}
+    for task, run, status in chosen:
+        if run is None or task.kind == "data" or status not in ("finished", "failed"):
+            continue
+        for robot in _train_robots(task):
+            wanted.setdefault(eval_acc_key(robot), []).append(run.run_id)
+            wanted.setdefault(eval_loss_key(robot), []).append(run.run_id)
+        if task.kind != "mt" and status == "finished" and task.protocol != "paper" and task.target:
+            wanted.setdefault(final_acc_key(task.target), []).append(run.run_id)
+    return {key: tracker.metric_histories(list(dict.fromkeys(ids)), key) for key, ids in wanted.items()}

@@ -41,6 +41,7 @@ MODEL_ARTIFACT = "model.pt"
 PARENT_TAG = "mlflow.parentRunId"
 FLUSH_SECONDS = 5.0  # how often buffered per-epoch metrics are written (TrackedRun.log_metrics)
 MAX_BATCH_METRICS = 1000  # MLflow's limit per log_batch call
+BULK_RUNS = 500  # run ids per bulk metric query (well under SQLite's limit on bound parameters)
 EXPERIMENT_KIND_TAG = "mlflow.experimentKind"  # read by MLflow 3's UI to pick an experiment's view
 EXPERIMENT_KIND = "custom_model_development"  # its "Machine learning" (model training) view
 # Values MLflow's UI writes by itself (its guesses): not a user's choice, so replaced.
@@ -109,6 +110,11 @@ def _data_input(inp: DatasetInput) -> DataInput:
 
 def _duplicate_key(exc: Exception) -> bool:
     return any(m in str(exc) for m in DUPLICATE_KEY_MARKERS)
+
+
+def _steps_values(metrics) -> tuple[list[int], list[float]]:
+    hist = sorted(metrics, key=lambda m: (m.step, m.timestamp))
+    return [m.step for m in hist], [float(m.value) for m in hist]
 
 
 def _record(run) -> RunRecord:
@@ -492,8 +498,28 @@ class Tracker:
 
     def metric_history(self, run_id: str, key: str) -> tuple[list[int], list[float]]:
         """(steps, values) of one metric, in step order (e.g. eval_acc_kuka per epoch)."""
-        hist = sorted(self.client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp))
-        return [m.step for m in hist], [float(m.value) for m in hist]
+        return _steps_values(self.client.get_metric_history(run_id, key))
+
+    def metric_histories(self, run_ids: Sequence[str], key: str) -> dict[str, tuple[list[int], list[float]]]:
+        """``metric_history`` of one metric for many runs: {run id: (steps, values)}, every id there (([], [])
+        where a run has none). On a database store one query per ``BULK_RUNS`` runs: MLflow's metrics table is
+        keyed by metric name first, so a query per run reads every run's rows of that name, and reading five
+        seeds' 540 stage-1 curves that way grows with the store (``python -m sv_bench.perf.curve_reads``: 2.5x on
+        a store of that size). A tracking server has no bulk call: one request per run."""
+        out: dict[str, tuple[list[int], list[float]]] = {r: ([], []) for r in run_ids}
+        bulk = getattr(getattr(getattr(self.client, "_tracking_client", None), "store", None),
+                       "get_metric_history_bulk", None)  # SqlAlchemyStore's; not on the REST store
+        if bulk is None:
+            for r in out:
+                out[r] = self.metric_history(r, key)
+            return out
+        ids = list(out)
+        for i in range(0, len(ids), BULK_RUNS):
+            per_run: dict[str, list[Metric]] = {}
+            for row in bulk(ids[i : i + BULK_RUNS], key, max_results=2**62):
+                per_run.setdefault(row.run_id, []).append(row)  # a Metric with its run id
+            out.update({r: _steps_values(ms) for r, ms in per_run.items()})
+        return out
 
     def load_state_dict(self, run_id: str, name: str = MODEL_ARTIFACT) -> dict:
         with tempfile.TemporaryDirectory() as tmp:

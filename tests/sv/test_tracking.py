@@ -291,3 +291,22 @@ def test_curves_figure_is_redrawn_whole_for_each_run():
     runs.curves_figure(epochs[:20], {k: v[:20] for k, v in wide.items()})
     assert _png(runs.curves_figure(epochs, curves(3))) == fresh["png"]
     assert _png(runs.curves_figure(epochs, curves(5))) != fresh["png"]
+
+
+def test_metric_histories_equal_one_query_per_run(tmp_path, monkeypatch):
+    """The bulk read gives each run's curve as metric_history does, every run id present; without a bulk call
+    (a tracking server's store) it reads run by run."""
+    tracker = Tracker(f"sqlite:///{tmp_path}/mlflow.db", "bulk")
+    ids = []
+    for i in range(3):
+        run = tracker.start_run({"i": str(i)})
+        for epoch in (2, 1, 3) if i < 2 else ():  # out of order; the third run logs no curve
+            run.log_metrics(epoch, {"eval_acc_kuka": 10.0 * i + epoch, "train_loss": 1.0 / epoch})
+        run.end("finished")
+        ids.append(run.run_id)
+    want = {r: tracker.metric_history(r, "eval_acc_kuka") for r in ids}
+    assert want[ids[0]] == ([1, 2, 3], [1.0, 2.0, 3.0]) and want[ids[2]] == ([], [])
+    monkeypatch.setattr("sv.tracking.BULK_RUNS", 2)  # two queries for the three runs
+    assert tracker.metric_histories(ids, "eval_acc_kuka") == want
+    monkeypatch.setattr(type(tracker.client._tracking_client.store), "get_metric_history_bulk", None)
+    assert tracker.metric_histories(ids, "eval_acc_kuka") == want
