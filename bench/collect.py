@@ -85,4 +85,4 @@ def _curves(tracker, chosen) -> dict[str, dict[str, tuple[list[int], list[float]
             wanted.setdefault(eval_loss_key(robot), []).append(run.run_id)
         if task.kind != "mt" and status == "finished" and task.protocol != "paper" and task.target:
             wanted.setdefault(final_acc_key(task.target), []).append(run.run_id)
-    return {key: tracker.metric_histories(list(dict.fromkeys(ids)), key) for key, ids in wanted.items()}
+    return {key: tracker.metric_histories(ids, key) for key, ids in wanted.items()}

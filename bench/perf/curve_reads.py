@@ -19,9 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from mlflow.entities import Metric
-
-from sv.tracking import MAX_BATCH_METRICS, Tracker
+from sv.tracking import Tracker
 
 ROBOTS = ("kuka", "baxter", "sawyer", "wam")
 
@@ -33,10 +31,9 @@ def build(uri: str, runs: int, epochs: int, robots: int) -> list[str]:
     ids = []
     for i in range(runs):
         run = tracker.start_run({"i": str(i)})
-        metrics = [Metric(k, (i % 97) + e / epochs, 1_700_000_000_000 + e, e) for e in range(1, epochs + 1) for k in keys]
-        for j in range(0, len(metrics), MAX_BATCH_METRICS):
-            run.client.log_batch(run.run_id, metrics=metrics[j : j + MAX_BATCH_METRICS])
-        run.end("finished")
+        for e in range(1, epochs + 1):
+            run.log_metrics(e, {k: (i % 97) + e / epochs for k in keys})
+        run.end("finished")  # writes the buffered curves in batches, as a grid's runs do
         ids.append(run.run_id)
     return ids
 
