@@ -16,6 +16,12 @@ The one implementation for both training paths: ``sv.train.train`` (one model) a
 ``sv.train_batched`` (``n_models`` = T independent models stacked along a leading
 dimension, weights (T, n_tasks)). Every formula above is applied row by row; Adam is
 elementwise, so one Adam over the (T, n_tasks) weights is T independent Adams.
+
+The G_i: without help, one more backward per task (``torch.autograd.grad`` of L_i on W, through the
+heads: with the heads stacked in one batched matmul, each such call goes back through all of them).
+With a ``SharedTap`` the forward pass hands each head its own copy of the shared output, so the one
+backward the network needs anyway leaves every task's gradient there, and
+grad_W (w_i L_i) = a^T (g_i * relu'(z)) is one batched matmul over the tasks (a the layer's input).
 """
 
 from __future__ import annotations
@@ -24,6 +30,45 @@ import torch
 from torch import nn
 
 MIN_WEIGHT = 1e-4  # keeps w_i > 0 so no task is switched off for good
+
+
+class SharedTap:
+    """What a forward pass records for GradNorm at the last shared layer (h = relu(a W + b)).
+
+    ``split(a, h, n_tasks)`` returns h repeated per task, shape (..., n_tasks, B, out), whose slice i must
+    feed task i's head and nothing else; after the backward its gradient holds each task's part
+    (``GradNorm.backward(losses, tap)``). Leading dims: none for one model, T for stacked models."""
+
+    def __init__(self):
+        self.a = self.h = self.grad = None
+
+    def split(self, a: torch.Tensor, h: torch.Tensor, n_tasks: int) -> torch.Tensor:
+        self.a, self.h, self.grad = a.detach(), h.detach(), None
+        copies = h.unsqueeze(-3).expand(*h.shape[:-2], n_tasks, *h.shape[-2:]).contiguous()
+        if copies.requires_grad:
+            copies.register_hook(self._keep)
+        return copies
+
+    def _keep(self, grad: torch.Tensor) -> None:
+        self.grad = grad
+
+    def weight_grad_norms(self) -> torch.Tensor:
+        """||a^T (g_i * relu'(z))|| per task: (n_tasks,), or (T, n_tasks) stacked; the matmul in the
+        gradients' dtype (bfloat16 under autocast, as autograd's own weight gradient there)."""
+        if self.grad is None:
+            raise RuntimeError("SharedTap: no gradient recorded (was the backward run through split's output?)")
+        g = self.grad * (self.h > 0).unsqueeze(-3).to(self.grad.dtype)  # (..., R, B, out)
+        one = g.dim() == 3  # one model: no leading dim
+        a = self.a[None] if one else self.a
+        g = g[None] if one else g
+        m, r, b, out = g.shape
+        a = a.to(g.dtype).expand(m, b, a.shape[-1])  # the input may be shared by the stacked models
+        grads = torch.bmm(a.mT, g.permute(0, 2, 1, 3).reshape(m, b, r * out))  # (m, in, R * out)
+        # the sum of squares, not vector_norm over dims (1, 3): on the CPU (torch 2.13) that reduction of
+        # non-adjacent dims is 2e-4 off in float32
+        norms = grads.float().reshape(m, -1, r, out).square().sum(dim=(1, 3)).sqrt()  # (m, R)
+        self.a = self.h = self.grad = None
+        return norms[0] if one else norms
 
 
 class GradNorm:
@@ -67,13 +112,15 @@ class GradNorm:
             for i in range(self.n_tasks)
         ], dim=1)
 
-    def backward(self, losses: torch.Tensor) -> torch.Tensor:
+    def backward(self, losses: torch.Tensor, tap: SharedTap | None = None) -> torch.Tensor:
         """Fill model gradients with grad(sum w_i L_i) and ``weights.grad`` with grad L_grad.
 
         ``losses`` is the (n_tasks,) vector of task losses, (n_models, n_tasks) when
         stacked (with graph). Returns the weighted total loss (detached; summed over
         models). Model gradients are accumulated, so zero them before calling, as
-        with ``loss.backward()``.
+        with ``loss.backward()``. ``tap``: the ``SharedTap`` the forward pass split the
+        shared output with (the norms then come from this one backward); None: one
+        ``autograd.grad`` per task.
         """
         if losses.shape != self.weights.shape:
             raise ValueError(f"expected task losses of shape {tuple(self.weights.shape)}, got {tuple(losses.shape)}")
@@ -81,10 +128,12 @@ class GradNorm:
         if self.initial_losses is None:
             self.initial_losses = losses.detach().clone().clamp_min(tiny)
         # G_i = w_i * norm_i is linear in w_i, so no second-order terms.
-        norms = self._norms(losses)
         w = self.weights.detach()
+        norms = self._norms(losses) if tap is None else None
         total = (w * losses).sum()
         total.backward()
+        if tap is not None:  # the tapped gradients are of w_i L_i; w_i >= MIN_WEIGHT (renormalised after each step)
+            norms = tap.weight_grad_norms() / w
 
         g = self.weights * norms
         ratio = losses.detach() / self.initial_losses

@@ -131,16 +131,20 @@ class MTNet(nn.Module):
         head = self.heads[self.robots.index(robot)]
         return [*self.shared, *head.hidden, head.out]
 
-    def trunk(self, x: torch.Tensor) -> torch.Tensor:
+    def trunk(self, x: torch.Tensor, tap=None) -> torch.Tensor:
+        """The shared layers' output (n, width); with ``tap`` (``sv.gradnorm.SharedTap``) one copy per head
+        (n_robots, n, width), split there for GradNorm."""
         if self.input_map is not None:
             x = self.input_map(x)
         for layer in self.shared:
-            x = torch.relu(layer(x))
-        return x
+            a, x = x, torch.relu(layer(x))
+        return x if tap is None else tap.split(a, x, len(self.heads))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, tap=None) -> torch.Tensor:
         """(n, 14) -> (n, n_robots), column j is the prediction for ``robots[j]``."""
-        z = self.trunk(x)
+        z = self.trunk(x, tap)
+        if tap is not None:
+            return torch.stack([head(zj) for head, zj in zip(self.heads, z)], dim=-1)
         return torch.stack([head(z) for head in self.heads], dim=-1)
 
 

@@ -5,15 +5,14 @@ the same things; ``load_mt_net`` / ``load_baseline_net`` rebuild trained nets fr
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import contextlib
-import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from matplotlib.figure import Figure
-
 from .datasets.store import Dataset
 from .errors import ConfigError
+from .figures import curves_figure, curves_png, curves_pngs  # noqa: F401 - curves_figure: sv.runs' name for it
 from .models import InputMap, MTNet, SVNet
 from .tracking import DataInput, Tracker
 from .protocols import get as get_protocol
@@ -92,8 +91,9 @@ def _column_types(dataset: Dataset) -> dict[str, str]:
     return {str(c): names.get(f"{t.kind}{t.itemsize}", "string") for c, t in dataset.train.dtypes.items()}
 
 
-def log_result(run, result: TrainResult) -> None:
-    """Everything logged after training: fits, model.pt and the MLflow Model model/ (if finished), curves.png, end status."""
+def log_result(run, result: TrainResult, png: Callable[[], bytes] | None = None) -> None:
+    """Everything logged after training: fits, model.pt and the MLflow Model model/ (if finished), curves.png, end status.
+    ``png``: the curves figure's PNG when called (``sv.figures.curves_pngs``); None: drawn here."""
     result.run_id = run.run_id
     single = result.config.kind != "mt"
     for robot, fit in result.fits.items():
@@ -106,20 +106,22 @@ def log_result(run, result: TrainResult) -> None:
         from .predict import log_model  # here: mlflow.pyfunc costs its import only where a model is logged
 
         log_model(run, result)  # model/: the net as an MLflow Model (sv.predict)
-    run.log_figure(curves_figure(result.epochs, result.curves), CURVES_ARTIFACT)
+    run.log_bytes(png() if png is not None else curves_png(result.epochs, result.curves), CURVES_ARTIFACT)
     run.end(result.status, result.failure_reason)
 
 
 def run_tasks_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, tracker, task_keys: Sequence[str | None] | None = None,
                       parent_run_id: str | None = None, source_run_ids: Sequence[str | None] | None = None,
                       run_names: Sequence[str | None] | None = None, max_batch: int | None = 16,
-                      tags: Sequence[dict[str, str] | None] | None = None) -> list[TrainResult]:
+                      tags: Sequence[dict[str, str] | None] | None = None,
+                      figures: cf.Executor | None = None) -> list[TrainResult]:
     """``run_task`` for many configs: grouped, trained batched (``sv.train_batched``), one MLflow run per config.
 
     Every run is started (RUNNING, params and tags logged) before training, gets its
     per-epoch metrics as they come, and is ended like run_task's. An exception while
     training a group ends that group's still-open runs FAILED with the reason and propagates.
-    Returns the results in ``cfgs`` order, each with ``run_id`` set.
+    Returns the results in ``cfgs`` order, each with ``run_id`` set. ``figures``: a process pool that
+    draws a group's curves.png files while its runs' other artifacts are logged here (None: one by one, here).
     """
     n = len(cfgs)
     task_keys = list(task_keys) if task_keys is not None else [None] * n
@@ -152,8 +154,9 @@ def run_tasks_batched(cfgs: Sequence[TrainConfig], dataset: Dataset, tracker, ta
                 runs[i].log_inputs(config_inputs(resolved[i], dataset))
             results = train_batched([resolved[i] for i in group], dataset, [sources[i] for i in group],
                                     on_epoch=lambda k, epoch, metrics, g=group: runs[g[k]].log_metrics(epoch, metrics))
-            for i, res in zip(group, results):
-                log_result(runs[i], res)
+            pngs = curves_pngs([(res.epochs, res.curves) for res in results], figures)
+            for i, res, png in zip(group, results, pngs):
+                log_result(runs[i], res, png)
                 out[i] = res
     return out
 
@@ -188,47 +191,3 @@ def load_mt_net(tracker: Tracker, run_id: str) -> MTNet:
 def _input_map(run) -> InputMap | None:
     """An empty InputMap for a run of a protocol that has one (its state dict fills it), else None."""
     return InputMap() if get_protocol(run.params.get("protocol", "paper")).input_map else None
-
-
-def curves_figure(epochs: list[int], curves: dict[str, list[float]]) -> Figure:
-    """Losses (log scale) left, accuracies right: this thread's figure, redrawn (valid until its next call here).
-
-    Made with the Agg canvas, no pyplot state. One figure per thread, its lines and legends replaced for each run:
-    building a figure's axes, ticks and text anew cost about as much as drawing it, and the figure was three
-    quarters of a finished run's logging (reports/performance.md, 2026-12-22)."""
-    canvas = getattr(_CANVAS, "value", None)
-    if canvas is None:
-        canvas = _CANVAS.value = _CurvesCanvas()
-    return canvas.draw(epochs, curves)
-
-
-class _CurvesCanvas:
-    def __init__(self):
-        self.fig = Figure(figsize=(10, 4))  # fixed margins: constrained layout triples the time per run
-        self.ax_loss, self.ax_acc = self.fig.subplots(1, 2)
-        self.ax_loss.set(xlabel="epoch", ylabel="MSE (litres$^2$)", yscale="log", title="loss")
-        self.ax_acc.set(xlabel="epoch", ylabel="accuracy (%)", title="eval accuracy")
-        self.fig.subplots_adjust(left=0.07, right=0.98, bottom=0.13, top=0.91, wspace=0.22)
-
-    def draw(self, epochs: list[int], curves: dict[str, list[float]]) -> Figure:
-        axes = (self.ax_loss, self.ax_acc)
-        for ax in axes:  # the last run's lines and legend out, the colour cycle back to its start
-            for line in list(ax.lines):
-                line.remove()
-            if ax.get_legend() is not None:
-                ax.get_legend().remove()
-            ax.set_prop_cycle(None)
-        for key, values in curves.items():
-            if "loss" in key:
-                self.ax_loss.plot(epochs, values, label=key)
-            elif key.startswith("eval_acc_"):
-                self.ax_acc.plot(epochs, values, label=key)
-        for ax in axes:
-            ax.relim()  # limits from this run's lines alone
-            ax.autoscale_view()
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize="small")
-        return self.fig
-
-
-_CANVAS = threading.local()  # Figures are not thread-safe: the batched executor's groups log from threads

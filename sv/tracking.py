@@ -204,11 +204,11 @@ class TrackedRun:
             torch.save({k: v.detach().cpu() for k, v in state_dict.items()}, path)
             self.client.log_artifact(self.run_id, str(path))
 
-    def log_figure(self, fig, name: str) -> None:
-        """A matplotlib ``Figure`` as a PNG artifact (drawn with the Agg canvas: no pyplot state)."""
+    def log_bytes(self, data: bytes, name: str) -> None:
+        """``data`` as the artifact ``name`` (e.g. a PNG from ``sv.figures.curves_png``)."""
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / name
-            fig.savefig(path, dpi=80)
+            path.write_bytes(data)
             self.client.log_artifact(self.run_id, str(path))
 
     def end(self, status: str = "finished", reason: str | None = None) -> None:

@@ -53,7 +53,7 @@ from torch import nn
 from .datasets.store import Dataset
 from .errors import ConfigError, DatasetError
 from .gains import CurveFit, fit_curve
-from .gradnorm import GradNorm
+from .gradnorm import GradNorm, SharedTap
 from .models import N_HIDDEN, InputMap, MTNet, SVNet, transfer_init
 from .protocols import ADAMW_BETAS, ADAMW_EPS, PRECISIONS, PROTOCOLS, lr_factor
 from .protocols import get as get_protocol
@@ -516,14 +516,15 @@ def train(cfg: TrainConfig, dataset: Dataset, source: MTNet | None = None,
             loss_sum = torch.zeros((), device=cfg.device)  # summed on device: no sync per step
             for k, start in enumerate(range(0, n, bs)):
                 idx = perm[start:start + bs]
+                tap = None if gn is None else SharedTap()  # GradNorm's norms from the one backward
                 with autocast(cfg.precision, x.device):
-                    pred = model(x[idx]).reshape(len(idx), -1)
+                    pred = (model(x[idx]) if tap is None else model(x[idx], tap)).reshape(len(idx), -1)
                 losses = losses_of(pred.float(), y[idx], cfg.protocol)  # per robot, in float32
                 opt.zero_grad(set_to_none=True)
                 if gn is None:
                     losses.sum().backward()
                 else:
-                    gn.backward(losses)
+                    gn.backward(losses, tap)
                 if proto.warmup:
                     opt.param_groups[0]["lr"] = cfg.lr * lr_factor((epoch - 1) * steps + k, cfg.epochs * steps,
                                                                    proto.warmup)

@@ -78,7 +78,7 @@ from torch import nn
 from .datasets.store import Dataset
 from .errors import ConfigError
 from .gains import fit_curve
-from .gradnorm import GradNorm
+from .gradnorm import GradNorm, SharedTap
 from .models import MTNet, SVNet
 from .protocols import ADAMW_BETAS, ADAMW_EPS, PROTOCOLS
 from .train import (
@@ -269,17 +269,21 @@ class _Stack:
 
 
 def stacked_forward(params: Sequence[torch.Tensor], n_trunk: int, n_head: int, n_robots: int,
-                    x: torch.Tensor) -> torch.Tensor:
-    """``_Stack.forward`` on its ``params``: x (T, n, 14) or (n, 14) shared by all -> predictions (T, n, R)."""
+                    x: torch.Tensor, tap: SharedTap | None = None) -> torch.Tensor:
+    """``_Stack.forward`` on its ``params``: x (T, n, 14) or (n, 14) shared by all -> predictions (T, n, R).
+    ``tap``: the trunk's output is split per head there, for GradNorm (``sv.gradnorm.SharedTap``)."""
     T, R = params[0].shape[0], n_robots
     h = x
     for k in range(n_trunk):
         w, b = params[2 * k], params[2 * k + 1]
-        h = torch.relu(torch.baddbmm(b, h, w) if h.dim() == 3 else torch.matmul(h, w) + b)
+        a, h = h, torch.relu(torch.baddbmm(b, h, w) if h.dim() == 3 else torch.matmul(h, w) + b)
     if h.dim() == 2:
         h = h.expand(T, *h.shape)
     n = h.shape[1]
-    h = h.unsqueeze(1).expand(T, R, *h.shape[1:]).reshape(T * R, *h.shape[1:])
+    if tap is not None:
+        h = tap.split(a, h, R).reshape(T * R, *h.shape[1:])
+    else:
+        h = h.unsqueeze(1).expand(T, R, *h.shape[1:]).reshape(T * R, *h.shape[1:])
     off = 2 * n_trunk
     for k in range(n_head):
         h = torch.baddbmm(params[off + 2 * k + 1], h, params[off + 2 * k])
@@ -547,8 +551,9 @@ class _Optimiser:
         if self.gn is not None and in_place and device.type == "cuda":
             _capturable(self.gn)
 
-    def step(self, losses: torch.Tensor) -> None:
-        """Backward of the (T, R) losses (their sum, or GradNorm's), then one Adagrad (and GradNorm) step."""
+    def step(self, losses: torch.Tensor, tap: SharedTap | None = None) -> None:
+        """Backward of the (T, R) losses (their sum, or GradNorm's, with the forward's ``tap``), then one
+        Adagrad (and GradNorm) step."""
         params = self.stack.params
         if self.in_place:
             grads = [p.grad for p in params if p.grad is not None]
@@ -560,7 +565,7 @@ class _Optimiser:
         if self.gn is None:
             losses.sum().backward()
         else:
-            self.gn.backward(losses)
+            self.gn.backward(losses, tap)
         with torch.no_grad():  # Adagrad (torch's update, with a per-task lr)
             # Kept until the next step's are made, as in the loop this came from: on the CPU, freeing them
             # earlier lets malloc hand the pages back to the OS and fault them in again every step (~25 %).
@@ -663,17 +668,19 @@ def _lr_runs(lrs: list[float]) -> list[tuple[int, int, float]]:
 
 
 def _losses(params: list[torch.Tensor], shape: tuple[int, int, int], x, y, perm, step, bs, n, cols, ar,
-            width: int, ragged: bool, protocol: str, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+            width: int, ragged: bool, protocol: str, precision: str,
+            tap: SharedTap | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """This step's (T, R) losses and (T,) rows per task: the batch gather, the forward pass and the loss of
     ``_step``, a pure function of tensors (so torch.compile can fuse the elementwise work around the matmuls).
-    ``shape``: the stack's (n_trunk, n_head, n_robots); the rest are ``_Batch``'s fields and the training data."""
+    ``shape``: the stack's (n_trunk, n_head, n_robots); the rest are ``_Batch``'s fields and the training data;
+    ``tap``: MT-Nets' GradNorm tap (never compiled: MT-Nets run eagerly or captured)."""
     T, B, R = perm.shape[0], ar.shape[0], shape[2]
     start = step * bs  # (T,) first position of this step in each task's permutation
     cnt = torch.minimum((n - start).clamp_min(0), bs)  # (T,) rows of this batch per task
     pos = (start[:, None] + ar).clamp_max(width - 1)  # positions past a task's rows are masked
     idx = torch.gather(perm, 1, pos)
     with autocast(precision, x.device):
-        pred = stacked_forward(params, *shape, x[idx])  # (T, B, R)
+        pred = stacked_forward(params, *shape, x[idx], tap)  # (T, B, R)
     pred = pred.float()  # the loss in float32 (sv.train's)
     truth = torch.gather(y[idx], 2, cols[:, None, :].expand(T, B, R))
     if ragged:  # elementwise losses (losses_of over one row), masked, averaged over each task's rows
@@ -686,10 +693,11 @@ def _losses(params: list[torch.Tensor], shape: tuple[int, int, int], x, y, perm,
 def _step(stack: _Stack, batch: _Batch, x: torch.Tensor, y: torch.Tensor, opt: _Optimiser,
           compiled_forward: bool = False) -> None:
     """One optimisation step of every stacked task; only device tensors, no host sync (CUDA-graph safe)."""
-    losses, cnt = (_compiled("forward") if compiled_forward else _losses)(
-        stack.params, (stack.n_trunk, stack.n_head, stack.n_robots), x, y, batch.perm, batch.step, batch.bs,
-        batch.n, batch.cols, batch.ar, batch.width, batch.ragged, batch.protocol, batch.precision)
-    opt.step(losses)
+    args = (stack.params, (stack.n_trunk, stack.n_head, stack.n_robots), x, y, batch.perm, batch.step, batch.bs,
+            batch.n, batch.cols, batch.ar, batch.width, batch.ragged, batch.protocol, batch.precision)
+    tap = SharedTap() if opt.gn is not None else None  # GradNorm's norms from the one backward
+    losses, cnt = _compiled("forward")(*args) if compiled_forward else _losses(*args, tap)
+    opt.step(losses, tap)
     with torch.no_grad():
         batch.loss_sum += losses.detach().mean(dim=1) * cnt
         batch.step += 1

@@ -70,7 +70,9 @@ class BatchedExecutor:
     ``cpu_workers`` > 0 runs the tasks that train no net and that nothing here waits on (the reference
     fits: CPU work) in that many spawn processes of their own, beside the groups, instead of one at a
     time in this process ahead of the next group: on a GPU machine with spare cores the fits of a full
-    grid (about 90 s in a row) then overlap the training. Data tasks always run here, first.
+    grid (about 90 s in a row) then overlap the training. Data tasks always run here, first. The same
+    processes draw the curves.png files of a group that trains here or in a thread (``sv.runs.run_tasks_batched``'s
+    ``figures``): a group's runs are otherwise logged one after another while the tasks that wait on them wait.
     """
 
     def __init__(self, max_batch: int | None = 16, threads: int = 1, deadline: float | None = None, workers: int = 1,
@@ -133,6 +135,8 @@ class BatchedExecutor:
         in_threads = self.workers > 1 and self.worker_kind == "thread"
         if in_threads:
             options["stop"] = self._procs.stop
+        # a process pool can draw for groups of this process only (not for spawn workers' groups)
+        figures = self._side.get() if self.cpu_workers > 0 and (in_threads or self.workers <= 1) else None
         try:
             with torch_threads(self.threads):
                 while book.pending or running or side:
@@ -160,11 +164,13 @@ class BatchedExecutor:
                             ready.remove(t)
                         if self.workers <= 1:
                             t0 = time.perf_counter()
-                            finish(group, _with_options(self._train_group, options, group, book.outcomes, ctx), t0)
+                            finish(group, _with_options(self._train_group, options, group, book.outcomes, ctx,
+                                                        figures), t0)
                             trained_here = True
                             break  # what became ready is grouped afresh
                         deps = {k: book.outcomes[k] for t in group for k in t.needs}
-                        fut = self._procs.get().submit(_with_options, self._train_group, options, group, deps, ctx)
+                        fut = self._procs.get().submit(_with_options, self._train_group, options, group, deps, ctx,
+                                                       figures)
                         running[fut] = (group, time.perf_counter())
                     if not (running or side):
                         continue  # every ready task was blocked (e.g. by a failed MT-Net), or none was: look again
@@ -181,7 +187,7 @@ class BatchedExecutor:
         return book.results
 
     @staticmethod
-    def _train_group(group, outcomes, ctx):
+    def _train_group(group, outcomes, ctx, figures=None):
         try:
             tracker = tracker_for(ctx)
             ds = dataset_at(outcomes[group[0].needs[0]].info["dataset"])
@@ -189,7 +195,8 @@ class BatchedExecutor:
                 [t.train_config(ctx.device) for t in group], ds, tracker, task_keys=[t.key for t in group],
                 parent_run_id=ctx.parent_run_id,
                 source_run_ids=[outcomes[t.needs[1]].run_id if t.kind == "transfer" else None for t in group],
-                run_names=[t.label() for t in group], max_batch=None, tags=[run_tags(t, ctx) for t in group])
+                run_names=[t.label() for t in group], max_batch=None, tags=[run_tags(t, ctx) for t in group],
+                figures=figures)
         except KeyboardInterrupt:
             raise
         except Exception as exc:  # noqa: BLE001 - recorded in every outcome of the group

@@ -35,10 +35,10 @@ FLOPs are counted from the layer shapes, not measured: per sample, a net's forwa
 ``in x out`` multiply-adds of its layers (an MT-Net: its shared layers once, the rest once per head), 2 FLOPs
 each; a training step is 3 forward passes' worth (forward, then input and weight gradients), over the rows
 each task really trains on (its own batch size, not the padding of a mixed group; a ragged last batch counts
-its rows), so ``6 x MACs x datasize x epochs`` per task. GradNorm adds one backward pass per robot from its
-loss to W, the last shared layer's weight (through its head: input gradients only; then W's gradient):
-``2 x R x (head MACs + W MACs)`` per sample, an approximation (it assumes autograd skips the head weights'
-gradients there, as it does). Evaluation (a forward pass over the eval split every epoch) is reported
+its rows), so ``6 x MACs x datasize x epochs`` per task. GradNorm adds, per robot, W's gradient (W the last
+shared layer's weight) from the output gradient the one backward left at that robot's copy of the shared output
+(``sv.gradnorm.SharedTap``): ``2 x R x W MACs`` per sample (``gradnorm_macs``; JSONs written before the tap
+counted one more backward per robot through its head too, the work that step did then). Evaluation (a forward pass over the eval split every epoch) is reported
 separately (``eval_flops``) and is not in ``flops_fraction``. Biases, activations, losses and optimiser
 updates are not counted. Epochs are those trained (a diverged run: until it failed).
 
@@ -119,9 +119,10 @@ def forward_macs(kind: str, n_robots: int = 1, sl: int | None = None) -> int:
 
 
 def gradnorm_macs(n_robots: int, sl: int) -> int:
-    """GradNorm's extra backward passes per sample: per robot, its head's input gradients and W's gradient."""
-    macs = layer_macs()
-    return n_robots * (sum(macs[sl:]) + macs[sl - 1])
+    """GradNorm's extra work per sample: per robot, W's gradient from its tapped output gradient
+    (``sv.gradnorm.SharedTap``). Before the tap it was one more backward per robot through the heads, and the
+    FLOP/s of JSONs written before 2026-12-22's sixteenth session count that work."""
+    return n_robots * layer_macs()[sl - 1]
 
 
 def run_flops(kind: str, n_robots: int, sl: int | None, datasize: int, epochs: int, n_eval: int) -> tuple[float, float]:
@@ -432,7 +433,7 @@ def print_table(result: dict) -> None:
         if not r:
             continue
         ex = r["executor"]
-        desc = (f"workers {ex['workers']} ({ex.get('worker_kind', 'process')}es), max batch {ex['max_batch']}, "
+        desc = (f"workers {ex['workers']} ({ex.get('worker_kind', 'process')} workers), max batch {ex['max_batch']}, "
                 f"graphs {ex['cuda_graphs']}, "
                 f"mixed bs {ex['mix_batch_sizes']}")
         if r.get("cut_off"):

@@ -205,3 +205,75 @@ def test_stacked_shapes_are_checked():
         gn.backward(torch.ones(3, requires_grad=True))
     with pytest.raises(ValueError, match="stacked"):
         GradNorm(3, _problem(0)[0].shared.weight).keep_models(torch.tensor([0]), stack.params[0])
+
+
+# ---------------------------------------------------------------- SharedTap: the norms from the one backward
+def _tap_case(sl, n_robots, stacked, dtype=torch.float32):
+    """An MT-Net (stacked: two of them, as sv.train_batched stacks them) with its losses, made twice: plain, and
+    through a SharedTap. Returns (autograd.grad norms, tapped norms, the two runs' gradients of the last shared
+    weight), GradNorm weights random."""
+    import sv.train_batched as tb
+    from sv.gradnorm import SharedTap
+    from sv.models import MTNet
+
+    torch.manual_seed(10 * sl + n_robots)
+    robots = ("kuka", "wam", "sawyer")[:n_robots]
+    nets = [MTNet(robots, sl).to(dtype) for _ in range(2 if stacked else 1)]
+    if stacked:
+        stack = tb._Stack(nets)
+        params, shared = stack.params, stack.last_shared_weight()
+        x, y = torch.randn(2, 40, 14, dtype=dtype), torch.rand(2, 40, n_robots, dtype=dtype)
+
+        def forward(tap=None):
+            return tb.stacked_forward(params, stack.n_trunk, stack.n_head, n_robots, x, tap)
+    else:
+        net, shared = nets[0], nets[0].last_shared().weight
+        x, y = torch.randn(40, 14, dtype=dtype), torch.rand(40, n_robots, dtype=dtype)
+
+        def forward(tap=None):
+            return net(x) if tap is None else net(x, tap)
+    dim = 1 if stacked else 0
+    gn = GradNorm(n_robots, shared, n_models=2 if stacked else None)
+    with torch.no_grad():
+        gn.weights.copy_(torch.rand(gn.weights.shape) + 0.5)
+    w = gn.weights.detach().to(dtype)
+    losses = ((forward() - y) ** 2).mean(dim=dim)
+    plain = gn._norms(losses)
+    (w * losses).sum().backward()
+    grad_plain, shared.grad = shared.grad.clone(), None
+    tap = SharedTap()
+    losses = ((forward(tap) - y) ** 2).mean(dim=dim)
+    (w * losses).sum().backward()
+    return plain, tap.weight_grad_norms() / w.float(), grad_plain, shared.grad
+
+
+@pytest.mark.parametrize("stacked", [False, True])
+@pytest.mark.parametrize("sl, n_robots", [(1, 2), (2, 3), (3, 2)])
+def test_tapped_norms_are_autograds(sl, n_robots, stacked):
+    plain, tapped, grad_plain, grad_tapped = _tap_case(sl, n_robots, stacked)
+    assert tapped.shape == plain.shape == ((2, n_robots) if stacked else (n_robots,))
+    torch.testing.assert_close(tapped, plain, rtol=3e-5, atol=0)
+    torch.testing.assert_close(grad_tapped, grad_plain)  # the split changes nothing else of the backward
+    # in float64, both are the same norms to 1e-12: the float32 difference above is rounding
+    plain64, tapped64, *_ = _tap_case(sl, n_robots, stacked, torch.float64)
+    torch.testing.assert_close(tapped64.double(), plain64, rtol=1e-6, atol=0)  # tapped64 was summed in float32
+
+
+def test_backward_with_tap_fills_the_same_gradients():
+    """GradNorm.backward(losses, tap): the model's and the task weights' gradients as without the tap."""
+    from sv.gradnorm import SharedTap
+    from sv.models import MTNet
+
+    torch.manual_seed(3)
+    net = MTNet(("kuka", "wam", "sawyer"), 1)
+    x, y = torch.randn(32, 14), torch.rand(32, 3)
+    got = []
+    for tap in (None, SharedTap()):
+        gn = GradNorm(3, net.last_shared().weight)
+        net.zero_grad(set_to_none=True)
+        gn.backward(((net(x, tap) if tap else net(x)) - y).pow(2).mean(dim=0), tap)
+        got.append([gn.weights.grad.clone(), *(p.grad.clone() for p in net.parameters())])
+    for a, b in zip(*got):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-8)
+    with pytest.raises(RuntimeError, match="no gradient recorded"):
+        SharedTap().weight_grad_norms()

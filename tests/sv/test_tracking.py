@@ -293,6 +293,29 @@ def test_curves_figure_is_redrawn_whole_for_each_run():
     assert _png(runs.curves_figure(epochs, curves(5))) != fresh["png"]
 
 
+def test_curves_pngs_in_a_pool_are_the_ones_drawn_here():
+    """A group's figures drawn in worker processes are byte for byte the ones drawn here; a pool that is shut down
+    (or whose worker died) only costs the time: those figures are drawn here."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    import numpy as np
+
+    from sv.figures import curves_png, curves_pngs
+
+    epochs = list(range(1, 31))
+    items = [(epochs, {"train_loss": list(np.geomspace(10 * k, 1, 30)), "eval_acc_kuka": list(np.linspace(40, 80 + k, 30))})
+             for k in range(1, 4)]
+    here = [curves_png(*item) for item in items]
+    assert len(set(here)) == 3
+    with cf.ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+        thunks = curves_pngs(items, pool)
+        assert all(f.args[0] is not None for f in thunks)  # submitted to the pool
+        assert [t() for t in thunks] == here
+    assert [t() for t in curves_pngs(items, pool)] == here  # shut down: drawn here
+    assert [t() for t in curves_pngs(items[:1], pool)] == here[:1]
+
+
 def test_metric_histories_equal_one_query_per_run(tmp_path, monkeypatch):
     """The bulk read gives each run's curve as metric_history does, every run id present; without a bulk call
     (a tracking server's store) it reads run by run."""

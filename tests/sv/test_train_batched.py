@@ -162,18 +162,22 @@ def test_compiled_step_traces_whole_and_trains_like_the_eager_one(ds, monkeypatc
 
 
 def test_mt_nets_with_gradnorm_match(ds):
-    # Two epochs: GradNorm amplifies kernel rounding (bmm vs addmm) to ~1e-3 by epoch 3 on some CPUs.
-    two = {**FAST, "epochs": 2}
+    """Stacked MT-Nets are sv.train's, whole runs to float tolerance, at a small GradNorm lr. At the default lr
+    (0.025) the runs part within 10 steps in some configs: GradNorm's weight gradient is sign(G_i - target_i)
+    times a norm, so where G_i sits at its target, a last-bit difference of the two engines' kernels (bmm
+    against addmm) is a step of 2 lr on that task's weight (Adam's steps are about lr whatever the gradient).
+    At lr 1e-4 such a flip moves the losses by about 1e-5, so every other part of the step is checked tightly."""
+    two = {**FAST, "epochs": 2, "gradnorm_lr": 1e-4}
     cfgs = [TrainConfig("mt", robots=("kuka", "wam", "sawyer"), sl=2, seed=0, **two),
             TrainConfig("mt", robots=("baxter", "kuka", "wam"), sl=2, seed=0, **two),
-            TrainConfig("mt", robots=("wam", "baxter", "sawyer"), sl=2, seed=2, epochs=1, batch_size=20, device="cpu")]
+            TrainConfig("mt", robots=("wam", "baxter", "sawyer"), sl=2, seed=2, **{**two, "epochs": 1})]
     got = train_batched(cfgs, ds)
     for cfg, res in zip(cfgs, got):
         ref = train(cfg, ds)
         assert_same(ref, res)
         assert isinstance(res.model, MTNet) and res.model.robots == cfg.robots
         w = np.array([res.curves[f"gradnorm_w_{r}"] for r in cfg.robots])
-        assert np.allclose(w.sum(axis=0), 3.0, atol=1e-4) and not np.allclose(w, 1.0)
+        assert np.allclose(w.sum(axis=0), 3.0, atol=1e-4) and not np.allclose(w, 1.0, rtol=0, atol=1e-4)
     assert got[2].epochs == [1]  # fewer epochs: retired early, the others went on
 
 
@@ -288,10 +292,11 @@ def test_run_tasks_batched_logs_like_run_task(ds):
     assert state.keys() == SVNet().state_dict().keys()
 
 
-@pytest.mark.parametrize("workers,kind", [(1, "process"), (2, "process"), (2, "thread")])
-def test_tiny_grid_with_batched_executor(tmp_path, workers, kind):
+@pytest.mark.parametrize("workers,kind,cpu_workers", [(1, "process", 0), (2, "process", 0), (2, "thread", 0),
+                                                     (2, "thread", 1)])
+def test_tiny_grid_with_batched_executor(tmp_path, workers, kind, cpu_workers):
     """workers=2: groups trained at once in two worker processes, or two threads of this process; the same
-    runs and numbers."""
+    runs and numbers. cpu_workers=1: the reference fits and the groups' curves.png files in a process beside."""
     import json
     from collections import Counter
 
@@ -304,7 +309,7 @@ def test_tiny_grid_with_batched_executor(tmp_path, workers, kind):
     grid = get("tiny")
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     res = run_grid(grid, tracking_uri=uri, data_dir=tmp_path / "data", progress=False,
-                   executor=BatchedExecutor(workers=workers, worker_kind=kind))
+                   executor=BatchedExecutor(workers=workers, worker_kind=kind, cpu_workers=cpu_workers))
     data_id = grid.data_id(None)
     tasks = [*grid.stage1(1, data_id), *grid.stage2({2: (1, 1)}, 1, data_id)]
     assert res.count("finished") == len(tasks), {k: o.reason for k, o in res.outcomes.items() if not o.ok}
@@ -313,6 +318,11 @@ def test_tiny_grid_with_batched_executor(tmp_path, workers, kind):
     assert Counter(r.tags["task_key"] for r in runs if r.status == "FINISHED") == {t.key: 1 for t in tasks}
     for r in runs:
         assert r.parent_run_id == res.parent_run_id and r.tags["sv_kind"] in ("data", "baseline", "mt", "transfer")
+    trained = [r for r in runs if r.tags["sv_kind"] != "data"]
+    client = Tracker(uri).client
+    for r in trained[:3] + trained[-3:]:
+        png = Path(client.download_artifacts(r.run_id, "curves.png", str(tmp_path / r.run_id)))
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Same numbers as the one-at-a-time grid, within the regression test's accuracy tolerance, where
     # training is not chaotic: at batch 1 (n=10 here) a 1e-7 change of the initial weights already
     # moves sv.train.train's own final accuracy by points, so those runs are only checked for being finite.
@@ -367,7 +377,7 @@ class _DyingExecutor(BatchedExecutor):
     """A BatchedExecutor whose worker process dies (os._exit) on the wam group. Module level, for spawn."""
 
     @staticmethod
-    def _train_group(group, outcomes, ctx):
+    def _train_group(group, outcomes, ctx, figures=None):
         import os
 
         from sv_bench.outcomes import Outcome
@@ -397,7 +407,7 @@ class _SlowExecutor(BatchedExecutor):
     time.monotonic() value: one clock for every process on Linux). Module level, for spawn."""
 
     @staticmethod
-    def _train_group(group, outcomes, ctx):
+    def _train_group(group, outcomes, ctx, figures=None):
         import os
         import time
 
@@ -454,7 +464,7 @@ class _OverlapExecutor(BatchedExecutor):
     """Its groups mark their start, then wait for a reference fit to have started. Module level, for spawn."""
 
     @staticmethod
-    def _train_group(group, outcomes, ctx):
+    def _train_group(group, outcomes, ctx, figures=None):
         import os
 
         from sv_bench.outcomes import Outcome
@@ -592,7 +602,7 @@ class _ThreadExecutor(BatchedExecutor):
     events: list = []
 
     @staticmethod
-    def _train_group(group, outcomes, ctx):
+    def _train_group(group, outcomes, ctx, figures=None):
         from sv.train_batched import _STOP
         from sv_bench.outcomes import Outcome
 
