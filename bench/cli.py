@@ -504,7 +504,7 @@ def _cmd_tasks(args) -> int:
 def _add_run(sub) -> None:
     p = sub.add_parser("run", help="run a grid (resumable: finished tasks are skipped)")
     _grid_common(p, "run")
-    p.add_argument("--workers", type=positive_int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process; 4 under --executor auto on CUDA)")
+    p.add_argument("--workers", type=positive_int, default=None, help="parallel worker processes (default: CPU cores, max 8; 1 on cuda); with --executor batched: groups trained at once, each in a worker process (default 1: in this process; 8 threads under --executor auto on CUDA)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads per task (default 1; results do not depend on --workers)")
     p.add_argument("--device", type=torch_device, default="auto", help="auto (cuda if present), cpu, cuda or cuda:N")
     p.add_argument("--data-dir", type=text, default=None,
@@ -529,6 +529,10 @@ def _add_run(sub) -> None:
     p.add_argument("--worker-kind", choices=["process", "thread"], default=None,
                    help="--executor batched with --workers N: train the N groups in worker processes (default) or in "
                         "threads of this process (on a GPU their kernels then run side by side; see README; thread under --executor auto)")
+    p.add_argument("--compiled", type=text, default=None, metavar="PARTS",
+                   help="--executor batched on CUDA: parts of the baseline/transfer groups' step under torch.compile "
+                        "(optimiser, forward; comma-separated). optimiser: one fused Adagrad kernel per tensor; with "
+                        "--precision bf16 the fastest GPU setting measured (see README); compiling takes ~10 s once")
     p.add_argument("--reuse", action="append", type=text, default=[], metavar="DIR",
                    help="the data task takes a finished dataset's labels of the same robots, pairs and engine as they "
                         "are (repeatable; as sv-bench data --reuse, e.g. data/paper for a grid that adds an arm)")
@@ -551,13 +555,14 @@ def _cmd_run(args) -> int:
     executor = None
     name = auto_executor(args.device) if args.executor == "auto" else args.executor
     if (name != "local" or args.address or args.time_limit is not None or args.max_batch is not None
-            or args.cpu_workers is not None or args.worker_kind is not None):
+            or args.cpu_workers is not None or args.worker_kind is not None or args.compiled):
         executor = make_executor(args.executor, workers=args.workers, threads=args.threads, device=args.device,
                                  address=args.address, max_batch=args.max_batch, time_limit=args.time_limit,
-                                 cpu_workers=args.cpu_workers, worker_kind=args.worker_kind)
+                                 cpu_workers=args.cpu_workers, worker_kind=args.worker_kind, compiled=args.compiled)
     if args.executor == "auto" and name == "batched" and not args.quiet:
         print(f"sv-bench: CUDA: --executor batched --workers {executor.workers} --worker-kind {executor.worker_kind} "
-              f"--max-batch {executor.max_batch} --cpu-workers {executor.cpu_workers} (--executor auto's GPU "
+              f"--max-batch {executor.max_batch} --cpu-workers {executor.cpu_workers}"
+              f"{' --compiled ' + ','.join(executor.compiled) if executor.compiled else ''} (--executor auto's GPU "
               "settings; --executor local for one task per process)", file=sys.stderr)
     try:
         res = run_grid(grid, seeds=args.seeds, workers=args.workers, device=args.device,

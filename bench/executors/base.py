@@ -127,9 +127,11 @@ def default_workers(device: str = "auto") -> int:
 
 
 # ``--executor auto`` on a CUDA device: the settings measured fastest for the paper's grid (reports/performance.md,
-# 2026-12-21: the groups in 4 threads of one process, each on its own stream; every ready task of one shape in one
-# group; the reference fits in processes of their own beside them, a core of four each so training keeps its cores).
-GPU_DEFAULTS = {"workers": 4, "worker_kind": "thread", "max_batch": 100_000}
+# 2026-12-21: the groups in threads of one process, each on its own stream; every ready task of one shape in one
+# group; the reference fits (and the groups' figures) in processes of their own beside them, a core of four each so
+# training keeps its cores; 2026-12-22, sixteenth session: 8 threads, so that all seven first groups, the six MT-Net
+# shapes and the baselines, start at once instead of the MT-Nets of three robots waiting behind transfers).
+GPU_DEFAULTS = {"workers": 8, "worker_kind": "thread", "max_batch": 100_000}
 
 
 def gpu_cpu_workers() -> int:
@@ -150,7 +152,7 @@ def executor_class(name: str) -> type:
 
 def make_executor(name: str = "local", *, workers: int | None = None, threads: int = 1, device: str = "auto",
                   address: str | None = None, max_batch: int | None = None, time_limit: float | None = None,
-                  cpu_workers: int | None = None, worker_kind: str | None = None):
+                  cpu_workers: int | None = None, worker_kind: str | None = None, compiled: str | None = None):
     """An executor by name: ``local`` (``LocalExecutor``), ``ray`` (``RayExecutor``; ``address`` None
     starts a local Ray instance), ``batched`` (``BatchedExecutor``: ready tasks of one shape trained
     together, for a GPU; at most ``max_batch`` at once; ``workers`` groups at once, each in a worker
@@ -159,7 +161,8 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
     ``time_limit`` (seconds from now; local and batched): no task or group is started after it, the
     rest get status ``stopped`` and run on the next invocation. ``cpu_workers`` (batched): processes for
     the reference fits beside the groups; ``worker_kind`` (batched): ``process`` (default) or ``thread``, what
-    the ``workers`` groups train in (``BatchedExecutor``). The caller closes it."""
+    the ``workers`` groups train in (``BatchedExecutor``); ``compiled`` (batched): parts of an SVNet group's step
+    under torch.compile, comma-separated (``sv.train_batched.compile_parts``). The caller closes it."""
     auto = name == "auto"
     if auto:
         name = auto_executor(device)
@@ -180,6 +183,8 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
         raise ConfigError(f"--cpu-workers is for --executor batched{why}")
     if worker_kind is not None and name != "batched":
         raise ConfigError(f"--worker-kind is for --executor batched{why}")
+    if compiled and name != "batched":
+        raise ConfigError(f"--compiled is for --executor batched{why}")
     if cpu_workers is not None and cpu_workers < 0:
         raise ConfigError(f"--cpu-workers must be >= 0, got {cpu_workers}")
     if address and name != "ray":
@@ -194,4 +199,4 @@ def make_executor(name: str = "local", *, workers: int | None = None, threads: i
         return cls(address=address, workers=workers, threads=threads,
                    gpus_per_task=1.0 if device.startswith("cuda") else 0.0)
     return cls(max_batch=max_batch or 16, threads=threads, deadline=deadline, workers=workers or 1,
-               cpu_workers=cpu_workers or 0, worker_kind=worker_kind or "process")
+               cpu_workers=cpu_workers or 0, worker_kind=worker_kind or "process", compiled=compiled or ())

@@ -188,6 +188,14 @@ def test_executor_auto_is_the_gpu_path_on_cuda_and_local_elsewhere(tmp_path, cap
     assert "--executor batched --workers 3 --worker-kind thread --max-batch 100000" in err
     assert main(["run", "--grid", "tiny", "--executor", "local", "--tracking-uri", f"sqlite:///{tmp_path}/c.db"]) == 0
     assert seen["executor"] is None  # local: run_grid's own worker processes, as before
+    # --compiled: the batched executor's compiled step parts, checked before anything runs
+    assert main(["run", "--grid", "tiny", "--compiled", "optimiser", "--tracking-uri", f"sqlite:///{tmp_path}/d.db"]) == 0
+    assert seen["executor"].compiled == ("optimiser",) and "--compiled optimiser" in capsys.readouterr().err
+    assert main(["run", "--grid", "tiny", "--compiled", "fwd", "--tracking-uri", f"sqlite:///{tmp_path}/e.db"]) == 2
+    assert "compiled parts must be among forward, optimiser, got 'fwd'" in capsys.readouterr().err
+    assert main(["run", "--grid", "tiny", "--executor", "local", "--compiled", "optimiser",
+                 "--tracking-uri", f"sqlite:///{tmp_path}/f.db"]) == 2
+    assert "--compiled is for --executor batched" in capsys.readouterr().err
 
 
 def test_run_reuse_takes_a_finished_datasets_labels_and_gives_the_same_dataset(tiny_store, tmp_path, monkeypatch,
