@@ -62,8 +62,7 @@ class SharedTap:
         a = self.a[None] if one else self.a
         g = g[None] if one else g
         m, r, b, out = g.shape
-        a = a.to(g.dtype).expand(m, b, a.shape[-1])  # the input may be shared by the stacked models
-        grads = torch.bmm(a.mT, g.permute(0, 2, 1, 3).reshape(m, b, r * out))  # (m, in, R * out)
+        grads = torch.bmm(a.to(g.dtype).mT, g.permute(0, 2, 1, 3).reshape(m, b, r * out))  # (m, in, R * out)
         # the sum of squares, not vector_norm over dims (1, 3): on the CPU (torch 2.13) that reduction of
         # non-adjacent dims is 2e-4 off in float32
         norms = grads.float().reshape(m, -1, r, out).square().sum(dim=(1, 3)).sqrt()  # (m, R)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .datasets.store import Dataset
 from .errors import ConfigError
-from .figures import curves_figure, curves_png, curves_pngs  # noqa: F401 - curves_figure: sv.runs' name for it
+from .figures import curves_png, curves_pngs
 from .models import InputMap, MTNet, SVNet
 from .tracking import DataInput, Tracker
 from .protocols import get as get_protocol

@@ -273,7 +273,7 @@ def test_curves_figure_is_redrawn_whole_for_each_run():
 
     import numpy as np
 
-    import sv.runs as runs
+    import sv.figures as runs
 
     epochs = list(range(1, 41))
 
