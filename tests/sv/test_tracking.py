@@ -273,7 +273,7 @@ def test_curves_figure_is_redrawn_whole_for_each_run():
 
     import numpy as np
 
-    import sv.figures as runs
+    import sv.figures as figures
 
     epochs = list(range(1, 41))
 
@@ -283,14 +283,14 @@ def test_curves_figure_is_redrawn_whole_for_each_run():
         return c
 
     fresh = {}
-    thread = threading.Thread(target=lambda: fresh.setdefault("png", _png(runs.curves_figure(epochs, curves(3)))))
+    thread = threading.Thread(target=lambda: fresh.setdefault("png", _png(figures.curves_figure(epochs, curves(3)))))
     thread.start()
     thread.join()  # drawn on a new thread: a canvas of its own, nothing drawn on it before
     wide = curves(100, ("kuka", "wam", "sawyer"))
     wide["train_loss"] = [float("nan")] * 40  # a diverged run between the two
-    runs.curves_figure(epochs[:20], {k: v[:20] for k, v in wide.items()})
-    assert _png(runs.curves_figure(epochs, curves(3))) == fresh["png"]
-    assert _png(runs.curves_figure(epochs, curves(5))) != fresh["png"]
+    figures.curves_figure(epochs[:20], {k: v[:20] for k, v in wide.items()})
+    assert _png(figures.curves_figure(epochs, curves(3))) == fresh["png"]
+    assert _png(figures.curves_figure(epochs, curves(5))) != fresh["png"]
 
 
 def test_curves_pngs_in_a_pool_are_the_ones_drawn_here():
